@@ -1,0 +1,1 @@
+"""Deploy: evaluation service, nightly job, export and inference (later issues)."""
