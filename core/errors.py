@@ -20,7 +20,7 @@ class GeometryError(PoseConvGRUError):
 
 
 class ModelConfigError(PoseConvGRUError):
-    """A model configuration value is invalid (names the field), or an input does not fit the model."""
+    """A model config value is invalid (names the field), or an input does not fit the model."""
 
 
 class StoreError(PoseConvGRUError):

@@ -1,0 +1,135 @@
+"""Trajectory files: KITTI pose files and TUM files, each reader beside its writer.
+
+KITTI: one pose per line, 12 numbers, the row-major 3x4 matrix [R | t] of the camera-to-world
+transform (T_w_cam, metres), frame i on line i. TUM: ``timestamp tx ty tz qx qy qz qw`` per line
+(seconds, metres, Hamilton quaternion of camera-to-world, scalar last); ``#`` starts a comment.
+
+Readers accept a path or an open text file, return float64 arrays of shape (N, 4, 4), and raise
+:class:`~core.errors.PoseFileError` naming the file and line for malformed rows and for matrices
+that are not rotations.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import IO
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from core.errors import PoseFileError
+
+PathOrFile = str | os.PathLike | IO[str]
+
+# Tolerance on |R^T R - I| and |det R - 1|. KITTI ground truth is written with 6 significant
+# digits (~1e-6 per entry), so the check must allow that while catching real garbage.
+ROTATION_TOLERANCE = 1e-3
+
+
+@contextmanager
+def _open(source: PathOrFile, mode: str) -> Iterator[tuple[IO[str], str]]:
+    if isinstance(source, (str, os.PathLike)):
+        with open(source, mode, encoding="utf-8") as f:
+            yield f, str(source)
+    else:
+        yield source, getattr(source, "name", "<stream>")
+
+
+def _check_rotation(R: np.ndarray, where: str) -> None:
+    err = np.abs(R.T @ R - np.eye(3)).max()
+    det = np.linalg.det(R)
+    if not np.isfinite(err) or err > ROTATION_TOLERANCE or abs(det - 1.0) > ROTATION_TOLERANCE:
+        raise PoseFileError(
+            f"{where}: the 3x3 part is not a rotation (|R^T R - I| = {err:.3g}, det = {det:.4g});"
+            " a pose must be a rigid camera-to-world transform"
+        )
+
+
+def read_kitti_poses(source: PathOrFile) -> np.ndarray:
+    """Read a KITTI pose file into an (N, 4, 4) float64 array of camera-to-world transforms."""
+    rows = []
+    with _open(source, "r") as (f, name):
+        for lineno, line in enumerate(f, start=1):
+            fields = line.split()
+            if not fields:
+                continue
+            if len(fields) != 12:
+                raise PoseFileError(
+                    f"{name}:{lineno}: KITTI pose files must have 12 numbers per row "
+                    f"(row-major 3x4 [R|t]), found {len(fields)}"
+                )
+            try:
+                values = [float(v) for v in fields]
+            except ValueError as exc:
+                raise PoseFileError(f"{name}:{lineno}: not a number ({exc})") from None
+            T = np.eye(4)
+            T[:3, :] = np.asarray(values).reshape(3, 4)
+            _check_rotation(T[:3, :3], f"{name}:{lineno}")
+            rows.append(T)
+    if not rows:
+        return np.zeros((0, 4, 4))
+    return np.stack(rows)
+
+
+def write_kitti_poses(dest: PathOrFile, poses: np.ndarray) -> None:
+    """Write (N, 4, 4) or (N, 3, 4) camera-to-world poses as a KITTI pose file."""
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] not in ((4, 4), (3, 4)):
+        raise PoseFileError(f"poses must have shape (N, 4, 4) or (N, 3, 4), got {poses.shape}")
+    buf = io.StringIO()
+    np.savetxt(buf, poses[:, :3, :].reshape(-1, 12), fmt="%.9e")
+    with _open(dest, "w") as (f, _):
+        f.write(buf.getvalue())
+
+
+def read_tum(source: PathOrFile) -> tuple[np.ndarray, np.ndarray]:
+    """Read a TUM trajectory: returns (timestamps in seconds (N,), poses (N, 4, 4))."""
+    stamps, rows = [], []
+    with _open(source, "r") as (f, name):
+        for lineno, line in enumerate(f, start=1):
+            text = line.split("#", 1)[0].strip()
+            if not text:
+                continue
+            fields = text.replace(",", " ").split()
+            if len(fields) != 8:
+                raise PoseFileError(
+                    f"{name}:{lineno}: TUM files must have 8 numbers per row "
+                    f"(timestamp tx ty tz qx qy qz qw), found {len(fields)}"
+                )
+            try:
+                values = np.array([float(v) for v in fields])
+            except ValueError as exc:
+                raise PoseFileError(f"{name}:{lineno}: not a number ({exc})") from None
+            q = values[4:]
+            norm = np.linalg.norm(q)
+            if not np.isfinite(norm) or abs(norm - 1.0) > 1e-2:
+                raise PoseFileError(
+                    f"{name}:{lineno}: quaternion has norm {norm:.4g}; expected a unit quaternion"
+                )
+            T = np.eye(4)
+            T[:3, :3] = Rotation.from_quat(q / norm).as_matrix()
+            T[:3, 3] = values[1:4]
+            stamps.append(values[0])
+            rows.append(T)
+    if not rows:
+        return np.zeros(0), np.zeros((0, 4, 4))
+    return np.asarray(stamps), np.stack(rows)
+
+
+def write_tum(dest: PathOrFile, timestamps_s: np.ndarray, poses: np.ndarray) -> None:
+    """Write timestamps (seconds) and (N, 4, 4) camera-to-world poses as a TUM file."""
+    poses = np.asarray(poses, dtype=np.float64)
+    timestamps_s = np.asarray(timestamps_s, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(timestamps_s) != len(poses):
+        raise PoseFileError(
+            f"need N timestamps and (N, 4, 4) poses, got {timestamps_s.shape} and {poses.shape}"
+        )
+    q = Rotation.from_matrix(poses[:, :3, :3]).as_quat()  # x y z w
+    table = np.column_stack([timestamps_s, poses[:, :3, 3], q])
+    buf = io.StringIO()
+    np.savetxt(buf, table, fmt="%.9f")
+    with _open(dest, "w") as (f, _):
+        f.write(buf.getvalue())

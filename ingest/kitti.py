@@ -1,0 +1,168 @@
+"""The KITTI odometry folder layout: reader and writer side by side.
+
+Layout (as distributed by cvlibs.net, ``data_odometry_color`` + ``data_odometry_poses``)::
+
+    ROOT/sequences/NN/image_2/000000.png ...   left colour camera, one PNG per frame
+    ROOT/sequences/NN/times.txt                one timestamp per frame, seconds from sequence start
+    ROOT/sequences/NN/calib.txt                "P0: 12 numbers" ... "P3:", "Tr:" (3x4, row-major)
+    ROOT/poses/NN.txt                          KITTI pose file (sequences 00-10 only)
+
+Poses are camera-to-world 3x4 matrices (KITTI convention: x right, y down, z forward, metres).
+Sequences 11-21 ship without poses; they are read with ``poses = None``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from core.errors import PoseFileError
+from core.trajectory_io import read_kitti_poses, write_kitti_poses
+from ingest.errors import IngestError
+
+CAMERAS = ("image_2", "image_3", "image_0", "image_1")
+
+
+@dataclass(frozen=True)
+class KittiSequence:
+    """One sequence of a KITTI odometry folder, validated but not yet decoded."""
+
+    name: str
+    image_paths: list[Path]
+    times_s: np.ndarray  # (N,) float64, seconds from the sequence start
+    poses: np.ndarray | None  # (N, 4, 4) camera-to-world, or None for test sequences
+    projection: np.ndarray  # (3, 4) projection matrix of the chosen camera (pixels)
+    camera: str
+
+    def __len__(self) -> int:
+        return len(self.image_paths)
+
+    def intrinsics(self) -> tuple[float, float, float, float]:
+        """(fx, fy, cx, cy) in pixels, at the stored image resolution."""
+        P = self.projection
+        return float(P[0, 0]), float(P[1, 1]), float(P[0, 2]), float(P[1, 2])
+
+
+def list_sequences(root: str | Path) -> list[str]:
+    """Names of the sequences under ``ROOT/sequences``, sorted."""
+    seq_dir = Path(root) / "sequences"
+    if not seq_dir.is_dir():
+        raise IngestError(
+            f"{root}: not a KITTI odometry folder (no 'sequences/' directory); "
+            "expected ROOT/sequences/NN/image_2/*.png"
+        )
+    return sorted(p.name for p in seq_dir.iterdir() if p.is_dir())
+
+
+def read_calib(path: Path) -> dict[str, np.ndarray]:
+    """Parse a KITTI ``calib.txt`` into {key: (3, 4) matrix}."""
+    calib = {}
+    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        key, _, rest = line.partition(":")
+        try:
+            values = np.array([float(v) for v in rest.split()])
+        except ValueError as exc:
+            raise IngestError(f"{path}:{lineno}: not a number ({exc})") from None
+        if values.size != 12:
+            raise IngestError(
+                f"{path}:{lineno}: calibration rows must hold 12 numbers (3x4), found {values.size}"
+            )
+        calib[key.strip()] = values.reshape(3, 4)
+    return calib
+
+
+def open_sequence(root: str | Path, name: str, camera: str = "image_2") -> KittiSequence:
+    """Validate and index one sequence: frame, time and pose counts must agree."""
+    root = Path(root)
+    seq = root / "sequences" / name
+    image_dir = seq / camera
+    if not image_dir.is_dir():
+        raise IngestError(f"{image_dir}: missing camera folder (expected one of {CAMERAS})")
+    image_paths = sorted(image_dir.glob("*.png"))
+    if not image_paths:
+        raise IngestError(f"{image_dir}: no PNG images")
+    times_path = seq / "times.txt"
+    if not times_path.is_file():
+        raise IngestError(f"{times_path}: missing; KITTI sequences need one timestamp per frame")
+    try:
+        times = np.loadtxt(times_path, dtype=np.float64, ndmin=1)
+    except ValueError as exc:
+        raise IngestError(f"{times_path}: not a column of numbers ({exc})") from None
+    if len(times) != len(image_paths):
+        raise IngestError(
+            f"{times_path}: {len(times)} timestamps for {len(image_paths)} images in {image_dir}"
+        )
+    for i, p in enumerate(image_paths):
+        if p.stem != f"{i:06d}":
+            raise IngestError(f"{p}: expected frame file {i:06d}.png (frames must be contiguous)")
+    calib_path = seq / "calib.txt"
+    if not calib_path.is_file():
+        raise IngestError(f"{calib_path}: missing camera calibration")
+    key = "P" + camera[-1]
+    calib = read_calib(calib_path)
+    if key not in calib:
+        raise IngestError(f"{calib_path}: no '{key}:' row for camera {camera}")
+    pose_path = root / "poses" / f"{name}.txt"
+    poses = None
+    if pose_path.is_file():
+        poses = read_kitti_poses(pose_path)
+        if len(poses) != len(image_paths):
+            raise PoseFileError(
+                f"{pose_path}: {len(poses)} poses for {len(image_paths)} images in {image_dir}; "
+                "a KITTI pose file has one line per frame"
+            )
+    return KittiSequence(name, image_paths, times, poses, calib[key], camera)
+
+
+def read_image(path: Path) -> np.ndarray:
+    """Decode one frame to an (H, W, 3) uint8 RGB array."""
+    data = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
+    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data is not None and data.size else None
+    if img is None:
+        raise IngestError(f"{path}: missing or unreadable image (expected a PNG file)")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def write_sequence(
+    root: str | Path,
+    name: str,
+    frames: Iterable[np.ndarray],
+    times_s: np.ndarray,
+    projection: np.ndarray,
+    poses: np.ndarray | None = None,
+    camera: str = "image_2",
+) -> Path:
+    """Write a sequence in the KITTI layout; ``frames`` are (H, W, 3) uint8 RGB arrays.
+
+    ``projection`` is the chosen camera's 3x4 matrix; it is written as every P row of calib.txt
+    (one camera only). ``poses`` (N, 4, 4) camera-to-world go to ``ROOT/poses/NAME.txt``.
+    Returns the sequence folder.
+    """
+    root = Path(root)
+    seq = root / "sequences" / name
+    (seq / camera).mkdir(parents=True, exist_ok=True)
+    n = 0
+    for i, frame in enumerate(frames):
+        path = seq / camera / f"{i:06d}.png"
+        if not cv2.imwrite(str(path), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)):
+            raise IngestError(f"{path}: could not write image")
+        n += 1
+    times_s = np.asarray(times_s, dtype=np.float64)
+    if len(times_s) != n:
+        raise IngestError(f"{seq}: {len(times_s)} timestamps for {n} frames")
+    np.savetxt(seq / "times.txt", times_s, fmt="%.6e")
+    row = " ".join(f"{v:.12e}" for v in np.asarray(projection, dtype=np.float64).reshape(12))
+    tr = " ".join(f"{v:.12e}" for v in np.eye(4)[:3].reshape(12))
+    (seq / "calib.txt").write_text("".join(f"P{k}: {row}\n" for k in range(4)) + f"Tr: {tr}\n")
+    if poses is not None:
+        if len(poses) != n:
+            raise IngestError(f"{seq}: {len(poses)} poses for {n} frames")
+        (root / "poses").mkdir(parents=True, exist_ok=True)
+        write_kitti_poses(root / "poses" / f"{name}.txt", poses)
+    return seq
