@@ -120,13 +120,21 @@ def open_sequence(root: str | Path, name: str, camera: str = "image_2") -> Kitti
     return KittiSequence(name, image_paths, times, poses, calib[key], camera)
 
 
+def read_frame(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(the file's bytes as uint8, the decoded (H, W, 3) uint8 RGB image) of one frame."""
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except OSError as exc:
+        raise IngestError(f"{path}: cannot read image ({exc.strerror})") from None
+    bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    if bgr is None:
+        raise IngestError(f"{path}: not a decodable image (empty, truncated or not a PNG)")
+    return data, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
 def read_image(path: Path) -> np.ndarray:
     """Decode one frame to an (H, W, 3) uint8 RGB array."""
-    data = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
-    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data is not None and data.size else None
-    if img is None:
-        raise IngestError(f"{path}: missing or unreadable image (expected a PNG file)")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return read_frame(path)[1]
 
 
 def write_sequence(

@@ -1,0 +1,217 @@
+"""Clips for training: T consecutive frames of one sequence with their T-1 relative poses.
+
+Augmentations (the paper's, all on the fly and deterministic given (seed, epoch, clip index)):
+
+- random frame skipping: the clip takes every k-th stored frame, k uniform in 1..max_skip,
+  which simulates faster driving (k is reduced where the sequence ends first);
+- horizontal flip: every image mirrored left-right, and every relative pose conjugated by
+  M = diag(-1, 1, 1) (see ``core.geometry.mirror_x``);
+- temporal flip: frames in reverse order, relative poses reversed and inverted.
+
+Targets are 6-vectors (tx, ty, tz, rx, ry, rz) of T_rel_i = inv(P_i) @ P_{i+1}: metres and
+radians in the camera frame of the earlier frame (the convention of ``core.geometry``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset, Sampler
+
+from core import geometry
+from core.errors import ClipRangeError, StoreError
+from core.store.reader import ClipStore
+
+
+@dataclass(frozen=True)
+class ClipSpec:
+    """Which clips to cut and how to augment them."""
+
+    clip_length: int = 11
+    """T, frames per clip (T-1 frame pairs). The paper's example uses T = 11."""
+    clip_stride: int = 10
+    """Frames between the starts of consecutive clips (T-1: clips share one frame)."""
+    max_skip: int = 1
+    """Largest frame-skip factor drawn per clip; 1 disables frame skipping."""
+    hflip_prob: float = 0.0
+    """Probability of a horizontal flip of a clip."""
+    tflip_prob: float = 0.0
+    """Probability of a temporal flip of a clip."""
+    image_size: tuple[int, int] | None = None
+    """(width, height) the images are resized to, or None to keep the stored size."""
+
+    def __post_init__(self):
+        if self.clip_length < 2:
+            raise StoreError(
+                f"clip_length must be >= 2 (a clip needs a pair), got {self.clip_length}"
+            )
+        if self.clip_stride < 1 or self.max_skip < 1:
+            raise StoreError("clip_stride and max_skip must be >= 1")
+        for name in ("hflip_prob", "tflip_prob"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise StoreError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+
+
+class ClipDataset(Dataset):
+    """Clips from the sequences of a store; item i is deterministic given (seed, epoch, i).
+
+    Each item is a dict: ``frames`` uint8 [T, 3, H, W] (RGB), ``poses`` float32 [T-1, 6],
+    ``sequence`` (str), ``positions`` int64 [T] (store positions, in clip order), ``skip``,
+    ``hflip`` and ``tflip``.
+    """
+
+    def __init__(
+        self,
+        store: ClipStore,
+        sequences: list[str] | None = None,
+        spec: ClipSpec | None = None,
+        seed: int = 0,
+    ):
+        self.store = store
+        self.spec = spec or ClipSpec()
+        self.seed = seed
+        self.epoch = 0
+        names = sequences if sequences is not None else store.sequences
+        self.sequences = list(names)
+        starts = []
+        for name in self.sequences:
+            poses = store.poses(name)  # raises for unknown sequences
+            if not np.isfinite(poses).any():
+                if sequences is not None:
+                    raise StoreError(
+                        f"{store.uri}: sequence {name} has no poses; training clips need poses"
+                    )
+                continue
+            starts += [(name, s) for s in self._valid_starts(poses)]
+        self._starts = starts
+        self._poses = {n: store.poses(n) for n in {s[0] for s in starts}}
+
+    def _valid_starts(self, poses: np.ndarray) -> list[int]:
+        span = self.spec.clip_length - 1
+        known = np.isfinite(poses).all(axis=(1, 2))
+        # A clip is cut only where every frame it could use (at skip 1) has a pose.
+        bad_before = np.concatenate([[0], np.cumsum(~known)])
+        starts = np.arange(0, len(poses) - span, self.spec.clip_stride)
+        ok = bad_before[starts + span + 1] - bad_before[starts] == 0
+        return starts[ok].tolist()
+
+    def set_epoch(self, epoch: int) -> None:
+        """Choose the epoch: it changes every clip's augmentation draws."""
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self._starts)
+
+    def __getitem__(self, index: int) -> dict:
+        if not 0 <= index < len(self._starts):
+            raise IndexError(f"clip {index} of {len(self._starts)}")
+        name, start = self._starts[index]
+        rng = np.random.default_rng([self.seed, self.epoch, index])
+        spec = self.spec
+        skip = int(rng.integers(1, spec.max_skip + 1))
+        hflip = bool(rng.random() < spec.hflip_prob)
+        tflip = bool(rng.random() < spec.tflip_prob)
+        limit = (self.store.num_frames(name) - 1 - start) // (spec.clip_length - 1)
+        skip = max(1, min(skip, limit))
+        positions = start + skip * np.arange(spec.clip_length)
+        return self._make(name, positions, skip, hflip, tflip)
+
+    def clip(
+        self, sequence: str, start: int, skip: int = 1, hflip: bool = False, tflip: bool = False
+    ) -> dict:
+        """One clip by hand: T frames from position ``start`` taking every ``skip``-th frame."""
+        n = self.store.num_frames(sequence)
+        positions = start + skip * np.arange(self.spec.clip_length)
+        if start < 0 or skip < 1 or positions[-1] >= n:
+            raise ClipRangeError(
+                f"{self.store.uri}: sequence {sequence} has {n} frames; a clip of "
+                f"{self.spec.clip_length} frames from {start} with skip {skip} needs frame "
+                f"{positions[-1]}"
+            )
+        return self._make(sequence, positions, skip, hflip, tflip)
+
+    def _make(self, name, positions, skip, hflip, tflip) -> dict:
+        poses = self._poses.get(name)
+        if poses is None:
+            poses = self._poses[name] = self.store.poses(name)
+        rel = geometry.relative_poses(poses[positions])
+        if not np.isfinite(rel).all():
+            raise StoreError(f"{self.store.uri}: sequence {name} lacks poses at {positions}")
+        images = [self._image(name, int(p)) for p in positions]
+        if tflip:
+            images = images[::-1]
+            positions = positions[::-1]
+            rel = geometry.reverse_relative(rel)
+        if hflip:
+            images = [img[:, ::-1] for img in images]
+            rel = geometry.mirror_x(rel)
+        frames = np.stack(images).transpose(0, 3, 1, 2)
+        return {
+            "frames": torch.from_numpy(np.ascontiguousarray(frames)),
+            "poses": torch.from_numpy(geometry.matrix_to_pose6(rel).astype(np.float32)),
+            "sequence": name,
+            "positions": torch.from_numpy(np.ascontiguousarray(positions, dtype=np.int64)),
+            "skip": skip,
+            "hflip": hflip,
+            "tflip": tflip,
+        }
+
+    def _image(self, name: str, pos: int) -> np.ndarray:
+        img = self.store.image(name, pos)
+        size = self.spec.image_size
+        if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
+            img = cv2.resize(img, tuple(size), interpolation=cv2.INTER_AREA)
+        return img
+
+
+class ClipSampler(Sampler[int]):
+    """This rank's share of an epoch's clips: a (seed, epoch) permutation, every world_size-th.
+
+    Across ranks every clip appears exactly once per epoch (no padding, no overlap), so rank
+    shares differ in length by at most one; the trainer evens out the steps.
+    """
+
+    def __init__(
+        self,
+        num_clips: int,
+        rank: int = 0,
+        world_size: int = 1,
+        shuffle: bool = True,
+        seed: int = 0,
+    ):
+        if world_size < 1 or not 0 <= rank < world_size:
+            raise ValueError(f"rank {rank} is not in a world of size {world_size}")
+        self.num_clips, self.rank, self.world_size = num_clips, rank, world_size
+        self.shuffle, self.seed, self.epoch = shuffle, seed, 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def indices(self) -> np.ndarray:
+        if self.shuffle:
+            order = np.random.default_rng([self.seed, self.epoch]).permutation(self.num_clips)
+        else:
+            order = np.arange(self.num_clips)
+        return order[self.rank :: self.world_size]
+
+    def __iter__(self):
+        return iter(self.indices().tolist())
+
+    def __len__(self) -> int:
+        return len(range(self.rank, self.num_clips, self.world_size))
+
+
+def collate_clips(items: list[dict]) -> dict:
+    """Stack a list of clip dicts into a batch (frames [B, T, 3, H, W], poses [B, T-1, 6])."""
+    return {
+        "frames": torch.stack([it["frames"] for it in items]),
+        "poses": torch.stack([it["poses"] for it in items]),
+        "positions": torch.stack([it["positions"] for it in items]),
+        "sequence": [it["sequence"] for it in items],
+        "skip": torch.tensor([it["skip"] for it in items]),
+        "hflip": torch.tensor([it["hflip"] for it in items]),
+        "tflip": torch.tensor([it["tflip"] for it in items]),
+    }

@@ -1,0 +1,306 @@
+"""Reading a store: memory-mapped Arrow IPC shards, O(1) random access by (sequence, frame).
+
+Opening checks the manifest's own checksum, its format version, and that every listed shard
+exists with its recorded size (cheap: one ``stat`` each). ``verify=True`` (or :meth:`verify`)
+also re-hashes every shard; ``ingest verify`` does that. Shards are opened lazily and kept in a
+small LRU of memory maps, so resident memory is bounded by a few shards, not the store's size.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.fs as pafs
+
+from core.errors import ChecksumError, ClipRangeError, FormatVersionError, StoreError
+from core.store.codec import decode_image
+from core.store.format import FORMAT_VERSION, MANIFEST_NAME, SCHEMA
+from core.store.manifest import Manifest, SequenceMeta, ShardInfo
+
+DEFAULT_OPEN_SHARDS = 4
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """One stored frame; ``image`` is a zero-copy view of the encoded bytes."""
+
+    sequence: str
+    frame: int
+    timestamp_ns: int
+    encoding: str
+    width: int
+    height: int
+    pose: np.ndarray | None  # (4, 4) camera-to-world, or None
+    image: pa.Buffer
+
+
+class _SequenceIndex:
+    """Where each row of a sequence lives: shard boundaries as arrays for searchsorted."""
+
+    def __init__(self, shards: list[ShardInfo]):
+        self.shards = shards
+        self.first_frames = np.array([s.first_frame for s in shards], dtype=np.int64)
+        counts = np.array([s.num_rows for s in shards], dtype=np.int64)
+        self.row_starts = np.concatenate([[0], np.cumsum(counts)])
+        self.num_frames = int(self.row_starts[-1])
+
+    def locate(self, pos: int) -> tuple[ShardInfo, int]:
+        k = int(np.searchsorted(self.row_starts, pos, side="right")) - 1
+        return self.shards[k], pos - int(self.row_starts[k])
+
+
+class ClipStore:
+    """A complete store, opened read-only. Safe to pickle into DataLoader workers."""
+
+    def __init__(self, uri: str, manifest: Manifest, max_open_shards: int = DEFAULT_OPEN_SHARDS):
+        self.uri = uri
+        self.manifest = manifest
+        self.max_open_shards = max_open_shards
+        self._fs, self._root = _resolve(uri)
+        self._local = isinstance(self._fs, pafs.LocalFileSystem)
+        self._index = {n: _SequenceIndex(manifest.shards_of(n)) for n in manifest.sequences}
+        self._open: OrderedDict[str, pa.RecordBatch] = OrderedDict()
+        self._columns: dict[str, dict[str, np.ndarray]] = {}
+
+    # -- opening -------------------------------------------------------------------------------
+
+    @classmethod
+    def open(cls, uri: str | Path, verify: bool = False, **kwargs) -> ClipStore:
+        """Open the store at a local path or ``pyarrow.fs`` URI (``file:///…``, ``s3://…``)."""
+        uri = str(uri)
+        fs, root = _resolve(uri)
+        manifest_path = f"{root}/{MANIFEST_NAME}"
+        info = fs.get_file_info(manifest_path)
+        if info.type != pafs.FileType.File:
+            what = (
+                "no store here"
+                if fs.get_file_info(root).type == pafs.FileType.NotFound
+                else (
+                    "no manifest.json: the store is incomplete (an ingest was interrupted or is "
+                    "still running); re-run the ingest command to finish it"
+                )
+            )
+            raise StoreError(f"{uri}: {what}")
+        with fs.open_input_stream(manifest_path) as f:
+            manifest = Manifest.from_json(f.read().decode("utf-8"), where=manifest_path)
+        store = cls(uri, manifest, **kwargs)
+        store._check_sizes()
+        if verify:
+            store.verify()
+        return store
+
+    def _check_sizes(self) -> None:
+        paths = [f"{self._root}/{s.path}" for s in self.manifest.shards]
+        infos = self._fs.get_file_info(paths) if paths else []
+        problems = []
+        for s, info in zip(self.manifest.shards, infos, strict=True):
+            if info.type != pafs.FileType.File:
+                problems.append(f"{s.path}: missing")
+            elif info.size != s.num_bytes:
+                problems.append(f"{s.path}: {info.size} bytes, manifest says {s.num_bytes}")
+        if problems:
+            raise ChecksumError(
+                f"{self.uri}: {len(problems)} shard(s) do not match the manifest: "
+                + "; ".join(problems[:5])
+                + ("; …" if len(problems) > 5 else "")
+                + ". Re-run the ingest that wrote the store."
+            )
+
+    def verify(self) -> int:
+        """Re-hash every shard against the manifest; returns the bytes checked."""
+        problems, total = [], 0
+        for s in self.manifest.shards:
+            digest = hashlib.sha256()
+            with self._fs.open_input_stream(f"{self._root}/{s.path}") as f:
+                while chunk := f.read(1 << 22):
+                    digest.update(chunk)
+                    total += len(chunk)
+            if digest.hexdigest() != s.sha256:
+                problems.append(s.path)
+        if problems:
+            raise ChecksumError(
+                f"{self.uri}: sha256 mismatch in {len(problems)} shard(s): "
+                + ", ".join(problems[:5])
+                + ". The files were modified or damaged; re-run the ingest that wrote them."
+            )
+        return total
+
+    def __getstate__(self) -> dict:
+        # Memory maps are per process: a worker reopens what it reads.
+        return {"uri": self.uri, "manifest": self.manifest, "max_open": self.max_open_shards}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["uri"], state["manifest"], state["max_open"])
+
+    # -- metadata ------------------------------------------------------------------------------
+
+    @property
+    def sequences(self) -> list[str]:
+        return sorted(self.manifest.sequences)
+
+    def meta(self, sequence: str) -> SequenceMeta:
+        self._check_sequence(sequence)
+        return self.manifest.sequences[sequence]
+
+    def num_frames(self, sequence: str) -> int:
+        self._check_sequence(sequence)
+        return self._index[sequence].num_frames
+
+    def frame_ids(self, sequence: str) -> np.ndarray:
+        """(N,) int64 source frame index of each stored row."""
+        return self._small_column(sequence, "frame")
+
+    def timestamps_ns(self, sequence: str) -> np.ndarray:
+        """(N,) int64 timestamps in nanoseconds."""
+        return self._small_column(sequence, "timestamp_ns")
+
+    def poses(self, sequence: str) -> np.ndarray:
+        """(N, 4, 4) float64 camera-to-world poses; NaN-filled where unknown."""
+        return self._small_column(sequence, "pose")
+
+    def has_poses(self, sequence: str) -> bool:
+        return bool(np.all(np.isfinite(self.poses(sequence))))
+
+    # -- frames --------------------------------------------------------------------------------
+
+    def record(self, sequence: str, pos: int) -> FrameRecord:
+        """The row at position ``pos`` (0 … N-1) of a sequence."""
+        batch, row = self._row(sequence, pos)
+        pose = batch.column(7)[row]
+        return FrameRecord(
+            sequence=sequence,
+            frame=batch.column(1)[row].as_py(),
+            timestamp_ns=batch.column(2)[row].as_py(),
+            encoding=batch.column(4)[row].as_py(),
+            width=batch.column(5)[row].as_py(),
+            height=batch.column(6)[row].as_py(),
+            pose=_to_matrix(pose.values.to_numpy()) if pose.is_valid else None,
+            image=batch.column(3)[row].as_buffer(),
+        )
+
+    def image(self, sequence: str, pos: int) -> np.ndarray:
+        """Decoded (H, W, 3) uint8 RGB image at position ``pos``."""
+        batch, row = self._row(sequence, pos)
+        encoding = batch.column(4)[row].as_py()
+        img = decode_image(
+            batch.column(3)[row].as_buffer(),
+            encoding,
+            batch.column(5)[row].as_py(),
+            batch.column(6)[row].as_py(),
+            where=f"{self.uri} sequence {sequence} position {pos}",
+        )
+        # raw images view the memory map; copy so evicting the shard cannot pull them away
+        return img.copy() if encoding == "raw" else img
+
+    def position_of(self, sequence: str, frame: int) -> int:
+        """Position of source frame ``frame``: O(1) for dense shards (the usual case)."""
+        self._check_sequence(sequence)
+        idx = self._index[sequence]
+        k = int(np.searchsorted(idx.first_frames, frame, side="right")) - 1
+        if k >= 0 and frame <= idx.shards[k].last_frame:
+            shard = idx.shards[k]
+            if shard.dense:
+                return int(idx.row_starts[k]) + frame - shard.first_frame
+            ids = self.frame_ids(sequence)[idx.row_starts[k] : idx.row_starts[k + 1]]
+            j = int(np.searchsorted(ids, frame))
+            if j < len(ids) and ids[j] == frame:
+                return int(idx.row_starts[k]) + j
+        raise ClipRangeError(f"{self.uri}: sequence {sequence} has no frame {frame}")
+
+    def get(self, sequence: str, frame: int) -> FrameRecord:
+        """The record of source frame ``frame`` of a sequence."""
+        return self.record(sequence, self.position_of(sequence, frame))
+
+    # -- internals -----------------------------------------------------------------------------
+
+    def _check_sequence(self, sequence: str) -> None:
+        if sequence not in self._index:
+            raise ClipRangeError(
+                f"{self.uri}: no sequence {sequence!r}; the store holds {self.sequences}"
+            )
+
+    def _row(self, sequence: str, pos: int) -> tuple[pa.RecordBatch, int]:
+        self._check_sequence(sequence)
+        idx = self._index[sequence]
+        if not 0 <= pos < idx.num_frames:
+            raise ClipRangeError(
+                f"{self.uri}: sequence {sequence} has {idx.num_frames} frames; "
+                f"position {pos} is past its end"
+            )
+        shard, row = idx.locate(pos)
+        return self._batch(shard), row
+
+    def _batch(self, shard: ShardInfo) -> pa.RecordBatch:
+        batch = self._open.get(shard.path)
+        if batch is not None:
+            self._open.move_to_end(shard.path)
+            return batch
+        batch = self._read_shard(shard)
+        self._open[shard.path] = batch
+        while len(self._open) > self.max_open_shards:
+            self._open.popitem(last=False)  # drops the memory map with its last reference
+        return batch
+
+    def _read_shard(self, shard: ShardInfo) -> pa.RecordBatch:
+        path = f"{self._root}/{shard.path}"
+        try:
+            source = pa.memory_map(path, "r") if self._local else self._fs.open_input_file(path)
+            reader = pa.ipc.open_file(source)
+            version = (reader.schema.metadata or {}).get(b"format_version", b"0")
+            if int(version) > FORMAT_VERSION:
+                raise FormatVersionError(f"{path}: shard of format version {version.decode()}")
+            if reader.num_record_batches == 1:
+                batch = reader.get_batch(0)
+            else:
+                batch = reader.read_all().combine_chunks().to_batches()[0]
+        except (OSError, pa.ArrowInvalid) as exc:
+            raise StoreError(f"{path}: unreadable shard ({exc}); run `ingest verify`") from None
+        if batch.num_rows != shard.num_rows or not batch.schema.equals(SCHEMA):
+            raise StoreError(
+                f"{path}: shard holds {batch.num_rows} rows of schema {batch.schema.names}; "
+                f"manifest says {shard.num_rows} rows of {SCHEMA.names}"
+            )
+        return batch
+
+    def _small_column(self, sequence: str, name: str) -> np.ndarray:
+        self._check_sequence(sequence)
+        cached = self._columns.setdefault(sequence, {})
+        if name not in cached:
+            parts = [self._batch(s).column(name) for s in self._index[sequence].shards]
+            if name == "pose":
+                parts = [_poses_to_array(p) for p in parts]
+            else:
+                parts = [p.to_numpy() for p in parts]
+            cached[name] = np.concatenate(parts)
+        return cached[name]
+
+
+def _to_matrix(values: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :] = values.reshape(3, 4)
+    return T
+
+
+def _poses_to_array(column: pa.FixedSizeListArray) -> np.ndarray:
+    # A fixed-size list keeps 12 child slots for every row, null rows included, so the child
+    # values reshape straight to (n, 12); null rows are then masked to NaN.
+    n = len(column)
+    flat = column.values.slice(column.offset * 12, n * 12).to_numpy(zero_copy_only=False)
+    out = np.full((n, 4, 4), np.nan)
+    out[:, :3, :] = flat.reshape(n, 3, 4)
+    out[:, 3, :] = [0.0, 0.0, 0.0, 1.0]
+    if column.null_count:
+        out[~column.is_valid().to_numpy(zero_copy_only=False)] = np.nan
+    return out
+
+
+def _resolve(uri: str) -> tuple[pafs.FileSystem, str]:
+    if "://" in uri:
+        fs, path = pafs.FileSystem.from_uri(uri)
+        return fs, path.rstrip("/")
+    return pafs.LocalFileSystem(), str(Path(uri).resolve())

@@ -1,0 +1,235 @@
+"""Writing a store: shards first (each to a temporary name, then renamed), the manifest last.
+
+A process killed at any moment leaves either the previous complete store or shards that no
+manifest lists, which readers never see. ``write_shard`` is a pure function so that parallel
+ingest workers can write shards independently and one process commits the manifest.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+
+from core.errors import StoreError
+from core.store.format import (
+    ENCODINGS,
+    MANIFEST_NAME,
+    SCHEMA,
+    SEQUENCE_NAME,
+    SHARD_DIR,
+    SHARD_TEMPLATE,
+    TMP_SUFFIX,
+)
+from core.store.manifest import Manifest, SequenceMeta, ShardInfo, write_manifest
+
+DEFAULT_FRAMES_PER_SHARD = 256
+
+
+def check_sequence_name(name: str) -> None:
+    if not isinstance(name, str) or not SEQUENCE_NAME.match(name):
+        raise StoreError(
+            f"sequence name {name!r} is not allowed: use 1-128 characters from A-Z a-z 0-9 . _ - "
+            "starting with a letter or digit"
+        )
+
+
+def write_shard(root: str | Path, sequence: str, rows: dict[str, list]) -> ShardInfo:
+    """Write one shard of ``sequence`` and return its manifest entry.
+
+    ``rows`` maps each column of :data:`SCHEMA` except ``sequence`` to a list with one value per
+    frame: ``frame`` (strictly increasing ints), ``timestamp_ns``, ``image`` (bytes),
+    ``encoding``, ``width``, ``height`` and ``pose`` (12 floats or None).
+    """
+    check_sequence_name(sequence)
+    frames = [int(f) for f in rows["frame"]]
+    n = len(frames)
+    if n == 0:
+        raise StoreError(f"sequence {sequence}: a shard needs at least one frame")
+    if any(b <= a for a, b in zip(frames, frames[1:], strict=False)):
+        raise StoreError(f"sequence {sequence}: shard frames must be strictly increasing")
+    for key in ("timestamp_ns", "image", "encoding", "width", "height", "pose"):
+        if len(rows[key]) != n:
+            raise StoreError(
+                f"sequence {sequence}: column {key} has {len(rows[key])} values for {n}"
+            )
+    bad = sorted(set(rows["encoding"]) - set(ENCODINGS))
+    if bad:
+        raise StoreError(f"sequence {sequence}: unknown encodings {bad}; expected {ENCODINGS}")
+    poses = [_pose_row(p, sequence, f) for p, f in zip(rows["pose"], frames, strict=True)]
+    batch = pa.record_batch(
+        [
+            pa.array([sequence] * n, pa.string()),
+            pa.array(frames, pa.int64()),
+            pa.array(rows["timestamp_ns"], pa.int64()),
+            pa.array(rows["image"], pa.binary()),
+            pa.array(rows["encoding"], pa.string()),
+            pa.array(rows["width"], pa.int32()),
+            pa.array(rows["height"], pa.int32()),
+            pa.array(poses, SCHEMA.field("pose").type),
+        ],
+        schema=SCHEMA,
+    )
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_file(sink, SCHEMA) as w:
+        w.write_batch(batch)
+    data = sink.getvalue()
+    rel = SHARD_TEMPLATE.format(sequence=sequence, first=frames[0], last=frames[-1])
+    final = Path(root) / rel
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.with_name(final.name + TMP_SUFFIX)
+    with open(tmp, "wb") as f:
+        f.write(memoryview(data))
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, final)
+    return ShardInfo(
+        path=rel,
+        sequence=sequence,
+        first_frame=frames[0],
+        last_frame=frames[-1],
+        num_rows=n,
+        num_bytes=data.size,
+        sha256=hashlib.sha256(memoryview(data)).hexdigest(),
+    )
+
+
+def _pose_row(pose, sequence: str, frame: int) -> list[float] | None:
+    if pose is None:
+        return None
+    arr = np.asarray(pose, dtype=np.float64)
+    if arr.shape == (4, 4):
+        arr = arr[:3]
+    arr = arr.reshape(-1)
+    if arr.size != 12 or not np.all(np.isfinite(arr)):
+        raise StoreError(
+            f"sequence {sequence} frame {frame}: a pose must be 12 finite numbers (3x4 [R|t])"
+        )
+    return arr.tolist()
+
+
+def load_existing(root: Path) -> Manifest:
+    """The manifest of a store being extended, or an empty one for a new store."""
+    path = root / MANIFEST_NAME
+    if path.is_file():
+        return Manifest.from_json(path.read_text(encoding="utf-8"), where=str(path))
+    return Manifest()
+
+
+class StoreWriter:
+    """Append sequences to a store, frame by frame, cutting shards of ``frames_per_shard``.
+
+    Use as a context manager: the manifest is committed on a clean exit only. Adding a sequence
+    that the store already holds raises unless ``replace=True``.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        frames_per_shard: int = DEFAULT_FRAMES_PER_SHARD,
+        replace: bool = False,
+    ):
+        if frames_per_shard < 1:
+            raise StoreError(f"frames_per_shard must be >= 1, got {frames_per_shard}")
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.frames_per_shard = frames_per_shard
+        self.replace = replace
+        self.manifest = load_existing(self.root)
+        self._sequence: str | None = None
+        self._rows: dict[str, list] = _empty_rows()
+        self._new_shards: list[ShardInfo] = []
+
+    def __enter__(self) -> StoreWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is None:
+            self.commit()
+        else:
+            self.abort()
+
+    def abort(self) -> None:
+        """Forget everything since the last commit: unlisted shards are deleted, the manifest
+        (the last complete state of the store) is left as it was."""
+        for shard in self._new_shards:
+            (self.root / shard.path).unlink(missing_ok=True)
+        self._new_shards = []
+        self._rows = _empty_rows()
+        self._sequence = None
+
+    def begin_sequence(self, name: str, meta: SequenceMeta) -> None:
+        check_sequence_name(name)
+        if self._sequence is not None:
+            self.end_sequence()
+        if name in self.manifest.sequences:
+            if not self.replace:
+                raise StoreError(
+                    f"{self.root}: the store already holds sequence {name}; "
+                    "choose another name or replace it (--overwrite)"
+                )
+            # Drop the old sequence from the manifest first (atomically), so an interruption
+            # from here on leaves a complete store without it, never a mix of old and new.
+            del self.manifest.sequences[name]
+            self.manifest.shards = [s for s in self.manifest.shards if s.sequence != name]
+            write_manifest(self.root, self.manifest)
+        # Whatever lies in the sequence's folder now is listed by no manifest: leftovers of an
+        # interrupted run, or the replaced sequence's shards.
+        shutil.rmtree(self.root / SHARD_DIR / name, ignore_errors=True)
+        self.manifest.sequences[name] = meta
+        self._sequence = name
+
+    def add_frame(
+        self,
+        frame: int,
+        timestamp_ns: int,
+        image: bytes,
+        encoding: str,
+        width: int,
+        height: int,
+        pose=None,
+    ) -> None:
+        """Append one frame; ``pose`` is a 4x4 or 3x4 camera-to-world matrix, or None."""
+        if self._sequence is None:
+            raise StoreError("add_frame before begin_sequence")
+        r = self._rows
+        r["frame"].append(frame)
+        r["timestamp_ns"].append(timestamp_ns)
+        r["image"].append(image)
+        r["encoding"].append(encoding)
+        r["width"].append(width)
+        r["height"].append(height)
+        r["pose"].append(pose)
+        if len(r["frame"]) >= self.frames_per_shard:
+            self._flush()
+
+    def end_sequence(self) -> None:
+        self._flush()
+        name = self._sequence
+        self._sequence = None
+        if name is not None and not any(s.sequence == name for s in self._new_shards):
+            raise StoreError(f"sequence {name}: no frames were written")
+
+    def commit(self) -> Manifest:
+        """Write the manifest listing every shard; the store is complete after this returns."""
+        if self._sequence is not None:
+            self.end_sequence()
+        self.manifest.shards = self.manifest.shards + self._new_shards
+        self._new_shards = []
+        write_manifest(self.root, self.manifest)
+        return self.manifest
+
+    def _flush(self) -> None:
+        if self._rows["frame"]:
+            self._new_shards.append(write_shard(self.root, self._sequence, self._rows))
+            self._rows = _empty_rows()
+
+
+def _empty_rows() -> dict[str, list]:
+    return {
+        k: [] for k in ("frame", "timestamp_ns", "image", "encoding", "width", "height", "pose")
+    }

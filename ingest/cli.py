@@ -1,0 +1,151 @@
+"""The ``ingest`` command: one parser per subcommand, each calling one library function.
+
+Exit codes: 0 success, 1 a known error (bad input; the message says which file and what to
+do), 2 a usage error, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from core.errors import PoseConvGRUError
+
+EPILOG = """\
+examples:
+  ingest synth --out demo-out/kitti --sequences 3 --frames 300 --size 320x96
+  ingest synth --out synth/ --follow ../shared/data/kitti_poses/04.txt --size 640x192
+  ingest kitti /data/kitti/odometry --out shards/ --sequences 00 01 02 08 09 --resize 640x192
+  ingest kitti /data/kitti/odometry --out shards/ --encoding jpeg
+
+exit codes: 0 ok, 1 bad input (message names the file), 2 usage error, 130 interrupted
+"""
+
+
+def _add_kitti(sub) -> None:
+    p = sub.add_parser(
+        "kitti",
+        help="KITTI odometry folder -> store",
+        description="Ingest a KITTI odometry folder (sequences/NN/image_2, times.txt, calib.txt, "
+        "poses/NN.txt) into a clip store. Sequences without a pose file (11-21) are stored "
+        "without poses.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("src", type=Path, help="KITTI odometry root (holds sequences/ and poses/)")
+    p.add_argument("--out", type=Path, required=True, help="store directory to write or extend")
+    p.add_argument("--sequences", nargs="+", help="sequence names (default: all), e.g. 00 01")
+    p.add_argument("--resize", help="store frames at WIDTHxHEIGHT, e.g. 640x192")
+    p.add_argument("--encoding", choices=["png", "jpeg", "raw"], default="png")
+    p.add_argument("--camera", default="image_2", help="camera folder (default image_2)")
+    p.add_argument("--frames-per-shard", type=int, default=256)
+    p.add_argument("--overwrite", action="store_true", help="replace sequences already stored")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=_run_kitti)
+
+
+def _run_kitti(args) -> None:
+    from ingest.from_kitti import ingest_kitti, parse_size
+
+    report = ingest_kitti(
+        args.src,
+        args.out,
+        sequences=_split(args.sequences),
+        resize=parse_size(args.resize) if args.resize else None,
+        encoding=args.encoding,
+        camera=args.camera,
+        frames_per_shard=args.frames_per_shard,
+        overwrite=args.overwrite,
+        progress=not args.quiet,
+    )
+    print(report.summary())
+
+
+def _add_synth(sub) -> None:
+    p = sub.add_parser(
+        "synth",
+        help="render synthetic driving sequences in the KITTI layout",
+        description="Render camera sequences of a procedural driving world with exact "
+        "ground-truth poses into a KITTI odometry folder (then `ingest kitti` it). With "
+        "--follow, each sequence moves exactly along a given KITTI pose file.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--out", type=Path, required=True, help="KITTI-layout folder to write")
+    p.add_argument("--sequences", type=int, default=1, help="number of generated sequences")
+    p.add_argument("--frames", type=int, default=200, help="frames per sequence")
+    p.add_argument("--size", default="640x192", help="WIDTHxHEIGHT of the frames")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first sequence (+1 each)")
+    p.add_argument("--follow", nargs="+", type=Path, help="KITTI pose file(s) to follow")
+    p.add_argument("--start", type=int, default=0, help="first pose of --follow files to use")
+    p.add_argument("--stride", type=int, default=1, help="take every STRIDE-th pose of --follow")
+    p.add_argument("--first-name", type=int, default=0, help="number of the first sequence")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=_run_synth)
+
+
+def _run_synth(args) -> None:
+    from tqdm import tqdm
+
+    from ingest.from_kitti import parse_size
+    from ingest.synth import generate_sequence
+
+    width, height = parse_size(args.size)
+    jobs = (
+        [(p.stem, p) for p in args.follow]
+        if args.follow
+        else [(f"{args.first_name + i:02d}", None) for i in range(args.sequences)]
+    )
+    for i, (name, pose_file) in enumerate(jobs):
+        with tqdm(desc=f"render {name}", unit="frame", disable=args.quiet) as bar:
+            path = generate_sequence(
+                args.out,
+                name,
+                num_frames=args.frames,
+                width=width,
+                height=height,
+                seed=args.seed + i,
+                pose_file=pose_file,
+                start=args.start,
+                stride=args.stride,
+                progress=bar,
+            )
+        print(f"wrote {path}")
+
+
+def _split(values: list[str] | None) -> list[str] | None:
+    """Accept both `--sequences 00 01` and `--sequences 00,01`."""
+    if not values:
+        return None
+    return [v for item in values for v in item.split(",") if v]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ingest",
+        description="Turn camera logs into a sharded Arrow clip store for PoseConvGRU.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_kitti(sub)
+    _add_synth(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        args.run(args)
+    except PoseConvGRUError as exc:
+        print(f"ingest {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"ingest {args.command}: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,145 @@
+"""Camera trajectories for the synthetic world: a car-like generator and KITTI pose files.
+
+All poses are camera-to-world (T_w_cam) 4x4 float64 matrices in the KITTI camera convention:
+x right, y down, z forward, metres. The world frame is the first camera frame, so every returned
+trajectory starts at the identity. The car moves in the world x-z plane (y = 0 for generated
+motion); yaw is a rotation about +y (down), so a positive yaw rate turns the car to the right.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from core.trajectory_io import read_kitti_poses
+from ingest.errors import IngestError
+
+MAX_SPEED = 15.0  # m/s (54 km/h, urban KITTI driving)
+MAX_ACCEL = 2.0  # m/s^2 when speeding up
+MAX_DECEL = 3.0  # m/s^2 when braking
+MAX_JERK = 1.5  # m/s^3: acceleration itself changes smoothly
+MAX_LAT_ACCEL = 2.5  # m/s^2: curves tighten only at low speed
+MIN_RADIUS = 12.0  # m: tightest turn (a junction)
+MAX_CURVATURE_RATE = 0.03  # 1/(m s): clothoid-like entry into curves
+PITCH_PER_ACCEL = 0.004  # rad per m/s^2: the nose dips when braking
+ROLL_PER_LAT_ACCEL = 0.003  # rad per m/s^2: the body leans out of a curve
+SUBSTEPS = 10  # integration steps per frame
+
+
+def _segments(rng: np.random.Generator, duration_s: float, span: tuple[float, float]):
+    """Random switch times covering [0, duration_s]: the car changes its mind every few seconds."""
+    times = [0.0]
+    while times[-1] < duration_s:
+        times.append(times[-1] + rng.uniform(*span))
+    return np.array(times)
+
+
+def _rot_x(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def _rot_y(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def generate_motion(num_frames: int, seed: int, rate_hz: float = 10.0) -> np.ndarray:
+    """A car-like camera trajectory: (num_frames, 4, 4) camera-to-world poses, first = identity.
+
+    Speed follows random targets in [0, 15] m/s (including stops) with bounded acceleration and
+    jerk; curvature follows random targets (straights, gentle bends, tight turns) with a bounded
+    rate of change and a lateral-acceleration limit, so the yaw rate stays below ~0.46 rad/s.
+    Pitch and roll are small (< 1 degree) and come from the accelerations, as a car body's do.
+    Frames are ``1 / rate_hz`` seconds apart.
+    """
+    if num_frames < 1:
+        raise IngestError(f"generate_motion: num_frames must be >= 1, got {num_frames}")
+    if not rate_hz > 0:
+        raise IngestError(f"generate_motion: rate_hz must be positive, got {rate_hz}")
+    rng = np.random.default_rng([int(seed), 0x6D6F74])  # 'mot': a stream of its own
+    dt = 1.0 / (rate_hz * SUBSTEPS)
+    n = (num_frames - 1) * SUBSTEPS + 1
+    duration = n * dt
+
+    speed_t = _segments(rng, duration, (4.0, 12.0))
+    speed_target = np.where(
+        rng.uniform(size=len(speed_t)) < 0.12, 0.0, rng.uniform(2.0, MAX_SPEED, len(speed_t))
+    )
+    speed_target[0] = rng.uniform(4.0, 12.0)  # start rolling: a sequence of a parked car is dull
+    curve_t = _segments(rng, duration, (2.0, 8.0))
+    kinds = rng.uniform(size=len(curve_t))
+    signs = rng.choice([-1.0, 1.0], len(curve_t))
+    curve_target = np.where(
+        kinds < 0.45,
+        0.0,
+        np.where(kinds < 0.85, rng.uniform(1 / 300, 1 / 60, len(curve_t)), 1 / MIN_RADIUS),
+    )
+    curve_target *= signs
+
+    times = np.arange(n) * dt
+    v_goal = speed_target[np.searchsorted(speed_t, times, side="right") - 1]
+    k_goal = curve_target[np.searchsorted(curve_t, times, side="right") - 1]
+
+    v = float(speed_target[0])
+    a = kappa = yaw = x = z = 0.0
+    out = np.empty((num_frames, 4, 4))
+    for k in range(n):
+        if k % SUBSTEPS == 0:
+            a_lat = v * v * kappa
+            pitch = PITCH_PER_ACCEL * a
+            roll = -ROLL_PER_LAT_ACCEL * a_lat
+            T = np.eye(4)
+            T[:3, :3] = _rot_y(yaw) @ _rot_x(pitch) @ _rot_z(roll)
+            T[:3, 3] = (x, 0.0, z)
+            out[k // SUBSTEPS] = T
+        vt = v_goal[k]
+        # The extra -0.3 m/s^2 when stopping makes the car actually reach 0 (not asymptotically).
+        a_cmd = min(max(0.5 * (vt - v) - (0.3 if vt == 0.0 else 0.0), -MAX_DECEL), MAX_ACCEL)
+        a += min(max(a_cmd - a, -MAX_JERK * dt), MAX_JERK * dt)
+        if v <= 0.0 and a < 0.0:
+            a = 0.0  # a stopped car does not roll backwards
+        v = min(max(v + a * dt, 0.0), MAX_SPEED)
+        k_lim = min(1.0 / MIN_RADIUS, MAX_LAT_ACCEL / max(v * v, 1e-6))
+        kt = min(max(k_goal[k], -k_lim), k_lim)
+        step = MAX_CURVATURE_RATE * dt
+        kappa = min(max(kappa + min(max(kt - kappa, -step), step), -k_lim), k_lim)
+        yaw_mid = yaw + 0.5 * v * kappa * dt  # midpoint rule keeps arcs round
+        x += v * dt * np.sin(yaw_mid)
+        z += v * dt * np.cos(yaw_mid)
+        yaw += v * kappa * dt
+    return out
+
+
+def rebase(poses: np.ndarray) -> np.ndarray:
+    """Express poses relative to the first one, so the trajectory starts at the identity."""
+    poses = np.asarray(poses, dtype=np.float64)
+    return np.linalg.inv(poses[0])[None] @ poses
+
+
+def load_pose_file(
+    path: str | Path, num_frames: int | None = None, start: int = 0, stride: int = 1
+) -> np.ndarray:
+    """Frames ``start, start + stride, ...`` of a KITTI pose file, re-based to start at identity.
+
+    ``num_frames=None`` takes every frame from ``start`` to the end at the given stride. Raises
+    :class:`IngestError` naming the file when it holds too few poses.
+    """
+    if start < 0 or stride < 1:
+        raise IngestError(f"{path}: start must be >= 0 and stride >= 1 (got {start}, {stride})")
+    poses = read_kitti_poses(path)
+    available = len(range(start, len(poses), stride))
+    if num_frames is None:
+        num_frames = available
+    if num_frames < 1 or available < num_frames:
+        raise IngestError(
+            f"{path}: holds {len(poses)} poses; {num_frames} frames from {start} with stride "
+            f"{stride} need {start + (max(num_frames, 1) - 1) * stride + 1}"
+        )
+    return rebase(poses[start : start + num_frames * stride : stride])

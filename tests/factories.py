@@ -1,0 +1,77 @@
+"""Test factories with sensible defaults: trajectories, images, KITTI folders and stores."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from core import geometry
+from core.store import SequenceMeta, StoreWriter
+from core.store.codec import encode_image
+from ingest.kitti import write_sequence
+
+SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def make_poses(n: int, seed: int = 0, speed: float = 1.0) -> np.ndarray:
+    """(n, 4, 4) camera-to-world poses of a car-like random drive (forward along +z, yawing)."""
+    rng = np.random.default_rng(seed)
+    rel = np.zeros((n - 1, 6))
+    rel[:, 2] = speed * (1.0 + 0.2 * rng.standard_normal(n - 1))
+    rel[:, 0] = 0.02 * rng.standard_normal(n - 1)
+    rel[:, 4] = 0.03 * rng.standard_normal(n - 1)  # yaw
+    rel[:, 3] = 0.005 * rng.standard_normal(n - 1)
+    return geometry.compose(geometry.pose6_to_matrix(rel))
+
+
+def make_images(n: int, width: int = 32, height: int = 16, seed: int = 0) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, (height, width, 3), dtype=np.uint8) for _ in range(n)]
+
+
+def make_kitti(
+    root: Path,
+    sequences: dict[str, int] | None = None,
+    width: int = 32,
+    height: int = 16,
+    with_poses: tuple[str, ...] | None = None,
+) -> Path:
+    """A KITTI odometry folder of random frames; ``with_poses`` lists the sequences with poses."""
+    sequences = sequences or {"00": 12, "01": 9}
+    K = np.array([[20.0, 0, width / 2, 0], [0, 20.0, height / 2, 0], [0, 0, 1, 0]])
+    for i, (name, n) in enumerate(sequences.items()):
+        poses = make_poses(n, seed=i) if with_poses is None or name in with_poses else None
+        write_sequence(
+            root, name, make_images(n, width, height, seed=i), np.arange(n) / 10, K, poses
+        )
+    return root
+
+
+def make_store(
+    root: Path,
+    sequences: dict[str, int] | None = None,
+    width: int = 32,
+    height: int = 16,
+    encoding: str = "png",
+    frames_per_shard: int = 8,
+    poses: bool = True,
+    frame_step: int = 1,
+) -> Path:
+    """A store of random frames and car-like poses; frame ids step by ``frame_step``."""
+    sequences = sequences or {"a": 30, "b": 21}
+    with StoreWriter(root, frames_per_shard=frames_per_shard) as w:
+        for i, (name, n) in enumerate(sequences.items()):
+            w.begin_sequence(name, SequenceMeta(source="test", width=width, height=height))
+            traj = make_poses(n, seed=i)
+            for k, img in enumerate(make_images(n, width, height, seed=i)):
+                w.add_frame(
+                    frame=k * frame_step,
+                    timestamp_ns=k * 100_000_000,
+                    image=encode_image(img, encoding),
+                    encoding=encoding,
+                    width=width,
+                    height=height,
+                    pose=traj[k] if poses else None,
+                )
+    return root
