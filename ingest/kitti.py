@@ -87,6 +87,12 @@ def open_sequence(root: str | Path, name: str, camera: str = "image_2") -> Kitti
     image_paths = sorted(image_dir.glob("*.png"))
     if not image_paths:
         raise IngestError(f"{image_dir}: no PNG images")
+    for i, p in enumerate(image_paths):
+        if p.stem != f"{i:06d}":
+            raise IngestError(
+                f"{image_dir}: frame {i:06d}.png is missing (found {p.name} in its place); "
+                "frames must be numbered 000000.png, 000001.png, ... without gaps"
+            )
     times_path = seq / "times.txt"
     if not times_path.is_file():
         raise IngestError(f"{times_path}: missing; KITTI sequences need one timestamp per frame")
@@ -98,9 +104,6 @@ def open_sequence(root: str | Path, name: str, camera: str = "image_2") -> Kitti
         raise IngestError(
             f"{times_path}: {len(times)} timestamps for {len(image_paths)} images in {image_dir}"
         )
-    for i, p in enumerate(image_paths):
-        if p.stem != f"{i:06d}":
-            raise IngestError(f"{p}: expected frame file {i:06d}.png (frames must be contiguous)")
     calib_path = seq / "calib.txt"
     if not calib_path.is_file():
         raise IngestError(f"{calib_path}: missing camera calibration")

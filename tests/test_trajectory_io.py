@@ -1,0 +1,66 @@
+"""KITTI and TUM trajectory files: round trips and malformed rows."""
+
+import io
+
+import numpy as np
+import pytest
+from factories import SHARED_DATA, make_poses
+
+from core.errors import PoseFileError
+from core.trajectory_io import read_kitti_poses, read_tum, write_kitti_poses, write_tum
+
+
+def test_kitti_round_trip(tmp_path):
+    poses = make_poses(20)
+    write_kitti_poses(tmp_path / "p.txt", poses)
+    np.testing.assert_allclose(read_kitti_poses(tmp_path / "p.txt"), poses, atol=1e-8)
+    buf = io.StringIO()
+    write_kitti_poses(buf, poses[:, :3])
+    buf.seek(0)
+    np.testing.assert_allclose(read_kitti_poses(buf), poses, atol=1e-8)
+
+
+def test_tum_round_trip(tmp_path):
+    poses, stamps = make_poses(15), np.arange(15) * 0.1 + 1e9
+    write_tum(tmp_path / "t.txt", stamps, poses)
+    t, p = read_tum(tmp_path / "t.txt")
+    np.testing.assert_allclose(t, stamps)
+    np.testing.assert_allclose(p, poses, atol=1e-8)
+
+
+@pytest.mark.parametrize(
+    "row,message",
+    [
+        ("1 0 0 0 0 1 0 0 0 0 1", "12 numbers per row"),
+        ("1 0 0 0 0 1 0 0 0 0 1 0 5", "found 13"),
+        ("1 0 0 0 0 1 0 x 0 0 1 0", "not a number"),
+        ("2 0 0 0 0 1 0 0 0 0 1 0", "not a rotation"),
+        ("1 0 0 0 0 1 0 0 0 0 -1 0", "not a rotation"),
+    ],
+)
+def test_kitti_malformed(row, message):
+    text = "1 0 0 0 0 1 0 0 0 0 1 0\n" + row + "\n"
+    with pytest.raises(PoseFileError, match=rf"<stream>:2: .*{message}"):
+        read_kitti_poses(io.StringIO(text))
+
+
+@pytest.mark.parametrize(
+    "row,message",
+    [
+        ("0 1 2 3 0 0 0", "8 numbers"),
+        ("0 1 2 3 0 0 0 q", "not a number"),
+        ("0 1 2 3 0 0 0 2", "unit"),
+    ],
+)
+def test_tum_malformed(row, message):
+    with pytest.raises(PoseFileError, match=message):
+        read_tum(io.StringIO("# comment\n" + row + "\n"))
+
+
+def test_reads_real_kitti_ground_truth():
+    path = SHARED_DATA / "kitti_poses" / "04.txt"
+    if not path.is_file():
+        pytest.skip(f"{path} missing: the shared KITTI ground truth is not beside the project")
+    poses = read_kitti_poses(path)
+    assert poses.shape == (271, 4, 4)
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-6)
