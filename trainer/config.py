@@ -1,0 +1,160 @@
+"""The run configuration: typed dataclasses with the paper's defaults, loaded from TOML.
+
+A run's resolved config is written beside its checkpoints (``config.toml``) and inside every
+checkpoint, so any result can be traced to the settings that made it. Unknown keys and values
+of the wrong type are rejected with the dotted name of the field to fix.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import tomli_w
+
+from core.errors import PoseConvGRUError
+from core.model import ModelConfig
+
+PAPER_TRAIN = ["00", "01", "02", "08", "09"]
+PAPER_TEST = ["03", "04", "05", "06", "07", "10"]
+
+
+class ConfigError(PoseConvGRUError):
+    """A config file or override is invalid; the message names the field."""
+
+
+@dataclass
+class DataConfig:
+    store: str = ""
+    """Path or pyarrow.fs URI of the clip store."""
+    train_sequences: list[str] = field(default_factory=lambda: list(PAPER_TRAIN))
+    """Sequences to train on (paper: 00 01 02 08 09)."""
+    val_sequences: list[str] = field(default_factory=lambda: list(PAPER_TEST))
+    """Held-out sequences for the validation loss (paper's test split: 03-07, 10)."""
+    clip_length: int = 11
+    """T, frames per clip (the paper's example: T = 11, 10 pairs)."""
+    clip_stride: int = 10
+    """Frames between clip starts (T-1: consecutive clips share one frame)."""
+    max_skip: int = 3
+    """Largest random frame-skip factor (the paper's skipping; its maximum is not stated)."""
+    hflip_prob: float = 0.5
+    """Probability of a horizontal flip per clip."""
+    tflip_prob: float = 0.5
+    """Probability of a temporal flip per clip."""
+    num_workers: int = 2
+    """DataLoader worker processes decoding images."""
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 1e-4
+    """Initial learning rate (paper: 1e-4, AMSGrad)."""
+    amsgrad: bool = True
+    """Use the AMSGrad variant of Adam (paper)."""
+    weight_decay: float = 0.0
+    lr_decay_gamma: float = 0.5
+    """Multiply the learning rate by this every lr_decay_every epochs ("appropriately reduced")."""
+    lr_decay_every: int = 30
+    batch_size: int = 4
+    """Clips per step (paper: 4 clips of 11 frames = 40 pairs)."""
+    beta: float = 0.9
+    """Weight of the rotation MSE (paper: beta = 0.9)."""
+
+
+@dataclass
+class TrainConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    epochs: int = 90
+    """Epochs to train (paper: 90 for PoseConvGRU)."""
+    seed: int = 0
+    """Seeds the weights, the clip order and every augmentation draw."""
+    run_dir: str = "runs/poseconvgru"
+    """Where checkpoints, metrics and the resolved config go."""
+
+
+def _field_types(cls) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _coerce(value: Any, typ: Any, name: str) -> Any:
+    origin = typing.get_origin(typ)
+    if dataclasses.is_dataclass(typ):
+        if not isinstance(value, dict):
+            raise ConfigError(f"config field {name} must be a table, got {value!r}")
+        return _build(typ, value, name)
+    if origin is list:
+        (inner,) = typing.get_args(typ)
+        if not isinstance(value, list):
+            raise ConfigError(f"config field {name} must be a list, got {value!r}")
+        return [_coerce(v, inner, f"{name}[{i}]") for i, v in enumerate(value)]
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in typing.get_args(typ):
+            return None
+        typ = next(t for t in typing.get_args(typ) if t is not type(None))
+    if typ is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if typ in (int, float, str, bool) and (type(value) is not typ):
+        raise ConfigError(f"config field {name} must be {typ.__name__}, got {value!r}")
+    return value
+
+
+def _build(cls, values: dict, prefix: str = ""):
+    types_ = _field_types(cls)
+    unknown = sorted(set(values) - set(types_))
+    if unknown:
+        where = f" in [{prefix}]" if prefix else ""
+        raise ConfigError(f"unknown config key(s){where}: {unknown}; known: {sorted(types_)}")
+    kwargs = {k: _coerce(v, types_[k], f"{prefix}.{k}" if prefix else k) for k, v in values.items()}
+    if cls is ModelConfig:
+        return ModelConfig.from_dict({**ModelConfig().to_dict(), **kwargs})
+    return cls(**kwargs)
+
+
+def config_from_dict(values: dict) -> TrainConfig:
+    return _build(TrainConfig, values)
+
+
+def config_to_dict(cfg: TrainConfig) -> dict:
+    out = dataclasses.asdict(cfg)
+    out["model"] = cfg.model.to_dict()
+    return out
+
+
+def apply_override(values: dict, assignment: str) -> None:
+    """Apply ``section.key=value`` (value parsed as TOML, else taken as a string)."""
+    key, sep, raw = assignment.partition("=")
+    if not sep:
+        raise ConfigError(f"override {assignment!r}: expected key=value, e.g. optim.lr=3e-4")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    *parents, leaf = key.strip().split(".")
+    node = values
+    for p in parents:
+        node = node.setdefault(p, {})
+    node[leaf] = value
+
+
+def load_config(path: str | Path | None = None, overrides: list[str] = ()) -> TrainConfig:
+    """Paper defaults, then the TOML file, then ``key=value`` overrides, validated together."""
+    values: dict = {}
+    if path is not None:
+        try:
+            values = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise ConfigError(f"{path}: cannot read config ({exc})") from None
+    for assignment in overrides:
+        apply_override(values, assignment)
+    return config_from_dict(values)
+
+
+def save_config(cfg: TrainConfig, path: str | Path) -> None:
+    Path(path).write_text(tomli_w.dumps(config_to_dict(cfg)), encoding="utf-8")
