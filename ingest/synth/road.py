@@ -1,15 +1,20 @@
-"""The road: a centreline that follows the camera path, and fast lookups on the ground plane.
+"""The road: a centreline that follows the camera path, and fast lookups on the ground.
 
-World frame = KITTI camera frame of the first pose (x right, y down, z forward, metres); the
-ground is a height field y = height(x, z), about ``CAMERA_HEIGHT`` below the camera along the
-path. The car drives in the right-hand lane of a two-lane road, so the road centreline is the
-camera path shifted half a lane to the left.
+World frame = KITTI camera frame of the first pose (x right, y down, z forward, metres). The car
+drives in the right-hand lane of a two-lane road, so the road centreline is the camera path
+shifted half a lane to the left; the ground lies ``CAMERA_HEIGHT`` below the camera path.
 
-Lookups answer, for world points (x, z): ``lat`` the signed lateral offset from the centreline
-(metres, + to the right of the driving direction), ``s`` the arc length of the nearest centreline
-point (metres, for dashed lines) and the ground height. A coarse grid of the nearest centreline
-sample (from ``cv2.distanceTransformWithLabels``) makes them O(1) per pixel; one refinement step
-along the tangent then makes ``lat`` exact to millimetres.
+:meth:`Road.locate` answers, for world points (x, z): ``lat`` the signed lateral offset from the
+centreline (metres, + to the right of the driving direction) and ``s`` the arc length of the
+nearest centreline point (metres, for dashed lines). A coarse grid of the nearest centreline
+sample (``cv2.distanceTransformWithLabels``) makes it O(1) per point; sliding along the tangent
+then makes ``lat`` exact to millimetres.
+
+Heights are local in time (:meth:`Road.height_patch`): where a KITTI loop revisits a street, the
+two passes disagree in height by up to metres (GPS), so no single height field can keep the
+camera 1.65 m above the road on both. Each frame takes its ground height from the part of the
+path within ``HEIGHT_WINDOW_M`` of its own position along the path; consecutive frames see the
+same ground, and the camera is always 1.65 m above the road under it.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 CAMERA_HEIGHT = 1.65  # m, KITTI camera above the road
 SAMPLE_M = 0.25  # m between centreline samples
@@ -25,7 +31,9 @@ EXTEND_M = 500.0  # m of straight road added before the first and after the last
 GRID_MARGIN_M = 90.0  # m of lookup grid around the centreline (objects stand within it)
 MAX_GRID_CELLS = 12_000_000  # bounds memory for very long paths (cells grow beyond 1 m)
 FAR = 1.0e4  # lat returned outside the grid: "far from any road"
-HEIGHT_BLUR_M = 15.0  # m: passes of a loop disagree in height by metres (GPS); spread it out
+HEIGHT_WINDOW_M = 400.0  # m of path either side of the camera that shapes its ground
+PATCH_RADIUS_M = 420.0  # m: a frame's height patch reaches past the farthest ground it draws
+PATCH_CELL_M = 6.0  # m per height-patch cell (heights vary slowly)
 
 
 def _forward_xz(pose: np.ndarray) -> np.ndarray:
@@ -40,25 +48,44 @@ def _smooth(values: np.ndarray, sigma: float) -> np.ndarray:
     r = int(3 * sigma) + 1
     k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
     k /= k.sum()
-    pad = np.pad(values, ((r, r),) + ((0, 0),) * (values.ndim - 1), mode="edge")
-    return np.stack(
-        [np.convolve(pad[:, i], k, mode="valid") for i in range(values.shape[1])], axis=1
-    )
+    pad = np.pad(values, ((r, r), (0, 0)), mode="edge")
+    return np.stack([np.convolve(pad[:, i], k, mode="valid") for i in range(values.shape[1])], 1)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-9)
+
+
+@dataclass
+class HeightPatch:
+    """Ground height y (down, m) around one camera position: a small grid, bilinear."""
+
+    origin: np.ndarray  # (2,) world (x, z) of cell (0, 0)'s centre
+    cell: float
+    grid: np.ndarray  # (rows = z, cols = x) float32
+
+    def __call__(self, x: np.ndarray, z: np.ndarray) -> np.ndarray:
+        shape = np.shape(x)
+        u = ((np.asarray(x) - self.origin[0]) / self.cell).reshape(-1)
+        v = ((np.asarray(z) - self.origin[1]) / self.cell).reshape(-1)
+        return sample(self.grid, u, v, cv2.BORDER_REPLICATE).reshape(shape)
 
 
 @dataclass
 class Road:
-    """Road centreline samples plus the lookup grids; see the module docstring for frames."""
+    """Road centreline samples plus the lookup grid; see the module docstring for frames."""
 
     c: np.ndarray  # (n, 2) centreline samples (x, z), m
     t: np.ndarray  # (n, 2) unit tangents (x, z)
     s: np.ndarray  # (n,) arc length, m
+    path: np.ndarray  # (n, 3) camera path (x, y, z) matching the samples
+    ground: np.ndarray  # (n,) ground y under each sample, m
     lane_width: float  # m
     shoulder: float  # m of gravel beyond the asphalt
     origin: np.ndarray  # (2,) world (x, z) of grid cell (0, 0)'s corner
     cell: float  # m per grid cell
     nearest: np.ndarray  # (rows, cols) int32 index of the nearest sample (rows = z, cols = x)
-    height: np.ndarray  # (rows, cols) float32 ground y, smooth
+    flat: bool  # all the path at one height: heights need no per-frame work
 
     @property
     def half_width(self) -> float:
@@ -78,46 +105,19 @@ class Road:
         h0, h1 = _forward_xz(poses[0]), _forward_xz(poses[-1])
         xz = np.vstack([p[0, [0, 2]] - EXTEND_M * h0, p[:, [0, 2]], p[-1, [0, 2]] + EXTEND_M * h1])
         y = np.r_[p[0, 1], p[:, 1], p[-1, 1]]
-        seg = np.linalg.norm(np.diff(xz, axis=0), axis=1)
-        arc = np.r_[0.0, np.cumsum(seg)]
+        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(xz, axis=0), axis=1))]
         s = np.arange(0.0, arc[-1], SAMPLE_M)
         path = np.stack([np.interp(s, arc, xz[:, 0]), np.interp(s, arc, xz[:, 1])], axis=1)
         path = _smooth(path, 2.0)  # ~0.5 m: irons out pose jitter, keeps every bend
-        ground = np.interp(s, arc, y) + CAMERA_HEIGHT
-        tang = np.gradient(path, axis=0)
-        tang /= np.maximum(np.linalg.norm(tang, axis=1, keepdims=True), 1e-9)
-        left = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
-        c = path + 0.5 * lane * left
-        ct = np.gradient(c, axis=0)
-        ct /= np.maximum(np.linalg.norm(ct, axis=1, keepdims=True), 1e-9)
+        ys = np.interp(s, arc, y)
+        tang = _unit(np.gradient(path, axis=0))
+        c = path + 0.5 * lane * np.stack([-tang[:, 1], tang[:, 0]], axis=1)  # half a lane left
         cs = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))]
-        origin, cell, nearest = _nearest_grid(c, lo=None)
-        # Heights come from the driven part only: the straight extensions may cross the map at
-        # another level and must not lift or sink the ground there.
-        driven = (s >= EXTEND_M) & (s <= arc[-1] - EXTEND_M)
-        driven[np.argmin(np.abs(s - EXTEND_M))] = True  # a parked car still has one sample
-        idx = np.flatnonzero(driven)
-        _, _, near_driven = _nearest_grid(path[idx], lo=(origin, cell, nearest.shape))
-        height = ground[idx][near_driven].astype(np.float32)
-        # The nearest-sample height jumps half-way between two road branches at different
-        # heights; a wide blur turns such steps into gentle slopes and is exact on the road,
-        # where the height is linear along the path.
-        height = cv2.GaussianBlur(height, (0, 0), max(HEIGHT_BLUR_M / cell, 1.0))
-        return cls(c, ct, cs, lane, shoulder, origin, cell, nearest, height)
-
-    def _cells(self, x: np.ndarray, z: np.ndarray):
-        u = (x - self.origin[0]) / self.cell
-        v = (z - self.origin[1]) / self.cell
-        rows, cols = self.nearest.shape
-        return u, v, (u >= 0) & (u < cols) & (v >= 0) & (v < rows)
-
-    def ground_height(self, x: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """Ground y (down, m) at world (x, z); float32, same shape as x."""
-        u, v, _ = self._cells(np.asarray(x, np.float64), np.asarray(z, np.float64))
-        shape = np.shape(u)
-        u = (u - 0.5).astype(np.float32).reshape(-1)
-        v = (v - 0.5).astype(np.float32).reshape(-1)
-        return sample(self.height, u, v, cv2.BORDER_REPLICATE).reshape(shape)
+        origin, cell, nearest = _nearest_grid(c)
+        path3 = np.stack([path[:, 0], ys, path[:, 1]], axis=1)
+        flat = bool(np.ptp(ys) < 0.01)
+        ct = _unit(np.gradient(c, axis=0))
+        return cls(c, ct, cs, path3, ys + CAMERA_HEIGHT, lane, shoulder, origin, cell, nearest, flat)
 
     def locate(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(lat, s) of world points: signed offset from the centreline (+ right) and arc length.
@@ -126,7 +126,10 @@ class Road:
         """
         x = np.asarray(x, np.float64)
         z = np.asarray(z, np.float64)
-        u, v, inside = self._cells(x, z)
+        u = (x - self.origin[0]) / self.cell
+        v = (z - self.origin[1]) / self.cell
+        rows, cols = self.nearest.shape
+        inside = (u >= 0) & (u < cols) & (v >= 0) & (v < rows)
         j = np.zeros(x.shape, np.int64)
         j[inside] = self.nearest[v[inside].astype(np.int64), u[inside].astype(np.int64)]
         n = len(self.s)
@@ -138,21 +141,45 @@ class Road:
         lat = dx * self.t[j, 1] - dz * self.t[j, 0]
         return np.where(inside, lat, FAR), self.s[j] + a
 
+    def anchor(self, position: np.ndarray) -> int:
+        """Index of the path sample a camera at ``position`` (x, y, z) is driving over.
 
-def _nearest_grid(c: np.ndarray, lo=None) -> tuple[np.ndarray, float, np.ndarray]:
-    """Grid over the points' bounding box: index of the nearest point in every cell.
+        Height counts four times as much as horizontal distance, which tells apart two passes
+        of the same street that GPS put at different heights.
+        """
+        d = self.path - np.asarray(position, np.float64)[None]
+        return int(np.argmin(d[:, 0] ** 2 + d[:, 2] ** 2 + 16.0 * d[:, 1] ** 2))
 
-    ``lo = (origin, cell, shape)`` reuses the layout of an earlier grid instead.
-    """
-    if lo is None:
-        origin = c.min(axis=0) - GRID_MARGIN_M
-        hi = c.max(axis=0) + GRID_MARGIN_M
-        cell = max(1.0, float(np.sqrt(np.prod(hi - origin) / MAX_GRID_CELLS)))
-        cols, rows = (np.ceil((hi - origin) / cell).astype(int) + 1).tolist()
-    else:
-        origin, cell, (rows, cols) = lo
+    def height_patch(self, position: np.ndarray) -> HeightPatch:
+        """Ground heights around a camera at ``position``, from its own stretch of the path."""
+        pos = np.asarray(position, np.float64)
+        if self.flat:
+            return HeightPatch(pos[[0, 2]], 1.0, np.full((1, 1), self.ground[0], np.float32))
+        j = self.anchor(pos)
+        lo, hi = np.searchsorted(self.s, [self.s[j] - HEIGHT_WINDOW_M, self.s[j] + HEIGHT_WINDOW_M])
+        idx = np.arange(lo, max(hi, lo + 1), 8)  # every 2 m is plenty for a smooth field
+        tree = cKDTree(self.path[idx][:, [0, 2]])
+        # Snap the patch to whole cells so consecutive frames sample the very same field.
+        o = np.floor((pos[[0, 2]] - PATCH_RADIUS_M) / PATCH_CELL_M) * PATCH_CELL_M
+        n = int(2 * PATCH_RADIUS_M / PATCH_CELL_M) + 2
+        gx, gz = np.meshgrid(o[0] + PATCH_CELL_M * np.arange(n), o[1] + PATCH_CELL_M * np.arange(n))
+        _, k = tree.query(np.stack([gx.ravel(), gz.ravel()], axis=1))
+        grid = self.ground[idx][k].reshape(n, n).astype(np.float32)
+        grid = cv2.GaussianBlur(grid, (0, 0), 1.5)  # the nearest-sample map steps between passes
+        patch = HeightPatch(o, PATCH_CELL_M, grid)
+        # The blur bends the road a little on vertical curves; shift so the camera sits exactly
+        # CAMERA_HEIGHT above the ground under it.
+        patch.grid += np.float32(pos[1] + CAMERA_HEIGHT - patch(pos[[0]], pos[[2]])[0])
+        return patch
+
+
+def _nearest_grid(c: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """Grid over the points' bounding box: index of the nearest point in every cell."""
+    origin = c.min(axis=0) - GRID_MARGIN_M
+    hi = c.max(axis=0) + GRID_MARGIN_M
+    cell = max(1.0, float(np.sqrt(np.prod(hi - origin) / MAX_GRID_CELLS)))
+    cols, rows = (np.ceil((hi - origin) / cell).astype(int) + 1).tolist()
     ij = np.floor((c - origin) / cell).astype(np.int64)
-    ij = np.clip(ij, 0, [cols - 1, rows - 1])
     seeds = np.ones((rows, cols), np.uint8)
     seeds[ij[:, 1], ij[:, 0]] = 0
     which = np.zeros((rows, cols), np.int32)

@@ -1,0 +1,36 @@
+# The two commands a newcomer types: `make demo` and `make test`. Both create .venv first.
+VENV ?= .venv
+BIN := $(VENV)/bin
+export PYTHONUNBUFFERED := 1
+
+.PHONY: demo test test-fast lint format bench clean venv
+
+venv: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml scripts/bootstrap.sh
+	VENV=$(VENV) bash scripts/bootstrap.sh
+	touch $@
+
+demo: venv  ## render a synthetic world, ingest it, train on it; everything lands in demo-out/
+	PATH=$(abspath $(BIN)):$$PATH bash scripts/demo.sh
+
+test: venv  ## the whole suite, slow end-to-end tests included (what CI runs)
+	$(BIN)/python -m pytest -q
+
+test-fast: venv  ## skip the tests marked slow
+	$(BIN)/python -m pytest -q -m "not slow"
+
+lint: venv
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: venv
+	$(BIN)/ruff check --fix .
+	$(BIN)/ruff format .
+
+bench: venv  ## benchmarks (by hand; they print ratios against a baseline run alongside)
+	$(BIN)/python bench/store.py
+	$(BIN)/python bench/ingest.py
+
+clean:
+	rm -rf demo-out bench-out .pytest_cache .ruff_cache

@@ -1,0 +1,41 @@
+"""Shared helpers of the benchmarks: a cached synthetic KITTI folder, medians, tables."""
+
+from __future__ import annotations
+
+import statistics
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+OUT = ROOT / "bench-out"
+
+
+def synthetic_kitti(frames_per_seq: int, sequences: int, width: int, height: int) -> Path:
+    """Render (once; cached under bench-out/) a KITTI-layout folder of synthetic sequences."""
+    from ingest.synth import generate_sequence
+
+    root = OUT / f"kitti_{sequences}x{frames_per_seq}_{width}x{height}"
+    done = root / ".complete"
+    if not done.exists():
+        for i in range(sequences):
+            print(
+                f"rendering sequence {i:02d} ({frames_per_seq} frames, {width}x{height}) ...",
+                flush=True,
+            )
+            generate_sequence(
+                root, f"{i:02d}", num_frames=frames_per_seq, width=width, height=height, seed=i
+            )
+        done.touch()
+    return root
+
+
+def median(values: list[float]) -> float:
+    return statistics.median(values)
+
+
+def table(rows: list[list[str]]) -> str:
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)

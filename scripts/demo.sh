@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# `make demo`: the main job on the embedded synthetic world, as a user would type it.
+#   1. render three synthetic driving sequences in the KITTI odometry layout
+#   2. ingest them into a clip store with `ingest kitti`
+#   3. train PoseConvGRU on 00 and 01 (single process), validating on 02; the loss falls
+set -euo pipefail
+OUT=${DEMO_OUT:-demo-out}
+FRAMES=${DEMO_FRAMES:-240}
+EPOCHS=${DEMO_EPOCHS:-6}
+rm -rf "$OUT"
+mkdir -p "$OUT"
+
+echo "== 1/3 render the synthetic world ($FRAMES frames x 3 sequences, 320x96)"
+ingest synth --out "$OUT/kitti" --sequences 3 --frames "$FRAMES" --size 320x96 --seed 0
+
+echo "== 2/3 ingest kitti -> store"
+ingest kitti "$OUT/kitti" --out "$OUT/store"
+
+echo "== 3/3 train (configs/cpu-demo.toml, $EPOCHS epochs)"
+python -m trainer.main --config configs/cpu-demo.toml --store "$OUT/store" --run-dir "$OUT/run" \
+  --epochs "$EPOCHS" | tee "$OUT/train.log"
+
+python - "$OUT" <<'PY'
+import json, sys
+out = sys.argv[1]
+rows = [json.loads(line) for line in open(f"{out}/run/metrics.jsonl")]
+first, last = rows[0], rows[-1]
+print(f"\ntrain loss {first['train_loss']:.4f} -> {last['train_loss']:.4f}; "
+      f"val loss {first['val_loss']:.4f} -> {last['val_loss']:.4f} "
+      f"(zero-motion baseline {last['val_zero_motion_loss']:.4f})")
+PY
+
+cat <<EOF
+
+demo outputs (all under $OUT/):
+  $OUT/kitti/             synthetic sequences 00 01 02 in the KITTI odometry layout (PNG + poses)
+  $OUT/store/             the clip store (manifest.json + shards/*/*.arrow)
+  $OUT/run/config.toml    the resolved training config
+  $OUT/run/metrics.jsonl  per-epoch losses (train, val, zero-motion baseline)
+  $OUT/run/checkpoints/   one checkpoint per epoch (model, optimizer, scheduler, config)
+  $OUT/train.log          the training log
+EOF
