@@ -15,10 +15,10 @@ if [ ! -x "$VENV/bin/python" ]; then
     "$PYTHON" -m venv "$VENV"
   fi
 fi
-if ! "$VENV/bin/python" -c 'import torch' 2>/dev/null; then
+if ! "$VENV/bin/python" -W ignore -c 'import torch' 2>/dev/null; then
   echo "bootstrap: installing $TORCH_SPEC"
   "$VENV/bin/pip" install -q "$TORCH_SPEC" 2>&1 | grep -v "^WARNING: Location" || true
-  "$VENV/bin/python" -c 'import torch' # fail here, loudly, if torch did not install
+  "$VENV/bin/python" -W ignore -c 'import torch' # fail here, loudly, if torch did not install
 fi
 echo "bootstrap: installing poseconvgru[dev] (editable)"
 "$VENV/bin/pip" install -q -e '.[dev]' 2>&1 | grep -v "^WARNING: Location" || true

@@ -10,11 +10,12 @@ nearest centreline point (metres, for dashed lines). A coarse grid of the neares
 sample (``cv2.distanceTransformWithLabels``) makes it O(1) per point; sliding along the tangent
 then makes ``lat`` exact to millimetres.
 
-Heights are local in time (:meth:`Road.height_patch`): where a KITTI loop revisits a street, the
-two passes disagree in height by up to metres (GPS), so no single height field can keep the
-camera 1.65 m above the road on both. Each frame takes its ground height from the part of the
-path within ``HEIGHT_WINDOW_M`` of its own position along the path; consecutive frames see the
-same ground, and the camera is always 1.65 m above the road under it.
+Heights: a smooth field y = height(x, z) built from the driven path (the straight extensions are
+left out: they may cross the map at another level). Where a KITTI loop revisits a street, the
+two passes disagree in height by up to metres (GPS), so no single field keeps the camera 1.65 m
+above the road on both; :meth:`Road.height_offset` gives the per-frame vertical shift of the
+whole world that does. The field is blurred over ``HEIGHT_BLUR_M`` so that shift changes by
+millimetres per frame almost everywhere (a few centimetres where such passes meet).
 """
 
 from __future__ import annotations
@@ -23,7 +24,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 CAMERA_HEIGHT = 1.65  # m, KITTI camera above the road
 SAMPLE_M = 0.25  # m between centreline samples
@@ -31,9 +31,7 @@ EXTEND_M = 500.0  # m of straight road added before the first and after the last
 GRID_MARGIN_M = 90.0  # m of lookup grid around the centreline (objects stand within it)
 MAX_GRID_CELLS = 12_000_000  # bounds memory for very long paths (cells grow beyond 1 m)
 FAR = 1.0e4  # lat returned outside the grid: "far from any road"
-HEIGHT_WINDOW_M = 400.0  # m of path either side of the camera that shapes its ground
-PATCH_RADIUS_M = 420.0  # m: a frame's height patch reaches past the farthest ground it draws
-PATCH_CELL_M = 6.0  # m per height-patch cell (heights vary slowly)
+HEIGHT_BLUR_M = 30.0  # m: spreads height disagreements between passes of a loop
 
 
 def _forward_xz(pose: np.ndarray) -> np.ndarray:
@@ -57,21 +55,6 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 
 @dataclass
-class HeightPatch:
-    """Ground height y (down, m) around one camera position: a small grid, bilinear."""
-
-    origin: np.ndarray  # (2,) world (x, z) of cell (0, 0)'s centre
-    cell: float
-    grid: np.ndarray  # (rows = z, cols = x) float32
-
-    def __call__(self, x: np.ndarray, z: np.ndarray) -> np.ndarray:
-        shape = np.shape(x)
-        u = ((np.asarray(x) - self.origin[0]) / self.cell).reshape(-1)
-        v = ((np.asarray(z) - self.origin[1]) / self.cell).reshape(-1)
-        return sample(self.grid, u, v, cv2.BORDER_REPLICATE).reshape(shape)
-
-
-@dataclass
 class Road:
     """Road centreline samples plus the lookup grid; see the module docstring for frames."""
 
@@ -85,7 +68,7 @@ class Road:
     origin: np.ndarray  # (2,) world (x, z) of grid cell (0, 0)'s corner
     cell: float  # m per grid cell
     nearest: np.ndarray  # (rows, cols) int32 index of the nearest sample (rows = z, cols = x)
-    flat: bool  # all the path at one height: heights need no per-frame work
+    height: np.ndarray  # (rows, cols) float32 smooth ground y, cells as ``nearest``
 
     @property
     def half_width(self) -> float:
@@ -114,10 +97,16 @@ class Road:
         c = path + 0.5 * lane * np.stack([-tang[:, 1], tang[:, 0]], axis=1)  # half a lane left
         cs = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))]
         origin, cell, nearest = _nearest_grid(c)
+        driven = np.flatnonzero((s >= EXTEND_M) & (s <= arc[-1] - EXTEND_M))
+        if driven.size == 0:  # a parked car: one sample under it
+            driven = np.array([np.argmin(np.abs(s - EXTEND_M))])
+        _, _, near_driven = _nearest_grid(path[driven], (origin, cell, nearest.shape))
+        ground = ys + CAMERA_HEIGHT
+        height = ground[driven][near_driven].astype(np.float32)
+        height = cv2.GaussianBlur(height, (0, 0), max(HEIGHT_BLUR_M / cell, 1.0))
         path3 = np.stack([path[:, 0], ys, path[:, 1]], axis=1)
-        flat = bool(np.ptp(ys) < 0.01)
         ct = _unit(np.gradient(c, axis=0))
-        return cls(c, ct, cs, path3, ys + CAMERA_HEIGHT, lane, shoulder, origin, cell, nearest, flat)
+        return cls(c, ct, cs, path3, ground, lane, shoulder, origin, cell, nearest, height)
 
     def locate(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(lat, s) of world points: signed offset from the centreline (+ right) and arc length.
@@ -141,45 +130,35 @@ class Road:
         lat = dx * self.t[j, 1] - dz * self.t[j, 0]
         return np.where(inside, lat, FAR), self.s[j] + a
 
-    def anchor(self, position: np.ndarray) -> int:
-        """Index of the path sample a camera at ``position`` (x, y, z) is driving over.
+    def ground_height(self, x: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Smooth world ground y (down, m) at world (x, z); float32, same shape as ``x``."""
+        x = np.asarray(x, np.float64)
+        u = ((x - self.origin[0]) / self.cell - 0.5).reshape(-1)
+        v = ((np.asarray(z, np.float64) - self.origin[1]) / self.cell - 0.5).reshape(-1)
+        return sample(self.height, u, v, cv2.BORDER_REPLICATE).reshape(x.shape)
 
-        Height counts four times as much as horizontal distance, which tells apart two passes
-        of the same street that GPS put at different heights.
+    def height_offset(self, position: np.ndarray) -> float:
+        """Vertical shift (m, + down) of the world for a camera at ``position`` (x, y, z).
+
+        Shifting ground and objects by it puts the road exactly CAMERA_HEIGHT below the camera.
         """
-        d = self.path - np.asarray(position, np.float64)[None]
-        return int(np.argmin(d[:, 0] ** 2 + d[:, 2] ** 2 + 16.0 * d[:, 1] ** 2))
-
-    def height_patch(self, position: np.ndarray) -> HeightPatch:
-        """Ground heights around a camera at ``position``, from its own stretch of the path."""
-        pos = np.asarray(position, np.float64)
-        if self.flat:
-            return HeightPatch(pos[[0, 2]], 1.0, np.full((1, 1), self.ground[0], np.float32))
-        j = self.anchor(pos)
-        lo, hi = np.searchsorted(self.s, [self.s[j] - HEIGHT_WINDOW_M, self.s[j] + HEIGHT_WINDOW_M])
-        idx = np.arange(lo, max(hi, lo + 1), 8)  # every 2 m is plenty for a smooth field
-        tree = cKDTree(self.path[idx][:, [0, 2]])
-        # Snap the patch to whole cells so consecutive frames sample the very same field.
-        o = np.floor((pos[[0, 2]] - PATCH_RADIUS_M) / PATCH_CELL_M) * PATCH_CELL_M
-        n = int(2 * PATCH_RADIUS_M / PATCH_CELL_M) + 2
-        gx, gz = np.meshgrid(o[0] + PATCH_CELL_M * np.arange(n), o[1] + PATCH_CELL_M * np.arange(n))
-        _, k = tree.query(np.stack([gx.ravel(), gz.ravel()], axis=1))
-        grid = self.ground[idx][k].reshape(n, n).astype(np.float32)
-        grid = cv2.GaussianBlur(grid, (0, 0), 1.5)  # the nearest-sample map steps between passes
-        patch = HeightPatch(o, PATCH_CELL_M, grid)
-        # The blur bends the road a little on vertical curves; shift so the camera sits exactly
-        # CAMERA_HEIGHT above the ground under it.
-        patch.grid += np.float32(pos[1] + CAMERA_HEIGHT - patch(pos[[0]], pos[[2]])[0])
-        return patch
+        p = np.asarray(position, np.float64)
+        return float(p[1] + CAMERA_HEIGHT - self.ground_height(p[[0]], p[[2]])[0])
 
 
-def _nearest_grid(c: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
-    """Grid over the points' bounding box: index of the nearest point in every cell."""
-    origin = c.min(axis=0) - GRID_MARGIN_M
-    hi = c.max(axis=0) + GRID_MARGIN_M
-    cell = max(1.0, float(np.sqrt(np.prod(hi - origin) / MAX_GRID_CELLS)))
-    cols, rows = (np.ceil((hi - origin) / cell).astype(int) + 1).tolist()
-    ij = np.floor((c - origin) / cell).astype(np.int64)
+def _nearest_grid(c: np.ndarray, layout=None) -> tuple[np.ndarray, float, np.ndarray]:
+    """Grid over the points' bounding box: index of the nearest point in every cell.
+
+    ``layout = (origin, cell, shape)`` reuses an earlier grid's cells instead.
+    """
+    if layout is None:
+        origin = c.min(axis=0) - GRID_MARGIN_M
+        hi = c.max(axis=0) + GRID_MARGIN_M
+        cell = max(1.0, float(np.sqrt(np.prod(hi - origin) / MAX_GRID_CELLS)))
+        cols, rows = (np.ceil((hi - origin) / cell).astype(int) + 1).tolist()
+    else:
+        origin, cell, (rows, cols) = layout
+    ij = np.clip(np.floor((c - origin) / cell).astype(np.int64), 0, [cols - 1, rows - 1])
     seeds = np.ones((rows, cols), np.uint8)
     seeds[ij[:, 1], ij[:, 0]] = 0
     which = np.zeros((rows, cols), np.int32)

@@ -1,0 +1,232 @@
+"""Objects beside the road: buildings, trees, poles and signs, fences, hedges, parked cars.
+
+Every object is a list of planar quads ("faces") in world coordinates (KITTI frame: x right,
+y down, z forward, metres), grouped into convex parts listed in drawing order, so back-face
+culling plus drawing parts in order is correct inside one object; objects are sorted by distance
+at render time (painter's algorithm).
+
+A face is stored as its corners ``(4, 3)`` in texture order (u, v) = (0, 0), (1, 0), (1, 1),
+(0, 1), an outward normal, a texture id and how often the texture repeats along u and v.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ingest.synth.road import Road
+
+# Texture ids (the renderer's library is indexed by them).
+FACADE, BRICK, PLANK, BARK, LEAVES, METAL, SIGN, CAR_PAINT, GLASS, ROOF = range(10)
+N_TEXTURES = 10
+
+
+@dataclass
+class Scenery:
+    """All faces of all objects, flat arrays; object i owns faces ``start[i]:start[i + 1]``."""
+
+    corners: np.ndarray  # (F, 4, 3) world, m
+    normals: np.ndarray  # (F, 3) outward unit normals
+    texture: np.ndarray  # (F,) int texture id
+    variant: np.ndarray  # (F,) int: which of the texture's variants
+    repeat: np.ndarray  # (F, 2) texture repeats along u, v
+    centre: np.ndarray  # (O, 3) object centres, m
+    radius: np.ndarray  # (O,) bounding-sphere radii, m
+    start: np.ndarray  # (O + 1,) face offsets
+
+
+@dataclass
+class _Builder:
+    faces: list = field(default_factory=list)
+    objects: list = field(default_factory=list)  # (first face, centre, radius)
+
+    def quad(self, corners, tex, variant, repeat):
+        corners = np.asarray(corners, np.float64)
+        n = np.cross(corners[1] - corners[0], corners[3] - corners[0])
+        self.faces.append((corners, n / (np.linalg.norm(n) + 1e-12), tex, variant, repeat))
+
+    def begin(self):
+        self._first = len(self.faces)
+
+    def end(self):
+        pts = np.concatenate([f[0] for f in self.faces[self._first :]])
+        centre = 0.5 * (pts.min(0) + pts.max(0))
+        self.objects.append((self._first, centre, float(np.linalg.norm(pts - centre, axis=1).max())))
+
+    def prism(self, base, top, y0, y1, tex, variant, metres_per_tile=(1.0, 1.0), caps="top"):
+        """A convex prism or frustum between x-z rings ``base`` (at y0, the bottom: larger y)
+        and ``top`` (at y1). ``tex`` is one id or (sides, caps); ``caps``: top, bottom, both,
+        none. Rings need an even number of corners (caps are split into quads)."""
+        base, top = np.asarray(base, np.float64), np.asarray(top, np.float64)
+        x, z = base[:, 0], base[:, 1]
+        if np.sum(x * np.roll(z, -1) - np.roll(x, -1) * z) < 0:  # make the rings CCW in (x, z)
+            base, top = base[::-1], top[::-1]
+        side_tex, cap_tex = tex if isinstance(tex, tuple) else (tex, tex)
+        k = len(base)
+        height = abs(y0 - y1)
+        for i in range(k):
+            j = (i + 1) % k
+            # Seen from outside: u runs along the ring, v from the top (0) to the bottom (1).
+            c = [(*top[j], y1), (*top[i], y1), (*base[i], y0), (*base[j], y0)]
+            width = np.linalg.norm(base[j] - base[i])
+            rep = (max(width / metres_per_tile[0], 0.25), max(height / metres_per_tile[1], 0.25))
+            self.quad([(p[0], p[2], p[1]) for p in c], side_tex, variant, rep)
+        for which, ring, y, order in (("top", top, y1, 1), ("bottom", base, y0, -1)):
+            if caps not in (which, "both"):
+                continue
+            idx = list(range(k))[::order]
+            for i in range(1, k - 1, 2):  # a fan of quads from the first corner
+                q = [idx[0], idx[i], idx[i + 1], idx[(i + 2) % k]]
+                self.quad([(ring[m][0], y, ring[m][1]) for m in q], cap_tex, variant, (1.0, 1.0))
+
+    def build(self) -> Scenery:
+        if not self.faces:
+            z = np.zeros
+            return Scenery(z((0, 4, 3)), z((0, 3)), z(0, int), z(0, int), z((0, 2)), z((0, 3)),
+                           z(0), np.zeros(1, int))  # fmt: skip
+        corners, normals, tex, var, rep = zip(*self.faces, strict=True)
+        first, centre, radius = zip(*self.objects, strict=True)
+        return Scenery(
+            np.stack(corners), np.stack(normals), np.array(tex), np.array(var),
+            np.array(rep, np.float64), np.array(centre), np.array(radius),
+            np.r_[np.array(first), len(corners)],
+        )  # fmt: skip
+
+
+def _rect(cx, cz, heading, half_len, half_wid) -> np.ndarray:
+    """Footprint corners (4, 2) of a rectangle aligned with ``heading`` (unit x-z), CCW from -y."""
+    f = np.asarray(heading) * half_len
+    r = np.array([heading[1], -heading[0]]) * half_wid  # right of heading
+    c = np.array([cx, cz])
+    # Counter-clockwise seen from above (-y) in x-z with y down means clockwise in (x, z).
+    return np.array([c - f - r, c - f + r, c + f + r, c + f - r])
+
+
+def _ring(cx, cz, radius, k=8, phase=0.0) -> np.ndarray:
+    a = phase + np.arange(k) * 2 * np.pi / k
+    return np.stack([cx + radius * np.cos(a), cz + radius * np.sin(a)], axis=1)
+
+
+# name: (spacing m, min offset m, max offset m beyond the road edge), per side of the road
+KINDS = {
+    "building": (22.0, 6.0, 40.0),
+    "tree": (9.0, 1.5, 45.0),
+    "pole": (30.0, 0.4, 1.5),
+    "sign": (70.0, 0.4, 1.2),
+    "fence": (35.0, 0.8, 4.0),
+    "hedge": (45.0, 1.0, 8.0),
+    "car": (40.0, -0.3, 0.4),
+    "block": (25.0, 10.0, 60.0),
+}
+
+
+def place_scenery(road: Road, rng: np.random.Generator, n_variants: int) -> Scenery:
+    """Scatter objects along both sides of the road, never on the asphalt or on each other."""
+    b = _Builder()
+    occupied: set[tuple[int, int]] = set()
+    edge = road.half_width + road.shoulder
+    density = rng.uniform(0.7, 1.3, len(KINDS))  # some worlds are leafier, some more built-up
+    s_max = road.s[-1]
+    for (kind, (spacing, lo, hi)), dens in zip(KINDS.items(), density, strict=True):
+        for side in (-1.0, 1.0):
+            s = rng.uniform(0, spacing)
+            while s < s_max:
+                s += rng.exponential(spacing / dens)
+                j = min(int(np.searchsorted(road.s, s)), len(road.s) - 1)
+                _place(b, kind, road, rng, j, side, edge, lo, hi, occupied, n_variants)
+    return b.build()
+
+
+def _free(road: Road, cx, cz, heading, half_len, half_wid, clearance, occupied) -> list | None:
+    """1 m grid cells of a footprint if it is clear of the road and of other objects."""
+    na = int(np.ceil(2 * half_len)) + 2
+    nb = int(np.ceil(2 * half_wid)) + 2
+    a, b = np.meshgrid(np.linspace(-half_len, half_len, na), np.linspace(-half_wid, half_wid, nb))
+    f, r = np.asarray(heading), np.array([heading[1], -heading[0]])
+    px = cx + a.ravel() * f[0] + b.ravel() * r[0]
+    pz = cz + a.ravel() * f[1] + b.ravel() * r[1]
+    lat, _ = road.locate(px, pz)
+    if np.any(np.abs(lat) < clearance):
+        return None
+    cells = set(zip(np.floor(px).astype(int).tolist(), np.floor(pz).astype(int).tolist(), strict=True))
+    if not cells.isdisjoint(occupied):
+        return None
+    return list(cells)
+
+
+def _place(b, kind, road, rng, j, side, edge, lo, hi, occupied, n_variants):
+    t = road.t[j]
+    right = np.array([t[1], -t[0]])
+    var = int(rng.integers(n_variants))
+    if kind in ("building", "block"):
+        depth, length = rng.uniform(6, 18), rng.uniform(8, 28)
+        height = rng.uniform(5, 24) if kind == "building" else rng.uniform(3, 9)
+        lateral = edge + rng.uniform(lo, hi) + depth / 2
+    elif kind == "tree":
+        depth = length = rng.uniform(2.0, 6.0)
+        lateral = edge + rng.uniform(lo, hi) ** 1.0 + depth / 2
+    elif kind == "fence":
+        depth, length = 0.15, rng.uniform(6, 16)
+        lateral = edge + rng.uniform(lo, hi)
+    elif kind == "hedge":
+        depth, length = rng.uniform(0.8, 1.5), rng.uniform(5, 14)
+        lateral = edge + rng.uniform(lo, hi) + depth / 2
+    elif kind == "car":
+        depth, length = 1.8, rng.uniform(3.9, 4.8)
+        lateral = edge + rng.uniform(lo, hi) + depth / 2
+    else:  # pole, sign
+        depth = length = 0.3 if kind == "sign" else rng.uniform(0.15, 0.35)
+        lateral = edge + rng.uniform(lo, hi)
+    cx, cz = road.c[j] + side * lateral * right
+    heading = t if kind != "tree" else np.array([1.0, 0.0])
+    foot = _rect(cx, cz, heading, length / 2, depth / 2)
+    # Parked cars may stand on the shoulder; everything else keeps off it.
+    clearance = road.half_width + 0.15 if kind == "car" else edge + 0.2
+    cells = _free(road, cx, cz, heading, length / 2, depth / 2, clearance, occupied)
+    if cells is None:
+        return
+    occupied.update(cells)
+    y0 = float(road.ground_height(np.array([cx]), np.array([cz]))[0])
+    b.begin()
+    if kind in ("building", "block"):
+        tex = (FACADE, ROOF) if kind == "building" else (BRICK, ROOF)
+        b.prism(foot, foot, y0, y0 - height, tex, var, (3.0, 3.0) if kind == "building" else (1, 1))
+    elif kind == "tree":
+        trunk_h = rng.uniform(1.5, 3.5)
+        crown_h = rng.uniform(3.0, 8.0)
+        r = length / 2
+        ph = rng.uniform(0, np.pi)
+        mid = y0 - trunk_h - crown_h * rng.uniform(0.3, 0.5)
+        # Two frusta sharing their widest ring: convex together, so culling alone sorts them.
+        b.prism(_ring(cx, cz, 0.5 * r, 8, ph), _ring(cx, cz, r, 8, ph), y0 - trunk_h, mid, LEAVES,
+                var, (2.0, 2.0), caps="bottom")  # fmt: skip
+        b.prism(_ring(cx, cz, r, 8, ph), _ring(cx, cz, 0.25 * r, 8, ph), mid,
+                y0 - trunk_h - crown_h, LEAVES, var, (2.0, 2.0), caps="top")  # fmt: skip
+        tw = rng.uniform(0.12, 0.25)
+        # The trunk ends at the crown's bottom and is drawn after it: in front of that cap.
+        b.prism(_ring(cx, cz, tw, 4, ph), _ring(cx, cz, tw, 4, ph), y0, y0 - trunk_h, BARK,
+                var, (0.5, 1.0), caps="none")  # fmt: skip
+    elif kind == "fence":
+        h = rng.uniform(1.0, 2.2)
+        b.prism(foot, foot, y0, y0 - h, (PLANK, PLANK), var, (1.0, 1.0))
+    elif kind == "hedge":
+        b.prism(foot, foot, y0, y0 - rng.uniform(0.8, 1.8), (LEAVES, LEAVES), var, (1.5, 1.5))
+    elif kind == "car":
+        body_top = y0 - rng.uniform(0.9, 1.1)
+        b.prism(foot, foot, y0, body_top, (CAR_PAINT, CAR_PAINT), var, (10, 10))
+        cabin = _rect(cx, cz, heading, length * rng.uniform(0.25, 0.32), depth * 0.42)
+        b.prism(cabin, cabin, body_top, body_top - rng.uniform(0.4, 0.55), (GLASS, CAR_PAINT), var,
+                (10, 10))  # fmt: skip
+    elif kind == "pole":
+        h = rng.uniform(4.0, 9.0)
+        b.prism(foot, foot, y0, y0 - h, (METAL, METAL), var, (1.0, 1.0))
+    else:  # sign: a post with a panel facing oncoming traffic on this side
+        h = rng.uniform(2.0, 3.0)
+        post = _rect(cx, cz, t, 0.04, 0.04)
+        b.prism(post, post, y0, y0 - h, (METAL, METAL), var, (1.0, 1.0))
+        face = -t if side > 0 else t
+        pc = np.array([cx, cz]) - face * 0.06
+        panel = _rect(pc[0], pc[1], np.array([face[1], -face[0]]), 0.4, 0.03)
+        b.prism(panel, panel, y0 - h + 0.9, y0 - h, (SIGN, METAL), var, (1.0, 1.0))
+    b.end()
