@@ -42,17 +42,17 @@ class _Builder:
     objects: list = field(default_factory=list)  # (first face, centre, radius)
 
     def quad(self, corners, tex, variant, repeat):
-        corners = np.asarray(corners, np.float64)
-        n = np.cross(corners[1] - corners[0], corners[3] - corners[0])
-        self.faces.append((corners, n / (np.linalg.norm(n) + 1e-12), tex, variant, repeat))
+        self.faces.append((corners, tex, variant, repeat))
 
     def begin(self):
         self._first = len(self.faces)
 
     def end(self):
-        pts = np.concatenate([f[0] for f in self.faces[self._first :]])
+        pts = np.array([p for f in self.faces[self._first :] for p in f[0]], np.float64)
         centre = 0.5 * (pts.min(0) + pts.max(0))
-        self.objects.append((self._first, centre, float(np.linalg.norm(pts - centre, axis=1).max())))
+        self.objects.append(
+            (self._first, centre, float(np.linalg.norm(pts - centre, axis=1).max()))
+        )
 
     def prism(self, base, top, y0, y1, tex, variant, metres_per_tile=(1.0, 1.0), caps="top"):
         """A convex prism or frustum between x-z rings ``base`` (at y0, the bottom: larger y)
@@ -83,23 +83,38 @@ class _Builder:
     def build(self) -> Scenery:
         if not self.faces:
             z = np.zeros
-            return Scenery(z((0, 4, 3)), z((0, 3)), z(0, int), z(0, int), z((0, 2)), z((0, 3)),
-                           z(0), np.zeros(1, int))  # fmt: skip
-        corners, normals, tex, var, rep = zip(*self.faces, strict=True)
+            return Scenery(
+                z((0, 4, 3)),
+                z((0, 3)),
+                z(0, int),
+                z(0, int),
+                z((0, 2)),
+                z((0, 3)),
+                z(0),
+                np.zeros(1, int),
+            )
+        corners, tex, var, rep = zip(*self.faces, strict=True)
         first, centre, radius = zip(*self.objects, strict=True)
+        corners = np.array(corners, np.float64)
+        normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 3] - corners[:, 0])
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True) + 1e-12
         return Scenery(
-            np.stack(corners), np.stack(normals), np.array(tex), np.array(var),
-            np.array(rep, np.float64), np.array(centre), np.array(radius),
+            corners,
+            normals,
+            np.array(tex),
+            np.array(var),
+            np.array(rep, np.float64),
+            np.array(centre),
+            np.array(radius),
             np.r_[np.array(first), len(corners)],
-        )  # fmt: skip
+        )
 
 
 def _rect(cx, cz, heading, half_len, half_wid) -> np.ndarray:
-    """Footprint corners (4, 2) of a rectangle aligned with ``heading`` (unit x-z), CCW from -y."""
+    """Footprint corners (4, 2) of a rectangle whose long side follows ``heading`` (unit x-z)."""
     f = np.asarray(heading) * half_len
     r = np.array([heading[1], -heading[0]]) * half_wid  # right of heading
     c = np.array([cx, cz])
-    # Counter-clockwise seen from above (-y) in x-z with y down means clockwise in (x, z).
     return np.array([c - f - r, c - f + r, c + f + r, c + f - r])
 
 
@@ -149,7 +164,9 @@ def _free(road: Road, cx, cz, heading, half_len, half_wid, clearance, occupied) 
     lat, _ = road.locate(px, pz)
     if np.any(np.abs(lat) < clearance):
         return None
-    cells = set(zip(np.floor(px).astype(int).tolist(), np.floor(pz).astype(int).tolist(), strict=True))
+    cells = set(
+        zip(np.floor(px).astype(int).tolist(), np.floor(pz).astype(int).tolist(), strict=True)
+    )
     if not cells.isdisjoint(occupied):
         return None
     return list(cells)
@@ -165,7 +182,7 @@ def _place(b, kind, road, rng, j, side, edge, lo, hi, occupied, n_variants):
         lateral = edge + rng.uniform(lo, hi) + depth / 2
     elif kind == "tree":
         depth = length = rng.uniform(2.0, 6.0)
-        lateral = edge + rng.uniform(lo, hi) ** 1.0 + depth / 2
+        lateral = edge + rng.uniform(lo, hi) + depth / 2
     elif kind == "fence":
         depth, length = 0.15, rng.uniform(6, 16)
         lateral = edge + rng.uniform(lo, hi)
@@ -199,14 +216,38 @@ def _place(b, kind, road, rng, j, side, edge, lo, hi, occupied, n_variants):
         ph = rng.uniform(0, np.pi)
         mid = y0 - trunk_h - crown_h * rng.uniform(0.3, 0.5)
         # Two frusta sharing their widest ring: convex together, so culling alone sorts them.
-        b.prism(_ring(cx, cz, 0.5 * r, 8, ph), _ring(cx, cz, r, 8, ph), y0 - trunk_h, mid, LEAVES,
-                var, (2.0, 2.0), caps="bottom")  # fmt: skip
-        b.prism(_ring(cx, cz, r, 8, ph), _ring(cx, cz, 0.25 * r, 8, ph), mid,
-                y0 - trunk_h - crown_h, LEAVES, var, (2.0, 2.0), caps="top")  # fmt: skip
+        b.prism(
+            _ring(cx, cz, 0.5 * r, 8, ph),
+            _ring(cx, cz, r, 8, ph),
+            y0 - trunk_h,
+            mid,
+            LEAVES,
+            var,
+            (2.0, 2.0),
+            caps="bottom",
+        )
+        b.prism(
+            _ring(cx, cz, r, 8, ph),
+            _ring(cx, cz, 0.25 * r, 8, ph),
+            mid,
+            y0 - trunk_h - crown_h,
+            LEAVES,
+            var,
+            (2.0, 2.0),
+            caps="top",
+        )
         tw = rng.uniform(0.12, 0.25)
         # The trunk ends at the crown's bottom and is drawn after it: in front of that cap.
-        b.prism(_ring(cx, cz, tw, 4, ph), _ring(cx, cz, tw, 4, ph), y0, y0 - trunk_h, BARK,
-                var, (0.5, 1.0), caps="none")  # fmt: skip
+        b.prism(
+            _ring(cx, cz, tw, 4, ph),
+            _ring(cx, cz, tw, 4, ph),
+            y0,
+            y0 - trunk_h,
+            BARK,
+            var,
+            (0.5, 1.0),
+            caps="none",
+        )
     elif kind == "fence":
         h = rng.uniform(1.0, 2.2)
         b.prism(foot, foot, y0, y0 - h, (PLANK, PLANK), var, (1.0, 1.0))
@@ -216,8 +257,15 @@ def _place(b, kind, road, rng, j, side, edge, lo, hi, occupied, n_variants):
         body_top = y0 - rng.uniform(0.9, 1.1)
         b.prism(foot, foot, y0, body_top, (CAR_PAINT, CAR_PAINT), var, (10, 10))
         cabin = _rect(cx, cz, heading, length * rng.uniform(0.25, 0.32), depth * 0.42)
-        b.prism(cabin, cabin, body_top, body_top - rng.uniform(0.4, 0.55), (GLASS, CAR_PAINT), var,
-                (10, 10))  # fmt: skip
+        b.prism(
+            cabin,
+            cabin,
+            body_top,
+            body_top - rng.uniform(0.4, 0.55),
+            (GLASS, CAR_PAINT),
+            var,
+            (10, 10),
+        )
     elif kind == "pole":
         h = rng.uniform(4.0, 9.0)
         b.prism(foot, foot, y0, y0 - h, (METAL, METAL), var, (1.0, 1.0))

@@ -15,10 +15,21 @@ import numpy as np
 from ingest.errors import IngestError
 from ingest.synth import textures as tx
 from ingest.synth.road import Road
-from ingest.synth.scenery import N_TEXTURES, Scenery, place_scenery
 from ingest.synth.scenery import (
-    BARK, BRICK, CAR_PAINT, FACADE, GLASS, LEAVES, METAL, PLANK, ROOF, SIGN,
-)  # fmt: skip
+    BARK,
+    BRICK,
+    CAR_PAINT,
+    FACADE,
+    GLASS,
+    LEAVES,
+    METAL,
+    N_TEXTURES,
+    PLANK,
+    ROOF,
+    SIGN,
+    Scenery,
+    place_scenery,
+)
 
 N_VARIANTS = 4  # images per texture kind
 OCTAVES_M = (24.0, 6.0, 1.5, 0.4, 0.1)  # ground texture wavelengths, m (coarse to fine)
@@ -59,7 +70,9 @@ class World:
         """Lay a world around ``poses`` ((N, 4, 4) camera-to-world, N >= 1)."""
         poses = np.asarray(poses, dtype=np.float64)
         if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) < 1:
-            raise IngestError(f"World.build: poses must be (N, 4, 4) with N >= 1, got {poses.shape}")
+            raise IngestError(
+                f"World.build: poses must be (N, 4, 4) with N >= 1, got {poses.shape}"
+            )
         if not np.all(np.isfinite(poses)):
             raise IngestError("World.build: poses contain NaN or infinity")
         seeds = np.random.SeedSequence([int(seed), 0x776F726C64]).spawn(5)  # 'world' streams
@@ -70,8 +83,9 @@ class World:
         clouds = tx.smooth_noise(rng_sky, (256, 256), 6.0)
         clouds = clouds + 0.5 * tx.smooth_noise(rng_sky, (256, 256), 2.0)
         scenery = place_scenery(road, rng_obj, N_VARIANTS)
-        return cls(int(seed), road, scenery, _palette(rng_pal), octaves, clouds,
-                   _hills(rng_sky), library)  # fmt: skip
+        return cls(
+            int(seed), road, scenery, _palette(rng_pal), octaves, clouds, _hills(rng_sky), library
+        )
 
 
 def _palette(rng: np.random.Generator) -> Palette:
@@ -80,7 +94,9 @@ def _palette(rng: np.random.Generator) -> Palette:
 
     sun_el = rng.uniform(np.radians(20), np.radians(60))
     sun_az = rng.uniform(0, 2 * np.pi)
-    sun = np.array([np.cos(sun_el) * np.sin(sun_az), -np.sin(sun_el), np.cos(sun_el) * np.cos(sun_az)])
+    sun = np.array(
+        [np.cos(sun_el) * np.sin(sun_az), -np.sin(sun_el), np.cos(sun_el) * np.cos(sun_az)]
+    )
     horizon = jitter((0.78, 0.84, 0.9), 0.05)
     return Palette(
         asphalt=jitter((0.36, 0.36, 0.37)) * rng.uniform(0.8, 1.15),
@@ -120,11 +136,22 @@ def _library(rng: np.random.Generator) -> list[list[list[np.ndarray]]]:
         METAL: tx.metal,
         SIGN: tx.sign,
         CAR_PAINT: lambda r: tx.paint(
-            r.choice([(0.7, 0.1, 0.1), (0.15, 0.2, 0.5), (0.85, 0.85, 0.85), (0.1, 0.1, 0.1),
-                      (0.5, 0.5, 0.52), (0.2, 0.35, 0.25)]) * r.uniform(0.8, 1.1)  # fmt: skip
+            r.choice(
+                [
+                    (0.7, 0.1, 0.1),
+                    (0.15, 0.2, 0.5),
+                    (0.85, 0.85, 0.85),
+                    (0.1, 0.1, 0.1),
+                    (0.5, 0.5, 0.52),
+                    (0.2, 0.35, 0.25),
+                ]
+            )
+            * r.uniform(0.8, 1.1)
         ),
         GLASS: lambda r: tx.paint((0.12, 0.14, 0.18)),
-        ROOF: lambda r: tx.paint(r.choice([(0.35, 0.2, 0.15), (0.3, 0.3, 0.32), (0.45, 0.42, 0.4)])),
+        ROOF: lambda r: tx.paint(
+            r.choice([(0.35, 0.2, 0.15), (0.3, 0.3, 0.32), (0.45, 0.42, 0.4)])
+        ),
     }
     assert len(makers) == N_TEXTURES
     return [[tx.mip_chain(makers[k](rng)) for _ in range(N_VARIANTS)] for k in range(N_TEXTURES)]

@@ -1,0 +1,29 @@
+"""A synthetic driving world with exact ground truth, written in the KITTI odometry layout.
+
+No real dataset can be downloaded here, so sequences are rendered: a textured two-lane road
+that follows the camera path, grass and dirt beside it, a sky with clouds and skylines at
+infinity, and buildings, trees, poles, signs, fences, hedges and parked cars at many depths.
+
+    poses = generate_motion(200, seed=1)            # or load_pose_file("00.txt", 200)
+    renderer = Renderer(World.build(poses, seed=1), 640, 192)
+    rgb = renderer.render(poses[0])                 # (192, 640, 3) uint8
+    generate_sequence("out", "00", num_frames=200)  # out/sequences/00/image_2/*.png, poses
+
+Frames: KITTI camera convention throughout (x right, y down, z forward, metres; poses are
+camera-to-world, the first one the identity), 10 Hz.
+"""
+
+from ingest.synth.generate import generate_sequence
+from ingest.synth.motion import generate_motion, load_pose_file, rebase
+from ingest.synth.render import Renderer, kitti_intrinsics
+from ingest.synth.world import World
+
+__all__ = [
+    "Renderer",
+    "World",
+    "generate_motion",
+    "generate_sequence",
+    "kitti_intrinsics",
+    "load_pose_file",
+    "rebase",
+]

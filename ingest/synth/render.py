@@ -1,0 +1,237 @@
+"""Pinhole camera and renderer for a :class:`~ingest.synth.world.World`.
+
+Frames: poses are camera-to-world (KITTI: x right, y down, z forward, metres); images are
+(H, W, 3) uint8 RGB, pixel (u, v) = (column, row), the centre of column u at coordinate u.
+
+Per frame: every pixel's ray is cast onto the ground height field (a few fixed-point steps) and
+shaded procedurally from its world (x, z): road, markings, shoulder, grass and dirt, with noise
+octaves faded out as the pixel footprint outgrows them (no shimmer) and haze with distance.
+Rays that miss the ground within ``GROUND_MAX_M`` see the sky: a gradient, clouds and two
+skyline layers at infinity (they move with rotation only). The scenery is painted over it, far
+to near (:mod:`.raster`). A light blur and optional per-frame sensor noise finish the frame.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ingest.errors import IngestError
+from ingest.synth.raster import draw_scenery
+from ingest.synth.road import sample
+from ingest.synth.textures import NOISE_PERIOD, NOISE_SIZE
+from ingest.synth.world import OCTAVES_M, World
+
+# KITTI odometry colour camera (sequence 00, image_2): 1241 x 376 pixels.
+KITTI_SIZE = (1241.0, 376.0)
+KITTI_K = (718.856, 718.856, 607.1928, 185.2157)  # fx, fy, cx, cy in pixels
+MIN_SIZE = 16  # pixels, each side
+GROUND_MAX_M = 700.0  # farther ground is pure haze
+SENSOR_NOISE = 1.2 / 255.0  # std of per-pixel noise (RGB in [0, 1])
+
+
+def kitti_intrinsics(width: int, height: int) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) of the KITTI camera resized to ``width`` x ``height`` pixels.
+
+    Each axis scales on its own, as when KITTI frames are resized for training (1280 x 384 and
+    640 x 192 keep KITTI's aspect ratio within 1 %; other sizes get non-square pixels).
+    """
+    sx, sy = width / KITTI_SIZE[0], height / KITTI_SIZE[1]
+    fx, fy, cx, cy = KITTI_K
+    return fx * sx, fy * sy, cx * sx, cy * sy
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+def _cover(inside: np.ndarray, footprint: np.ndarray) -> np.ndarray:
+    """Pixel coverage of a region from the signed distance (m, + inside) to its edge."""
+    return np.clip(0.5 + inside / footprint, 0.0, 1.0)
+
+
+class Renderer:
+    """Renders a :class:`World` from camera poses at a fixed resolution."""
+
+    def __init__(self, world: World, width: int, height: int):
+        if int(width) < MIN_SIZE or int(height) < MIN_SIZE:
+            raise IngestError(
+                f"Renderer: image size {width}x{height} is too small (at least "
+                f"{MIN_SIZE}x{MIN_SIZE} pixels)"
+            )
+        self.world = world
+        self.width, self.height = int(width), int(height)
+        self.intrinsics = kitti_intrinsics(self.width, self.height)
+        fx, fy, cx, cy = self.intrinsics
+        self.K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        self.projection = np.hstack([self.K, np.zeros((3, 1))])  # K @ [I | 0]
+        u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))
+        self._rays = np.stack(
+            [(u.ravel() - cx) / fx, (v.ravel() - cy) / fy, np.ones(u.size)], axis=0
+        ).astype(np.float32)  # camera frame, z = 1
+        self._ray_norm = np.linalg.norm(self._rays, axis=0)
+        self._pixel_angle = 1.0 / np.sqrt(fx * fy)  # radians per pixel
+        r2 = ((u - cx) / cx) ** 2 + ((v - cy) / (0.5 * self.height)) ** 2
+        self._vignette = (1.0 - 0.06 * r2).astype(np.float32)[..., None]
+        # Skyline heights (rad) tabulated over azimuth: a sum of ~60 sines per pixel is slow.
+        az = np.linspace(-np.pi, np.pi, 8193)
+        self._hill_az = az
+        self._hill_top = [
+            np.sum(layer[:, 1:2] * np.sin(layer[:, 0:1] * az[None] + layer[:, 2:3]), axis=0)
+            for layer in world.hills
+        ]
+        lib = world.library
+        self._means = [[chain[-1].reshape(-1, 3).mean(0) for chain in tex] for tex in lib]
+
+    def render(self, pose: np.ndarray, frame_index: int | None = None) -> np.ndarray:
+        """The view from camera-to-world ``pose`` (4x4) as (H, W, 3) uint8 RGB.
+
+        With ``frame_index``, adds sensor noise drawn from (world seed, frame_index), so frames
+        stay reproducible; without, the image is a pure function of the pose.
+        """
+        pose = np.asarray(pose, dtype=np.float64)
+        R = pose[:3, :3]
+        road, pal = self.world.road, self.world.palette
+        cam = pose[:3, 3].copy()
+        # Lift the camera so the road under it is exactly 1.65 m below (see road.height_offset).
+        cam[1] -= road.height_offset(cam)
+        D = R.astype(np.float32) @ self._rays  # world-frame ray directions, camera z = 1
+        n = D.shape[1]
+        t_per = self._ray_norm  # metres of ray per unit of the z = 1 parameter
+        img = np.empty((n, 3), np.float32)
+
+        lam = np.full(n, np.inf)
+        down = D[1] > 1e-9
+        h0 = road.ground_height(cam[[0]], cam[[2]])[0]
+        lam[down] = (h0 - cam[1]) / D[1, down]
+        for _ in range(2):  # the ground is a height field: re-intersect at the height found
+            g = np.flatnonzero(down & (lam * t_per < GROUND_MAX_M))
+            hx = cam[0] + lam[g] * D[0, g]
+            hz = cam[2] + lam[g] * D[2, g]
+            lam[g] = np.maximum(road.ground_height(hx, hz) - cam[1], 0.05) / D[1, g]
+        dist = lam * t_per
+        ground = down & (dist < GROUND_MAX_M)
+        g, sky = np.flatnonzero(ground), np.flatnonzero(~ground)
+        img[g] = self._shade_ground(cam, D[:, g], dist[g], lam[g])
+        img[sky] = self._shade_sky(D[:, sky] / t_per[sky])
+        img = img.reshape(self.height, self.width, 3)
+
+        sun = pal.sun
+
+        def shade(normals):
+            return (0.62 + 0.5 * np.clip(normals @ sun, 0.0, None)).astype(np.float32)
+
+        draw_scenery(
+            img,
+            self.world.scenery,
+            self.world.library,
+            self._means,
+            R.T,
+            cam,
+            self.K,
+            shade,
+            self._fog,
+            pal.sky_horizon.astype(np.float32),
+        )
+        img = cv2.GaussianBlur(img, (3, 3), 0.5) * self._vignette
+        if frame_index is not None:
+            rng = np.random.default_rng([self.world.seed, int(frame_index), 0x6E6F6973])
+            img += SENSOR_NOISE * rng.standard_normal(img.shape, dtype=np.float32)
+        return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+    def _fog(self, dist: np.ndarray) -> np.ndarray:
+        """Fraction of haze at a distance (m): 0 near, exactly 1 at GROUND_MAX_M."""
+        f = self.world.palette.fog_m
+        return np.clip((1 - np.exp(-dist / f)) / (1 - np.exp(-GROUND_MAX_M / f)), 0, 1)
+
+    def _octave(self, k: int, x: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Noise octave k at world (x, z): rotated and offset per octave so they don't align."""
+        lam = OCTAVES_M[k]
+        a = 0.7 * k + 0.3
+        c, s = np.cos(a), np.sin(a)
+        u = np.mod((c * x - s * z) * (NOISE_PERIOD / lam) + 37.0 * k, NOISE_SIZE)
+        v = np.mod((s * x + c * z) * (NOISE_PERIOD / lam) + 91.0 * k, NOISE_SIZE)
+        return sample(self.world.octaves[k], u, v)
+
+    def _shade_ground(self, cam, D, dist, lam) -> np.ndarray:
+        world = self.world
+        road, pal = world.road, world.palette
+        x = cam[0] + lam * D[0]
+        z = cam[2] + lam * D[2]
+        # Footprint of a pixel on the ground (m): across the ray, and stretched along it.
+        fp_t = np.maximum(dist * self._pixel_angle, 1e-3)
+        cos_i = np.clip(D[1] / np.linalg.norm(D, axis=0), 0.02, 1.0)
+        fp_r = fp_t / cos_i
+        fp = np.sqrt(fp_t * fp_r)
+        noise = []
+        for k, lam_k in enumerate(OCTAVES_M):
+            w = np.clip(2.0 - 4.0 * fp / lam_k, 0.0, 1.0)  # fade before the octave aliases
+            live = w > 0
+            n = np.zeros_like(x, dtype=np.float32)
+            n[live] = self._octave(k, x[live], z[live]) * w[live]
+            noise.append(n)
+        n0, n1, n2, n3, n4 = noise
+
+        lat, s = road.locate(x, z)
+        alat = np.abs(lat)
+        half = road.half_width
+        mix = _smoothstep(0.5 + 0.45 * n0 + 0.25 * n1)[:, None]
+        soil = pal.grass * (1 - mix) + pal.dirt * mix
+        lum = 1.0 + 0.1 * n1 + 0.14 * n2 + 0.13 * n3 + 0.1 * n4
+        col = soil * lum[:, None]
+        near_road = alat < half + road.shoulder + 2.0
+        if np.any(near_road):
+            i = np.flatnonzero(near_road)
+            col[i] = self._shade_road(i, lat, alat, s, fp_t, fp_r, noise, col)
+        col = col.astype(np.float32)
+        fog = self._fog(dist)[:, None]
+        return col + fog * (pal.sky_horizon - col)
+
+    def _shade_road(self, i, lat, alat, s, fp_t, fp_r, noise, col):
+        road, pal = self.world.road, self.world.palette
+        half, lane = road.half_width, road.lane_width
+        n0, n1, n2, n3, n4 = (n[i] for n in noise)
+        lat, alat, s, fp_t, fp_r = lat[i], alat[i], s[i], fp_t[i], fp_r[i]
+        col = col[i]
+        # Gravel shoulder with a ragged grass edge.
+        shoulder = _cover(half + road.shoulder + 0.25 * n2 + 0.1 * n3 - alat, fp_t)[:, None]
+        grit = 1.0 + 0.08 * n2 + 0.15 * n3 + 0.2 * n4
+        col = col + shoulder * (pal.gravel * grit[:, None] - col)
+        # Asphalt: repair patches, fine grain, darker wheel tracks in both lanes.
+        tone = 1.0 + 0.05 * n1 + 0.05 * n2 + 0.06 * n3 + 0.08 * n4
+        tone = tone - 0.1 * _smoothstep(n0 - 1.1) + 0.05 * _smoothstep(-n0 - 1.2)
+        track = np.abs(np.abs(alat - 0.5 * lane) - 0.8)
+        tone = tone - 0.06 * np.clip(1.0 - track / 0.45, 0.0, 1.0)
+        asphalt = _cover(half - alat, fp_t)[:, None]
+        col = col + asphalt * (pal.asphalt * tone[:, None] - col)
+        # Markings: solid edge lines and a dashed centre line (3 m on, 6 m off), worn.
+        edge = _cover(0.075 - np.abs(alat - (half - 0.3)), fp_t)
+        ph = np.mod(s, 9.0)
+        dash = _cover(np.maximum(np.minimum(ph, 3.0 - ph), ph - 9.0), fp_r)
+        centre = _cover(0.06 - alat, fp_t) * dash
+        paint = (np.maximum(edge, centre) * np.clip(0.85 + 0.15 * n3 - 0.1 * n2, 0, 1))[:, None]
+        return col + paint * (pal.marking - col)
+
+    def _shade_sky(self, d: np.ndarray) -> np.ndarray:
+        """Sky colour of unit world directions d (3, n): gradient, clouds, skyline layers."""
+        world, pal = self.world, self.world.palette
+        el = np.arcsin(np.clip(-d[1], -1.0, 1.0))  # elevation, rad (y is down)
+        az = np.arctan2(d[0], d[2])
+        g = np.clip(el / 0.7, 0.0, 1.0) ** 0.6
+        col = pal.sky_horizon * (1 - g[:, None]) + pal.sky_zenith * g[:, None]
+        up = np.flatnonzero(el > 0.01)
+        if up.size:
+            # Clouds on a plane far above: direction-only, so they move with rotation alone.
+            q = d[:, up] / np.maximum(-d[1, up], 1e-3)
+            cov = sample(world.clouds, np.mod(q[0] * 30.0, 256), np.mod(q[2] * 30.0, 256))
+            fade = np.clip((el[up] - 0.01) / 0.12, 0.0, 1.0)
+            cloud = (_smoothstep(0.6 * (cov - 0.2)) * 0.85 * fade)[:, None]
+            col[up] += cloud * (np.array([0.96, 0.96, 0.97]) - col[up])
+        for table, colour in zip(self._hill_top, (pal.hills_far, pal.hills_near), strict=True):
+            top = np.interp(az, self._hill_az, table)
+            cov = _cover(top - el, np.full_like(el, self._pixel_angle))
+            base = np.clip(1.0 - el / np.maximum(top, 1e-3), 0.0, 1.0)  # hazier at the foot
+            tint = colour + 0.35 * base[:, None] * (pal.sky_horizon - colour)
+            col += cov[:, None] * (tint - col)
+        return col.astype(np.float32)

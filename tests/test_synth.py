@@ -1,0 +1,235 @@
+"""Tests of ingest.synth: car-like motion, the KITTI layout on disk, determinism, real images."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.trajectory_io import read_kitti_poses
+from ingest.errors import IngestError
+from ingest.kitti import open_sequence, read_image
+from ingest.synth import (
+    Renderer,
+    World,
+    generate_motion,
+    generate_sequence,
+    kitti_intrinsics,
+    load_pose_file,
+)
+from ingest.synth.road import CAMERA_HEIGHT
+
+SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+KITTI_04 = SHARED_DATA / "kitti_poses" / "04.txt"
+
+
+def _needs_kitti() -> None:
+    if not KITTI_04.is_file():
+        pytest.skip(f"{KITTI_04} is missing (KITTI ground-truth poses live in /work/shared/data)")
+
+
+@pytest.fixture(scope="module")
+def moving():
+    """A short generated drive, its world and a small renderer (built once: ~1 s)."""
+    poses = generate_motion(40, seed=3)
+    world = World.build(poses, seed=3)
+    return poses, world, Renderer(world, 128, 64)
+
+
+# --------------------------------------------------------------------------------------------------
+# Motion
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_generated_motion_is_car_like(seed):
+    poses = generate_motion(1500, seed=seed)
+    assert poses.shape == (1500, 4, 4) and poses.dtype == np.float64
+    np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-12)
+    R = poses[:, :3, :3]
+    np.testing.assert_allclose(
+        R.transpose(0, 2, 1) @ R, np.broadcast_to(np.eye(3), R.shape), atol=1e-9
+    )
+    assert np.allclose(poses[:, 1, 3], 0.0)  # drives in the x-z plane (y is down)
+    step = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    speed = step * 10.0
+    assert speed.max() <= 15.0 + 1e-6 and speed.mean() > 2.0
+    accel = np.diff(speed) * 10.0
+    assert np.abs(accel).max() < 4.0  # m/s^2: no teleporting, no instant stops
+    yaw = np.unwrap(np.arctan2(poses[:, 0, 2], poses[:, 2, 2]))
+    assert np.abs(np.diff(yaw) * 10.0).max() < 0.5  # rad/s
+    assert np.ptp(yaw) > 0.2  # it does turn
+    rel = np.linalg.inv(poses[:-1]) @ poses[1:]  # motion in the previous camera frame
+    moving = step > 0.05
+    assert np.all(rel[moving, 2, 3] > 0.9 * step[moving])  # mostly forward (+z)
+    tilt = np.degrees(np.arccos(np.clip(poses[:, 1, 1], -1, 1)))
+    assert tilt.max() < 2.0  # pitch and roll stay small
+
+
+def test_generated_motion_is_deterministic():
+    a, b, c = generate_motion(50, 7), generate_motion(50, 7), generate_motion(50, 8)
+    assert np.array_equal(a, b)
+    assert not np.allclose(a, c)
+
+
+def test_motion_rejects_bad_arguments():
+    with pytest.raises(IngestError):
+        generate_motion(0, seed=0)
+    with pytest.raises(IngestError):
+        generate_motion(10, seed=0, rate_hz=0.0)
+
+
+def test_pose_file_is_rebased_and_subsampled():
+    _needs_kitti()
+    raw = read_kitti_poses(KITTI_04)
+    got = load_pose_file(KITTI_04, num_frames=5, start=10, stride=3)
+    want = np.linalg.inv(raw[10])[None] @ raw[10:25:3]
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    np.testing.assert_allclose(got[0], np.eye(4), atol=1e-12)
+    with pytest.raises(IngestError, match="04.txt"):
+        load_pose_file(KITTI_04, num_frames=len(raw), start=1)
+
+
+# --------------------------------------------------------------------------------------------------
+# World and renderer
+
+
+def test_road_follows_the_path(moving):
+    poses, world, _ = moving
+    road = world.road
+    lat, _ = road.locate(poses[:, 0, 3], poses[:, 2, 3])
+    np.testing.assert_allclose(lat, road.lane_width / 2, atol=0.05)  # the right-hand lane
+    for p in poses[::10, :3, 3]:
+        ground = road.ground_height(p[[0]], p[[2]])[0] + road.height_offset(p)
+        assert ground - p[1] == pytest.approx(CAMERA_HEIGHT, abs=1e-3)
+
+
+def test_objects_stand_at_many_depths_off_the_road(moving):
+    _, world, _ = moving
+    sc, road = world.scenery, world.road
+    assert len(sc.radius) > 50
+    lat, _ = road.locate(sc.centre[:, 0], sc.centre[:, 2])
+    off = np.abs(lat) - road.half_width
+    assert np.all(off > 0)
+    assert off.min() < 4.0 and off.max() > 35.0
+
+
+def test_intrinsics_scale_kitti():
+    fx, fy, cx, cy = kitti_intrinsics(1241, 376)
+    assert (fx, fy, cx, cy) == pytest.approx((718.856, 718.856, 607.1928, 185.2157))
+    fx, fy, cx, cy = kitti_intrinsics(640, 192)
+    assert fx == pytest.approx(370.7, abs=0.1) and cy == pytest.approx(94.6, abs=0.1)
+
+
+def test_frames_look_like_a_road_scene(moving):
+    poses, _, renderer = moving
+    img = renderer.render(poses[0]).astype(np.float64)
+    assert img.shape == (64, 128, 3)
+    sky, ground = img[:8], img[-16:]
+    road = img[-12:, 48:80]  # the asphalt ahead of the car
+    assert sky.mean() > road.mean() + 20  # bright sky, dark asphalt
+    assert sky[..., 2].mean() > sky[..., 0].mean() + 10  # blue sky
+    assert ground.std() > 8  # texture on the ground, not a flat fill
+    # Not noise: neighbouring pixels agree far more than independent ones would.
+    g = img.mean(axis=2)
+    dx = np.abs(np.diff(g, axis=1)).mean()
+    shuffled = np.random.default_rng(0).permutation(g.ravel()).reshape(g.shape)
+    assert dx < 0.5 * np.abs(np.diff(shuffled, axis=1)).mean()
+
+
+def test_frames_move_with_the_camera(moving):
+    poses, _, renderer = moving
+    k = int(np.argmax(np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)))
+    a, b = (renderer.render(poses[i]).astype(np.int16) for i in (k, k + 1))
+    assert np.abs(a - b).mean() > 3.0  # a moving car sees a changing image
+    still = renderer.render(poses[k])
+    assert np.array_equal(still, renderer.render(poses[k]))  # no noise without a frame index
+    n1, n2 = (renderer.render(poses[k], frame_index=i).astype(np.int16) for i in (1, 2))
+    assert 0 < np.abs(n1 - n2).mean() < 2.0  # a parked car: only sensor noise changes
+
+
+def test_renderer_handles_any_size_and_rejects_tiny(moving):
+    poses, world, _ = moving
+    for w, h in ((16, 16), (64, 32), (97, 41)):
+        assert Renderer(world, w, h).render(poses[5]).shape == (h, w, 3)
+    with pytest.raises(IngestError):
+        Renderer(world, 8, 64)
+
+
+# --------------------------------------------------------------------------------------------------
+# Sequences on disk
+
+
+def test_sequence_layout_and_determinism(tmp_path):
+    kw = dict(num_frames=6, width=64, height=32, seed=5)
+    seq_dir = generate_sequence(tmp_path / "a", "00", **kw)
+    assert seq_dir == tmp_path / "a" / "sequences" / "00"
+    seq = open_sequence(tmp_path / "a", "00")
+    assert len(seq) == 6
+    np.testing.assert_allclose(seq.times_s, np.arange(6) / 10.0)
+    np.testing.assert_allclose(seq.poses, generate_motion(6, 5), atol=1e-9)
+    fx, fy, cx, cy = kitti_intrinsics(64, 32)
+    assert seq.intrinsics() == pytest.approx((fx, fy, cx, cy))
+    img = read_image(seq.image_paths[0])
+    assert img.shape == (32, 64, 3) and img.dtype == np.uint8
+
+    ticks = []
+    generate_sequence(tmp_path / "b", "00", progress=ticks.append, **kw)
+    assert ticks == [1, 2, 3, 4, 5, 6]
+    for p in seq.image_paths:
+        assert p.read_bytes() == (tmp_path / "b" / p.relative_to(tmp_path / "a")).read_bytes()
+    generate_sequence(tmp_path / "c", "00", **{**kw, "seed": 6})
+    other = tmp_path / "c" / "sequences" / "00" / "image_2" / "000000.png"
+    assert other.read_bytes() != seq.image_paths[0].read_bytes()
+
+
+def test_sequence_from_a_kitti_pose_file(tmp_path):
+    _needs_kitti()
+
+    class Bar:  # tqdm-like
+        n = 0
+
+        def update(self, k):
+            self.n += k
+
+    bar = Bar()
+    generate_sequence(
+        tmp_path,
+        "04",
+        num_frames=4,
+        width=64,
+        height=32,
+        pose_file=KITTI_04,
+        start=100,
+        stride=2,
+        progress=bar,
+    )
+    assert bar.n == 4
+    seq = open_sequence(tmp_path, "04")
+    raw = read_kitti_poses(KITTI_04)
+    want = np.linalg.inv(raw[100])[None] @ raw[100:108:2]
+    np.testing.assert_allclose(seq.poses, want, atol=1e-8)
+    assert len(seq.image_paths) == 4
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(num_frames=1), "num_frames"),
+        (dict(num_frames=5, width=8), "too small"),
+        (dict(num_frames=5, height=15), "too small"),
+        (dict(), "num_frames"),
+    ],
+)
+def test_sequence_rejects_bad_arguments(tmp_path, kwargs, match):
+    with pytest.raises(IngestError, match=match):
+        generate_sequence(tmp_path, "00", **kwargs)
+
+
+def test_sequence_rejects_a_short_pose_file(tmp_path):
+    _needs_kitti()
+    n = len(read_kitti_poses(KITTI_04))
+    with pytest.raises(IngestError, match="04.txt"):
+        generate_sequence(tmp_path, "04", num_frames=n, start=5, pose_file=KITTI_04)
+    with pytest.raises(IngestError, match="04.txt"):
+        generate_sequence(tmp_path, "04", num_frames=10, stride=0, pose_file=KITTI_04)
