@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import statistics
 import sys
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -13,21 +15,22 @@ OUT = ROOT / "bench-out"
 
 def synthetic_kitti(frames_per_seq: int, sequences: int, width: int, height: int) -> Path:
     """Render (once; cached under bench-out/) a KITTI-layout folder of synthetic sequences."""
-    from ingest.synth import generate_sequence
-
     root = OUT / f"kitti_{sequences}x{frames_per_seq}_{width}x{height}"
     done = root / ".complete"
     if not done.exists():
-        for i in range(sequences):
-            print(
-                f"rendering sequence {i:02d} ({frames_per_seq} frames, {width}x{height}) ...",
-                flush=True,
-            )
-            generate_sequence(
-                root, f"{i:02d}", num_frames=frames_per_seq, width=width, height=height, seed=i
-            )
+        print(f"rendering {sequences} x {frames_per_seq} frames at {width}x{height} (cached)")
+        jobs = [(root, f"{i:02d}", frames_per_seq, width, height, i) for i in range(sequences)]
+        with ProcessPoolExecutor(os.cpu_count()) as pool:
+            list(pool.map(_render, jobs))
         done.touch()
     return root
+
+
+def _render(job) -> None:
+    from ingest.synth import generate_sequence
+
+    root, name, n, width, height, seed = job
+    generate_sequence(root, name, num_frames=n, width=width, height=height, seed=seed)
 
 
 def median(values: list[float]) -> float:

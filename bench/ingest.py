@@ -45,7 +45,7 @@ def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--frames", type=int, default=1000, help="frames per sequence (3 sequences)")
+    p.add_argument("--frames", type=int, default=700, help="frames per sequence (3 sequences)")
     p.add_argument("--size", default="640x192")
     p.add_argument("--rounds", type=int, default=5)
     args = p.parse_args()

@@ -25,5 +25,13 @@ def pose_loss(pred: Tensor, target: Tensor, beta: float) -> tuple[Tensor, Tensor
 
 
 def normalise_frames(frames: Tensor) -> Tensor:
-    """uint8 frames [..., 3, H, W] -> float in [-0.5, 0.5], the model's expected input."""
-    return frames.to(torch.float32).div_(255.0).sub_(0.5)
+    """uint8 clips [B, T, H, W, 3] (as the clip dataset yields them) -> float [B, T, 3, H, W]
+    in [-0.5, 0.5], the model's input. The channel move is done here, in one pass with the
+    conversion, so loader workers only decode."""
+    if frames.dtype != torch.uint8 or frames.shape[-1] != 3:
+        raise ValueError(
+            f"expected uint8 frames [..., H, W, 3], got {frames.dtype} {tuple(frames.shape)}"
+        )
+    out = torch.empty(frames.movedim(-1, -3).shape, dtype=torch.float32, device=frames.device)
+    out.copy_(frames.movedim(-1, -3))
+    return out.div_(255.0).sub_(0.5)

@@ -98,7 +98,7 @@ def _run_synth(args) -> None:
         else [(f"{args.first_name + i:02d}", None) for i in range(args.sequences)]
     )
     for i, (name, pose_file) in enumerate(jobs):
-        with tqdm(desc=f"render {name}", unit="frame", disable=args.quiet) as bar:
+        with tqdm(desc=f"render {name}", unit="frame", disable=True if args.quiet else None) as bar:
             path = generate_sequence(
                 args.out,
                 name,

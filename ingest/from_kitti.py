@@ -84,7 +84,9 @@ def ingest_kitti(
     total = sum(len(s) for s in seqs)
     with (
         StoreWriter(out, frames_per_shard=frames_per_shard, replace=overwrite) as writer,
-        tqdm(total=total, unit="frame", desc="ingest kitti", disable=not progress) as bar,
+        tqdm(
+            total=total, unit="frame", desc="ingest kitti", disable=None if progress else True
+        ) as bar,
     ):
         for seq in seqs:
             report.bytes_read += _ingest_sequence(writer, seq, resize, encoding, bar)

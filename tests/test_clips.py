@@ -21,14 +21,14 @@ def store(tmp_path):
 def test_clip_targets_are_relative_poses(store):
     ds = ClipDataset(store, spec=ClipSpec(clip_length=5, clip_stride=4))
     item = ds.clip("a", 3, skip=2)
-    assert item["frames"].shape == (5, 3, 16, 32) and item["frames"].dtype == torch.uint8
+    assert item["frames"].shape == (5, 16, 32, 3) and item["frames"].dtype == torch.uint8
     assert item["poses"].shape == (4, 6)
     positions = [3, 5, 7, 9, 11]
     assert item["positions"].tolist() == positions
     expected = geometry.matrix_to_pose6(geometry.relative_poses(make_poses(30)[positions]))
     np.testing.assert_allclose(item["poses"].numpy(), expected, rtol=1e-6, atol=1e-7)
     images = make_images(30)
-    np.testing.assert_array_equal(item["frames"][2].numpy().transpose(1, 2, 0), images[7])
+    np.testing.assert_array_equal(item["frames"][2].numpy(), images[7])
 
 
 def test_clip_index_covers_sequences(store):
@@ -43,7 +43,7 @@ def test_clip_index_covers_sequences(store):
 def test_horizontal_flip(store):
     ds = ClipDataset(store, spec=ClipSpec(clip_length=4))
     plain, flipped = ds.clip("a", 2), ds.clip("a", 2, hflip=True)
-    torch.testing.assert_close(flipped["frames"], plain["frames"].flip(-1))
+    torch.testing.assert_close(flipped["frames"], plain["frames"].flip(-2))
     expected = geometry.mirror_x_pose6(plain["poses"].double().numpy())
     np.testing.assert_allclose(flipped["poses"].numpy(), expected, atol=1e-6)
     # a right turn becomes a left turn, forward stays forward

@@ -78,3 +78,12 @@ def test_short_training_lowers_the_loss(tmp_path):
 def test_cli_bad_store(tmp_path, capsys):
     assert main(["--store", str(tmp_path / "none"), "--run-dir", str(tmp_path / "r")]) == 1
     assert "no store here" in capsys.readouterr().err
+
+
+def test_normalise_frames_moves_channels():
+    from core.loss import normalise_frames
+
+    frames = torch.randint(0, 256, (2, 3, 4, 5, 3), dtype=torch.uint8)
+    out = normalise_frames(frames)
+    assert out.shape == (2, 3, 3, 4, 5) and out.is_contiguous()
+    torch.testing.assert_close(out, frames.permute(0, 1, 4, 2, 3).float() / 255 - 0.5)

@@ -58,7 +58,9 @@ class ClipSpec:
 class ClipDataset(Dataset):
     """Clips from the sequences of a store; item i is deterministic given (seed, epoch, i).
 
-    Each item is a dict: ``frames`` uint8 [T, 3, H, W] (RGB), ``poses`` float32 [T-1, 6],
+    Each item is a dict: ``frames`` uint8 [T, H, W, 3] (RGB, as decoded: the layout change to
+    the model's [T, 3, H, W] happens in ``core.loss.normalise_frames``, in the training process
+    or on the GPU, not in the loader workers), ``poses`` float32 [T-1, 6],
     ``sequence`` (str), ``positions`` int64 [T] (store positions, in clip order), ``skip``,
     ``hflip`` and ``tflip``.
     """
@@ -148,7 +150,7 @@ class ClipDataset(Dataset):
         if hflip:
             images = [img[:, ::-1] for img in images]
             rel = geometry.mirror_x(rel)
-        frames = np.stack(images).transpose(0, 3, 1, 2)
+        frames = np.stack(images)
         return {
             "frames": torch.from_numpy(np.ascontiguousarray(frames)),
             "poses": torch.from_numpy(geometry.matrix_to_pose6(rel).astype(np.float32)),
@@ -205,7 +207,7 @@ class ClipSampler(Sampler[int]):
 
 
 def collate_clips(items: list[dict]) -> dict:
-    """Stack a list of clip dicts into a batch (frames [B, T, 3, H, W], poses [B, T-1, 6])."""
+    """Stack a list of clip dicts into a batch (frames [B, T, H, W, 3], poses [B, T-1, 6])."""
     return {
         "frames": torch.stack([it["frames"] for it in items]),
         "poses": torch.stack([it["poses"] for it in items]),
