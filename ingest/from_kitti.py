@@ -119,15 +119,15 @@ def _ingest_sequence(writer, seq: KittiSequence, resize, encoding: str, bar) -> 
     passthrough = encoding == "png" and resize is None
     nbytes = 0
     for i, path in enumerate(seq.image_paths):
-        data, rgb = read_frame(path)
-        nbytes += data.size
+        data, rgb = read_frame(path, rgb=not passthrough)
+        nbytes += len(data)
         if rgb.shape[:2] != (height, width):
             raise IngestError(
                 f"{path}: image is {rgb.shape[1]}x{rgb.shape[0]}, the sequence's first frame is "
                 f"{width}x{height}; a sequence must have one resolution"
             )
         if passthrough:
-            blob = data.tobytes()
+            blob = data
         else:
             if resize is not None:
                 rgb = cv2.resize(rgb, (out_w, out_h), interpolation=cv2.INTER_AREA)

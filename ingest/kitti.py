@@ -123,16 +123,17 @@ def open_sequence(root: str | Path, name: str, camera: str = "image_2") -> Kitti
     return KittiSequence(name, image_paths, times, poses, calib[key], camera)
 
 
-def read_frame(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(the file's bytes as uint8, the decoded (H, W, 3) uint8 RGB image) of one frame."""
+def read_frame(path: Path, rgb: bool = True) -> tuple[bytes, np.ndarray]:
+    """(the file's bytes, the decoded (H, W, 3) uint8 image) of one frame: RGB, or
+    OpenCV's BGR with ``rgb=False`` (enough to prove the file decodes)."""
     try:
-        data = np.fromfile(path, dtype=np.uint8)
+        data = path.read_bytes()
     except OSError as exc:
         raise IngestError(f"{path}: cannot read image ({exc.strerror})") from None
-    bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     if bgr is None:
         raise IngestError(f"{path}: not a decodable image (empty, truncated or not a PNG)")
-    return data, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return data, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB) if rgb else bgr
 
 
 def read_image(path: Path) -> np.ndarray:

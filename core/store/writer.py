@@ -10,6 +10,8 @@ from __future__ import annotations
 import hashlib
 import os
 import shutil
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -143,6 +145,10 @@ class StoreWriter:
         self._sequence: str | None = None
         self._rows: dict[str, list] = _empty_rows()
         self._new_shards: list[ShardInfo] = []
+        # Shards are encoded, hashed, written and fsynced on one background thread (all of it
+        # releases the GIL) while the caller decodes the next frames; at most two shards wait.
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shard-writer")
+        self._pending: deque[Future] = deque()
 
     def __enter__(self) -> StoreWriter:
         return self
@@ -156,6 +162,11 @@ class StoreWriter:
     def abort(self) -> None:
         """Forget everything since the last commit: unlisted shards are deleted, the manifest
         (the last complete state of the store) is left as it was."""
+        while self._pending:
+            try:
+                self._new_shards.append(self._pending.popleft().result())
+            except Exception:  # noqa: BLE001 - aborting anyway; the original error propagates
+                pass
         for shard in self._new_shards:
             (self.root / shard.path).unlink(missing_ok=True)
         self._new_shards = []
@@ -209,6 +220,7 @@ class StoreWriter:
 
     def end_sequence(self) -> None:
         self._flush()
+        self._drain()
         name = self._sequence
         self._sequence = None
         if name is not None and not any(s.sequence == name for s in self._new_shards):
@@ -225,8 +237,16 @@ class StoreWriter:
 
     def _flush(self) -> None:
         if self._rows["frame"]:
-            self._new_shards.append(write_shard(self.root, self._sequence, self._rows))
+            while len(self._pending) >= 2:
+                self._new_shards.append(self._pending.popleft().result())
+            self._pending.append(
+                self._pool.submit(write_shard, self.root, self._sequence, self._rows)
+            )
             self._rows = _empty_rows()
+
+    def _drain(self) -> None:
+        while self._pending:
+            self._new_shards.append(self._pending.popleft().result())
 
 
 def _empty_rows() -> dict[str, list]:
