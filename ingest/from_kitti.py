@@ -1,4 +1,4 @@
-"""``ingest kitti``: a KITTI odometry folder -> clip store.
+"""``ingest kitti``: a KITTI odometry folder -> clip store, through the parallel ingest engine.
 
 PNG frames kept at their size are stored byte for byte (after a decode that proves they are
 readable); ``--resize`` or another ``--encoding`` decodes, resizes (area filter) and re-encodes.
@@ -6,44 +6,20 @@ readable); ``--resize`` or another ``--encoding`` decodes, resizes (area filter)
 
 from __future__ import annotations
 
-import time
-from dataclasses import dataclass, field
+import hashlib
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
-from tqdm import tqdm
 
-from core.store import SequenceMeta, StoreWriter
+from core.store import SequenceMeta
 from core.store.codec import encode_image
 from core.store.writer import DEFAULT_FRAMES_PER_SHARD
+from ingest.engine import IngestReport, SequencePlan, run_ingest
 from ingest.errors import IngestError
 from ingest.kitti import KittiSequence, list_sequences, open_sequence, read_frame
 
-
-@dataclass
-class IngestReport:
-    """What an ingest wrote: per-sequence frame counts and totals."""
-
-    store: str
-    frames: dict[str, int] = field(default_factory=dict)
-    with_poses: dict[str, bool] = field(default_factory=dict)
-    bytes_read: int = 0
-    seconds: float = 0.0
-
-    @property
-    def total_frames(self) -> int:
-        return sum(self.frames.values())
-
-    def summary(self) -> str:
-        rate = self.total_frames / self.seconds if self.seconds > 0 else float("nan")
-        seqs = ", ".join(
-            f"{k} ({n} frames{'' if self.with_poses[k] else ', no poses'})"
-            for k, n in self.frames.items()
-        )
-        return (
-            f"wrote {self.total_frames} frames of {len(self.frames)} sequence(s) to {self.store} "
-            f"in {self.seconds:.1f} s ({rate:.0f} frames/s): {seqs}"
-        )
+__all__ = ["IngestReport", "KittiSource", "ingest_kitti", "parse_size"]
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -57,6 +33,107 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
+@dataclass
+class KittiSource:
+    """Sequences of a KITTI odometry folder; picklable, so workers can read chunks of it."""
+
+    root: Path
+    names: list[str] | None = None
+    camera: str = "image_2"
+    resize: tuple[int, int] | None = None
+    encoding: str = "png"
+
+    def __post_init__(self):
+        self.root = Path(self.root).resolve()
+        self._seqs: dict[str, KittiSequence] = {}
+
+    def __getstate__(self):
+        return {k: v for k, v in self.__dict__.items() if k != "_seqs"}
+
+    def __setstate__(self, state):
+        self.__dict__.update(state)
+        self._seqs = {}
+
+    def _sequence(self, name: str) -> KittiSequence:
+        if name not in self._seqs:
+            self._seqs[name] = open_sequence(self.root, name, self.camera)
+        return self._seqs[name]
+
+    def plan(self) -> list[SequencePlan]:
+        available = list_sequences(self.root)
+        names = self.names or available
+        missing = [n for n in names if n not in available]
+        if missing:
+            raise IngestError(f"{self.root}: no sequence(s) {missing}; found {available}")
+        return [self._plan(self._sequence(n)) for n in names]
+
+    def _plan(self, seq: KittiSequence) -> SequencePlan:
+        _, first = read_frame(seq.image_paths[0], rgb=False)
+        height, width = first.shape[:2]
+        out_w, out_h = self.resize or (width, height)
+        fx, fy, cx, cy = seq.intrinsics()
+        sx, sy = out_w / width, out_h / height
+        meta = SequenceMeta(
+            source=str(self.root),
+            camera=seq.camera,
+            width=out_w,
+            height=out_h,
+            fx=fx * sx,
+            fy=fy * sy,
+            cx=(cx + 0.5) * sx - 0.5,  # scale pixel centres, not corners
+            cy=(cy + 0.5) * sy - 0.5,
+            extra={"format": "kitti-odometry", "source_size": [width, height]},
+        )
+        return SequencePlan(
+            name=seq.name,
+            meta=meta,
+            num_frames=len(seq),
+            source_key=self._fingerprint(seq, (width, height)),
+            frames_with_poses=0 if seq.poses is None else len(seq),
+        )
+
+    def _fingerprint(self, seq: KittiSequence, size) -> str:
+        """Input files (names, sizes, mtimes) + poses + times + the options shaping the output."""
+        h = hashlib.sha256()
+        h.update(
+            repr((str(self.root), seq.name, self.camera, self.resize, self.encoding, size)).encode()
+        )
+        for p in seq.image_paths:
+            st = p.stat()
+            h.update(f"{p.name}:{st.st_size}:{st.st_mtime_ns};".encode())
+        h.update(seq.times_s.tobytes())
+        if seq.poses is not None:
+            h.update(seq.poses.tobytes())
+        return h.hexdigest()
+
+    def read_chunk(self, sequence: str, first: int, last: int) -> dict[str, list]:
+        seq = self._sequence(sequence)
+        width, height = None, None
+        rows = {
+            k: [] for k in ("frame", "timestamp_ns", "image", "encoding", "width", "height", "pose")
+        }
+        passthrough = self.encoding == "png" and self.resize is None
+        for i in range(first, last + 1):
+            path = seq.image_paths[i]
+            data, img = read_frame(path, rgb=not passthrough)
+            if width is None:
+                height, width = img.shape[:2]
+            blob = data
+            if not passthrough:
+                if self.resize is not None:
+                    img = cv2.resize(img, self.resize, interpolation=cv2.INTER_AREA)
+                blob = encode_image(img, self.encoding)
+            h, w = img.shape[:2]
+            rows["frame"].append(i)
+            rows["timestamp_ns"].append(int(round(seq.times_s[i] * 1e9)))
+            rows["image"].append(blob)
+            rows["encoding"].append(self.encoding)
+            rows["width"].append(w)
+            rows["height"].append(h)
+            rows["pose"].append(None if seq.poses is None else seq.poses[i])
+        return rows
+
+
 def ingest_kitti(
     src: str | Path,
     out: str | Path,
@@ -67,80 +144,22 @@ def ingest_kitti(
     frames_per_shard: int = DEFAULT_FRAMES_PER_SHARD,
     overwrite: bool = False,
     progress: bool = True,
+    workers: int | None = 1,
+    ray_address: str | None = None,
 ) -> IngestReport:
     """Ingest sequences of a KITTI odometry folder into the store at ``out``.
 
     Every requested sequence is validated (frame, time and pose counts) before anything is
-    written; a failure part-way leaves the store as it was before the call.
+    written. Interrupted runs resume; see :mod:`ingest.engine`.
     """
-    available = list_sequences(src)
-    names = sequences or available
-    missing = [n for n in names if n not in available]
-    if missing:
-        raise IngestError(f"{src}: no sequence(s) {missing}; found {available}")
-    seqs = [open_sequence(src, n, camera) for n in names]
-    report = IngestReport(store=str(out))
-    t0 = time.perf_counter()
-    total = sum(len(s) for s in seqs)
-    with (
-        StoreWriter(out, frames_per_shard=frames_per_shard, replace=overwrite) as writer,
-        tqdm(
-            total=total, unit="frame", desc="ingest kitti", disable=None if progress else True
-        ) as bar,
-    ):
-        for seq in seqs:
-            report.bytes_read += _ingest_sequence(writer, seq, resize, encoding, bar)
-            report.frames[seq.name] = len(seq)
-            report.with_poses[seq.name] = seq.poses is not None
-    report.seconds = time.perf_counter() - t0
-    return report
-
-
-def _ingest_sequence(writer, seq: KittiSequence, resize, encoding: str, bar) -> int:
-    first = read_frame(seq.image_paths[0])[1]
-    height, width = first.shape[:2]
-    out_w, out_h = resize or (width, height)
-    fx, fy, cx, cy = seq.intrinsics()
-    sx, sy = out_w / width, out_h / height
-    writer.begin_sequence(
-        seq.name,
-        SequenceMeta(
-            source=str(seq.image_paths[0].parents[2].parent),
-            camera=seq.camera,
-            width=out_w,
-            height=out_h,
-            fx=fx * sx,
-            fy=fy * sy,
-            cx=(cx + 0.5) * sx - 0.5,  # pixel centres, not corners, scale
-            cy=(cy + 0.5) * sy - 0.5,
-            extra={"format": "kitti-odometry", "source_size": [width, height]},
-        ),
+    source = KittiSource(Path(src), sequences, camera, resize, encoding)
+    return run_ingest(
+        source,
+        out,
+        workers=workers,
+        ray_address=ray_address,
+        frames_per_shard=frames_per_shard,
+        overwrite=overwrite,
+        progress=progress,
+        desc="ingest kitti",
     )
-    passthrough = encoding == "png" and resize is None
-    nbytes = 0
-    for i, path in enumerate(seq.image_paths):
-        data, rgb = read_frame(path, rgb=not passthrough)
-        nbytes += len(data)
-        if rgb.shape[:2] != (height, width):
-            raise IngestError(
-                f"{path}: image is {rgb.shape[1]}x{rgb.shape[0]}, the sequence's first frame is "
-                f"{width}x{height}; a sequence must have one resolution"
-            )
-        if passthrough:
-            blob = data
-        else:
-            if resize is not None:
-                rgb = cv2.resize(rgb, (out_w, out_h), interpolation=cv2.INTER_AREA)
-            blob = encode_image(rgb, encoding)
-        writer.add_frame(
-            frame=i,
-            timestamp_ns=int(round(seq.times_s[i] * 1e9)),
-            image=blob,
-            encoding=encoding,
-            width=out_w,
-            height=out_h,
-            pose=None if seq.poses is None else seq.poses[i],
-        )
-        bar.update(1)
-    writer.end_sequence()
-    return nbytes

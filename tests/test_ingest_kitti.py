@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 from factories import make_images, make_kitti, make_poses
 
-from core.errors import PoseConvGRUError, PoseFileError
+from core.errors import PoseConvGRUError, PoseFileError, StoreError
 from core.store import ClipStore
 from ingest.cli import main
 from ingest.errors import IngestError
-from ingest.from_kitti import ingest_kitti
+from ingest.from_kitti import KittiSource, ingest_kitti
 
 
 def test_frames_and_poses_match_the_source(tmp_path):
@@ -91,10 +91,37 @@ def test_failure_leaves_an_existing_store_as_it_was(tmp_path):
     with pytest.raises(IngestError, match="000004.png"):
         ingest_kitti(src, tmp_path / "store", sequences=["01"], progress=False, frames_per_shard=2)
     assert (tmp_path / "store" / "manifest.json").read_bytes() == before
-    assert not (tmp_path / "store" / "shards" / "01").exists() or not list(
-        (tmp_path / "store" / "shards" / "01").iterdir()
-    )
     assert ClipStore.open(tmp_path / "store", verify=True).sequences == ["00"]
+
+
+def test_interrupted_ingest_resumes_without_redoing_shards(tmp_path, monkeypatch):
+    src = make_kitti(tmp_path / "kitti", {"00": 7})
+    whole = ingest_kitti(src, tmp_path / "whole", progress=False, frames_per_shard=2)
+    real = KittiSource.read_chunk
+
+    def crash_on_third_chunk(self, sequence, first, last):
+        if first == 4:
+            raise KeyboardInterrupt  # stands in for a kill at this moment
+        return real(self, sequence, first, last)
+
+    monkeypatch.setattr(KittiSource, "read_chunk", crash_on_third_chunk)
+    with pytest.raises(KeyboardInterrupt):
+        ingest_kitti(src, tmp_path / "store", progress=False, frames_per_shard=2)
+    with pytest.raises(StoreError, match="incomplete"):
+        ClipStore.open(tmp_path / "store")
+    monkeypatch.setattr(KittiSource, "read_chunk", real)
+    report = ingest_kitti(src, tmp_path / "store", progress=False, frames_per_shard=2)
+    assert (report.shards_reused, report.shards_written) == (2, 2) and whole.shards_written == 4
+    resumed, uninterrupted = (
+        ClipStore.open(tmp_path / "store", verify=True),
+        ClipStore.open(tmp_path / "whole"),
+    )
+    assert [s.sha256 for s in resumed.manifest.shards] == [
+        s.sha256 for s in uninterrupted.manifest.shards
+    ]
+    assert not (tmp_path / "store" / ".ingest").exists()
+    again = ingest_kitti(src, tmp_path / "store", progress=False, frames_per_shard=2)
+    assert again.skipped == ["00"] and "already ingested, nothing to do" in again.summary()
 
 
 def test_cli_prints_one_line_and_exits_1(tmp_path, capsys):

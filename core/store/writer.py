@@ -40,8 +40,13 @@ def check_sequence_name(name: str) -> None:
         )
 
 
-def write_shard(root: str | Path, sequence: str, rows: dict[str, list]) -> ShardInfo:
+def write_shard(
+    root: str | Path, sequence: str, rows: dict[str, list], span: tuple[int, int] | None = None
+) -> ShardInfo:
     """Write one shard of ``sequence`` and return its manifest entry.
+
+    The file is named for ``span`` (first, last) when given (a planned chunk, so a resumed
+    ingest finds it whatever frames it turned out to hold), else for its first and last frame.
 
     ``rows`` maps each column of :data:`SCHEMA` except ``sequence`` to a list with one value per
     frame: ``frame`` (strictly increasing ints), ``timestamp_ns``, ``image`` (bytes),
@@ -80,7 +85,8 @@ def write_shard(root: str | Path, sequence: str, rows: dict[str, list]) -> Shard
     with pa.ipc.new_file(sink, SCHEMA) as w:
         w.write_batch(batch)
     data = sink.getvalue()
-    rel = SHARD_TEMPLATE.format(sequence=sequence, first=frames[0], last=frames[-1])
+    first, last = span if span is not None else (frames[0], frames[-1])
+    rel = SHARD_TEMPLATE.format(sequence=sequence, first=first, last=last)
     final = Path(root) / rel
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = final.with_name(final.name + TMP_SUFFIX)
@@ -112,6 +118,35 @@ def _pose_row(pose, sequence: str, frame: int) -> list[float] | None:
             f"sequence {sequence} frame {frame}: a pose must be 12 finite numbers (3x4 [R|t])"
         )
     return arr.tolist()
+
+
+def shard_info_from_file(root: str | Path, rel: str, sequence: str) -> ShardInfo:
+    """Rebuild the manifest entry of a shard already on disk (a resumed ingest reuses it)."""
+    path = Path(root) / rel
+    data = path.read_bytes()
+    table = pa.ipc.open_file(pa.py_buffer(data)).read_all()
+    frames = table.column("frame").to_numpy()
+    return ShardInfo(
+        path=rel,
+        sequence=sequence,
+        first_frame=int(frames[0]),
+        last_frame=int(frames[-1]),
+        num_rows=table.num_rows,
+        num_bytes=len(data),
+        sha256=hashlib.sha256(data).hexdigest(),
+    )
+
+
+def commit_sequences(
+    root: str | Path, sequences: dict[str, SequenceMeta], shards: list[ShardInfo]
+) -> Manifest:
+    """Add (or replace) whole sequences in the store's manifest, atomically."""
+    root = Path(root)
+    manifest = load_existing(root)
+    manifest.shards = [s for s in manifest.shards if s.sequence not in sequences] + shards
+    manifest.sequences.update(sequences)
+    write_manifest(root, manifest)
+    return manifest
 
 
 def load_existing(root: Path) -> Manifest:

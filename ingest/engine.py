@@ -1,0 +1,308 @@
+"""The ingest engine: sources cut into chunks of frames, one shard per chunk, written by a pool.
+
+1. A *source* (KITTI folder, MCAP log) plans its sequences: name, metadata, frame count and a
+   ``source_key`` fingerprinting the input and the options that shape the output.
+2. Each sequence is cut into chunks of ``frames_per_shard`` frames; a worker reads, decodes and
+   encodes one chunk and writes it as a shard (temporary name, fsync, rename). Chunks of one
+   long log spread over every worker. Workers are local processes, or Ray tasks (``--ray``).
+3. When every chunk of a sequence is on disk, the manifest is committed with it.
+
+Resumable: the plan of each unfinished sequence is kept in ``STORE/.ingest/NAME.json``. A rerun
+with the same ``source_key`` reuses every shard already renamed into place (its checksum is
+recomputed from the file) and writes only the missing ones, so an interrupted ingest ends with
+the same content as an uninterrupted one. A sequence already committed with the same key is
+skipped and said so; with another key it is refused unless ``overwrite``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Protocol
+
+from tqdm import tqdm
+
+from core.errors import StoreError
+from core.store import SequenceMeta, ShardInfo
+from core.store.format import SHARD_DIR, SHARD_TEMPLATE
+from core.store.writer import (
+    DEFAULT_FRAMES_PER_SHARD,
+    commit_sequences,
+    load_existing,
+    shard_info_from_file,
+    write_shard,
+)
+from ingest.errors import IngestError
+
+PLAN_DIR = ".ingest"
+
+
+@dataclass(frozen=True)
+class SequencePlan:
+    """One sequence a source will write: ``num_frames`` source frames, indices 0..N-1."""
+
+    name: str
+    meta: SequenceMeta
+    num_frames: int
+    source_key: str
+    frames_with_poses: int = 0
+
+
+class Source(Protocol):
+    """What the engine needs of a source. Must pickle: workers receive it."""
+
+    def plan(self) -> list[SequencePlan]: ...
+
+    def read_chunk(self, sequence: str, first: int, last: int) -> dict[str, list]:
+        """Rows (write_shard's columns) for source frames first..last inclusive."""
+        ...
+
+
+@dataclass(frozen=True)
+class Chunk:
+    sequence: str
+    first: int
+    last: int
+
+    @property
+    def path(self) -> str:
+        return SHARD_TEMPLATE.format(sequence=self.sequence, first=self.first, last=self.last)
+
+
+@dataclass
+class IngestReport:
+    """What an ingest did: frames written per sequence, shards reused, sequences skipped."""
+
+    store: str
+    frames: dict[str, int] = field(default_factory=dict)
+    with_poses: dict[str, int] = field(default_factory=dict)
+    skipped: list[str] = field(default_factory=list)
+    shards_written: int = 0
+    shards_reused: int = 0
+    seconds: float = 0.0
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def total_frames(self) -> int:
+        return sum(self.frames.values())
+
+    def summary(self) -> str:
+        lines = []
+        if self.frames:
+            rate = self.total_frames / self.seconds if self.seconds > 0 else float("nan")
+            seqs = ", ".join(
+                f"{k} ({n} frames, {self.with_poses.get(k, 0)} with poses)"
+                for k, n in self.frames.items()
+            )
+            reused = (
+                f", {self.shards_reused} shard(s) reused from an interrupted run"
+                if self.shards_reused
+                else ""
+            )
+            lines.append(
+                f"wrote {self.total_frames} frames of {len(self.frames)} sequence(s) to "
+                f"{self.store} in {self.seconds:.1f} s ({rate:.0f} frames/s){reused}: {seqs}"
+            )
+        if self.skipped:
+            lines.append(
+                f"already ingested, nothing to do: {', '.join(self.skipped)} "
+                "(same source and options; --overwrite to redo)"
+            )
+        return "\n".join(lines + self.notes)
+
+
+def chunks_of(plan: SequencePlan, frames_per_shard: int) -> list[Chunk]:
+    return [
+        Chunk(plan.name, a, min(a + frames_per_shard, plan.num_frames) - 1)
+        for a in range(0, plan.num_frames, frames_per_shard)
+    ]
+
+
+def _run_chunk(source: Source, root: str, chunk: Chunk) -> ShardInfo | None:
+    rows = source.read_chunk(chunk.sequence, chunk.first, chunk.last)
+    if not rows["frame"]:
+        return None  # every frame of the chunk was undecodable (salvage); reported by the source
+    return write_shard(root, chunk.sequence, rows, span=(chunk.first, chunk.last))
+
+
+class _LocalPool:
+    """Chunks on local worker processes; at most 2 per worker in flight (bounded memory)."""
+
+    def __init__(self, workers: int):
+        self.workers = workers
+        # forkserver: workers start clean, without the parent's threads and open files
+        self.pool = (
+            ProcessPoolExecutor(workers, mp_context=get_context("forkserver"))
+            if workers > 1
+            else None
+        )
+
+    def map(
+        self, source: Source, root: str, chunks: list[Chunk]
+    ) -> Iterator[tuple[Chunk, ShardInfo | None]]:
+        if self.pool is None:
+            for c in chunks:
+                yield c, _run_chunk(source, root, c)
+            return
+        todo = iter(chunks)
+        running = {}
+        for c in todo:
+            running[self.pool.submit(_run_chunk, source, root, c)] = c
+            if len(running) >= 2 * self.workers:
+                break
+        while running:
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for fut in done:
+                c = running.pop(fut)
+                yield c, fut.result()
+                nxt = next(todo, None)
+                if nxt is not None:
+                    running[self.pool.submit(_run_chunk, source, root, nxt)] = nxt
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(cancel_futures=True)
+
+
+class _RayPool:
+    """The same chunks as Ray tasks on a cluster (``ray.init(address)``)."""
+
+    def __init__(self, address: str, workers: int):
+        import ray
+
+        self.ray = ray
+        if not ray.is_initialized():
+            ray.init(address=address, log_to_driver=False, configure_logging=False)
+        self.task = ray.remote(num_cpus=1)(_run_chunk)
+        self.limit = 2 * max(workers, int(ray.cluster_resources().get("CPU", 1)))
+
+    def map(
+        self, source: Source, root: str, chunks: list[Chunk]
+    ) -> Iterator[tuple[Chunk, ShardInfo | None]]:
+        ray = self.ray
+        src = ray.put(source)
+        todo = iter(chunks)
+        running = {}
+        for c in todo:
+            running[self.task.remote(src, root, c)] = c
+            if len(running) >= self.limit:
+                break
+        while running:
+            (ref,), _ = ray.wait(list(running), num_returns=1)
+            c = running.pop(ref)
+            yield c, ray.get(ref)
+            nxt = next(todo, None)
+            if nxt is not None:
+                running[self.task.remote(src, root, nxt)] = nxt
+
+    def close(self) -> None:
+        pass
+
+
+def run_ingest(
+    source: Source,
+    out: str | Path,
+    *,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    frames_per_shard: int = DEFAULT_FRAMES_PER_SHARD,
+    overwrite: bool = False,
+    progress: bool = True,
+    desc: str = "ingest",
+    on_sequence_done: Callable[[SequencePlan], None] | None = None,
+) -> IngestReport:
+    """Plan, write every missing shard, commit each sequence; see the module docstring."""
+    if frames_per_shard < 1:
+        raise IngestError(f"--frames-per-shard must be >= 1, got {frames_per_shard}")
+    root = Path(out)
+    root.mkdir(parents=True, exist_ok=True)
+    report = IngestReport(store=str(root))
+    t0 = time.perf_counter()
+    plans = source.plan()  # validates the whole input before anything is written
+    existing = load_existing(root)
+    todo = []
+    for plan in plans:
+        old = existing.sequences.get(plan.name)
+        if old is not None and not overwrite:
+            if old.extra.get("source_key") == plan.source_key:
+                report.skipped.append(plan.name)
+                continue
+            raise StoreError(
+                f"{root}: the store already holds sequence {plan.name} from another source or "
+                "with other options; choose another --sequence name or pass --overwrite"
+            )
+        todo.append(plan)
+    workers = workers or os.cpu_count() or 1
+    pool = _RayPool(ray_address, workers) if ray_address else _LocalPool(workers)
+    total = sum(p.num_frames for p in todo)
+    try:
+        with tqdm(total=total, unit="frame", desc=desc, disable=None if progress else True) as bar:
+            for plan in todo:
+                _ingest_sequence(source, root, plan, frames_per_shard, pool, bar, report)
+                if on_sequence_done:
+                    on_sequence_done(plan)
+    finally:
+        pool.close()
+    remove_plan_dir_if_empty(root)
+    report.seconds = time.perf_counter() - t0
+    return report
+
+
+def _ingest_sequence(source, root: Path, plan: SequencePlan, fps: int, pool, bar, report) -> None:
+    chunks = chunks_of(plan, fps)
+    plan_path = root / PLAN_DIR / f"{plan.name}.json"
+    record = {"source_key": plan.source_key, "frames_per_shard": fps, "num_frames": plan.num_frames}
+    reusable = plan_path.is_file() and json.loads(plan_path.read_text()) == record
+    if not reusable:
+        # Shards in this folder belong to no manifest (or to the sequence being replaced,
+        # which stays listed until the commit below, so the old store stays readable).
+        stale = root / SHARD_DIR / plan.name
+        listed = {s.path for s in load_existing(root).shards if s.sequence == plan.name}
+        for f in stale.glob("*") if stale.is_dir() else []:
+            if f"{SHARD_DIR}/{plan.name}/{f.name}" not in listed:
+                f.unlink()
+        plan_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = plan_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(record))
+        os.replace(tmp, plan_path)
+    shards: dict[Chunk, ShardInfo] = {}
+    missing = []
+    for c in chunks:
+        if reusable and (root / c.path).is_file():
+            shards[c] = shard_info_from_file(root, c.path, plan.name)
+            report.shards_reused += 1
+            bar.update(c.last - c.first + 1)
+        else:
+            missing.append(c)
+    for c, info in pool.map(source, str(root), missing):
+        if info is not None:
+            shards[c] = info
+            report.shards_written += 1
+        bar.update(c.last - c.first + 1)
+    if not shards:
+        raise IngestError(f"sequence {plan.name}: no frame could be read; nothing was written")
+    ordered = [shards[c] for c in chunks if c in shards]
+    meta = plan.meta
+    meta.extra = {**meta.extra, "source_key": plan.source_key}
+    manifest = commit_sequences(root, {plan.name: meta}, ordered)
+    plan_path.unlink(missing_ok=True)
+    # Files of a replaced sequence that the new manifest no longer lists.
+    listed = {s.path for s in manifest.shards}
+    for f in (root / SHARD_DIR / plan.name).glob("*"):
+        if f"{SHARD_DIR}/{plan.name}/{f.name}" not in listed:
+            f.unlink()
+    report.frames[plan.name] = sum(s.num_rows for s in ordered)
+    report.with_poses[plan.name] = plan.frames_with_poses
+
+
+def remove_plan_dir_if_empty(root: Path) -> None:
+    d = root / PLAN_DIR
+    if d.is_dir() and not any(d.iterdir()):
+        shutil.rmtree(d, ignore_errors=True)
