@@ -7,6 +7,7 @@ do), 2 a usage error, 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -17,7 +18,10 @@ examples:
   ingest synth --out demo-out/kitti --sequences 3 --frames 300 --size 320x96
   ingest synth --out synth/ --follow ../shared/data/kitti_poses/04.txt --size 640x192
   ingest kitti /data/kitti/odometry --out shards/ --sequences 00 01 02 08 09 --resize 640x192
-  ingest kitti /data/kitti/odometry --out shards/ --encoding jpeg
+  ingest kitti /data/kitti/odometry --out shards/ --encoding jpeg --workers 8
+  ingest kitti /data/kitti/odometry --out shards/ --ray auto      # chunks as Ray tasks
+  ingest inspect shards/
+  ingest verify shards/
 
 exit codes: 0 ok, 1 bad input (message names the file), 2 usage error, 130 interrupted
 """
@@ -39,10 +43,22 @@ def _add_kitti(sub) -> None:
     p.add_argument("--resize", help="store frames at WIDTHxHEIGHT, e.g. 640x192")
     p.add_argument("--encoding", choices=["png", "jpeg", "raw"], default="png")
     p.add_argument("--camera", default="image_2", help="camera folder (default image_2)")
-    p.add_argument("--frames-per-shard", type=int, default=256)
+    _add_engine_options(p)
+    p.set_defaults(run=_run_kitti)
+
+
+def _add_engine_options(p) -> None:
+    p.add_argument(
+        "--workers", type=int, default=os.cpu_count(), help="worker processes (default: all cores)"
+    )
+    p.add_argument(
+        "--ray", metavar="ADDRESS", help="run the chunks as Ray tasks on this cluster (e.g. auto)"
+    )
+    p.add_argument(
+        "--frames-per-shard", type=int, default=256, help="frames per shard = per work chunk"
+    )
     p.add_argument("--overwrite", action="store_true", help="replace sequences already stored")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(run=_run_kitti)
 
 
 def _run_kitti(args) -> None:
@@ -58,8 +74,51 @@ def _run_kitti(args) -> None:
         frames_per_shard=args.frames_per_shard,
         overwrite=args.overwrite,
         progress=not args.quiet,
+        workers=args.workers,
+        ray_address=args.ray,
     )
     print(report.summary())
+
+
+def _add_inspect(sub) -> None:
+    p = sub.add_parser(
+        "inspect",
+        help="summarise a store",
+        description="Print each sequence of a store: frames, duration, resolution, bytes, pose "
+        "coverage, speed and turn-rate statistics.",
+    )
+    p.add_argument("store", help="store path or pyarrow.fs URI")
+    p.add_argument("--json", action="store_true", help="one JSON object per sequence")
+    p.set_defaults(run=_run_inspect)
+
+
+def _run_inspect(args) -> None:
+    from ingest.inspect import inspect_store
+
+    print(inspect_store(args.store, as_json=args.json))
+
+
+def _add_verify(sub) -> None:
+    p = sub.add_parser(
+        "verify",
+        help="re-check every checksum of a store",
+        description="Re-hash every shard against the manifest (sha256) and read every shard. "
+        "Exit 0 when all match, 1 on any mismatch (the message lists them).",
+    )
+    p.add_argument("store", help="store path or pyarrow.fs URI")
+    p.set_defaults(run=_run_verify)
+
+
+def _run_verify(args) -> None:
+    from core.store import ClipStore
+
+    store = ClipStore.open(args.store, verify=True)
+    for seq in store.sequences:
+        store.frame_ids(seq)  # opens every shard: schema and row counts checked
+    n = len(store.manifest.shards)
+    print(
+        f"{args.store}: ok, {n} shard(s) of {len(store.sequences)} sequence(s) match the manifest"
+    )
 
 
 def _add_synth(sub) -> None:
@@ -131,6 +190,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_kitti(sub)
     _add_synth(sub)
+    _add_inspect(sub)
+    _add_verify(sub)
     return parser
 
 
