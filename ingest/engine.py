@@ -53,6 +53,7 @@ class SequencePlan:
     num_frames: int
     source_key: str
     frames_with_poses: int = 0
+    notes: tuple[str, ...] = ()  # what the report should say about this sequence
 
 
 class Source(Protocol):
@@ -125,11 +126,12 @@ def chunks_of(plan: SequencePlan, frames_per_shard: int) -> list[Chunk]:
     ]
 
 
-def _run_chunk(source: Source, root: str, chunk: Chunk) -> ShardInfo | None:
+def _run_chunk(source: Source, root: str, chunk: Chunk) -> tuple[ShardInfo | None, list[str]]:
     rows = source.read_chunk(chunk.sequence, chunk.first, chunk.last)
+    notes = rows.pop("notes", [])  # what a salvaging source skipped, for the report
     if not rows["frame"]:
-        return None  # every frame of the chunk was undecodable (salvage); reported by the source
-    return write_shard(root, chunk.sequence, rows, span=(chunk.first, chunk.last))
+        return None, notes  # every frame of the chunk was lost; the notes say why
+    return write_shard(root, chunk.sequence, rows, span=(chunk.first, chunk.last)), notes
 
 
 class _LocalPool:
@@ -146,7 +148,7 @@ class _LocalPool:
 
     def map(
         self, source: Source, root: str, chunks: list[Chunk]
-    ) -> Iterator[tuple[Chunk, ShardInfo | None]]:
+    ) -> Iterator[tuple[Chunk, tuple[ShardInfo | None, list[str]]]]:
         if self.pool is None:
             for c in chunks:
                 yield c, _run_chunk(source, root, c)
@@ -185,7 +187,7 @@ class _RayPool:
 
     def map(
         self, source: Source, root: str, chunks: list[Chunk]
-    ) -> Iterator[tuple[Chunk, ShardInfo | None]]:
+    ) -> Iterator[tuple[Chunk, tuple[ShardInfo | None, list[str]]]]:
         ray = self.ray
         src = ray.put(source)
         todo = iter(chunks)
@@ -281,7 +283,8 @@ def _ingest_sequence(source, root: Path, plan: SequencePlan, fps: int, pool, bar
             bar.update(c.last - c.first + 1)
         else:
             missing.append(c)
-    for c, info in pool.map(source, str(root), missing):
+    for c, (info, notes) in pool.map(source, str(root), missing):
+        report.notes += notes
         if info is not None:
             shards[c] = info
             report.shards_written += 1
@@ -300,6 +303,7 @@ def _ingest_sequence(source, root: Path, plan: SequencePlan, fps: int, pool, bar
             f.unlink()
     report.frames[plan.name] = sum(s.num_rows for s in ordered)
     report.with_poses[plan.name] = plan.frames_with_poses
+    report.notes += plan.notes
 
 
 def remove_plan_dir_if_empty(root: Path) -> None:
