@@ -20,6 +20,9 @@ examples:
   ingest kitti /data/kitti/odometry --out shards/ --sequences 00 01 02 08 09 --resize 640x192
   ingest kitti /data/kitti/odometry --out shards/ --encoding jpeg --workers 8
   ingest kitti /data/kitti/odometry --out shards/ --ray auto      # chunks as Ray tasks
+  ingest mcap drive.mcap --list-topics
+  ingest mcap drive.mcap --out shards/ --camera-topic /camera/image --pose-topic /odom
+  ingest mcap a.mcap b.mcap --out shards/ --poses gt.tum --salvage
   ingest inspect shards/
   ingest verify shards/
 
@@ -78,6 +81,96 @@ def _run_kitti(args) -> None:
         ray_address=args.ray,
     )
     print(report.summary())
+
+
+def _add_mcap(sub) -> None:
+    p = sub.add_parser(
+        "mcap",
+        help="MCAP camera logs -> store",
+        description="Ingest MCAP logs (foxglove protobuf or ROS 2 CDR images; poses from a pose "
+        "topic or a --poses file, interpolated to each frame) into a clip store, one sequence "
+        "per log. Frame timestamps are header stamps when present, else log times.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("logs", nargs="+", type=Path, help="MCAP file(s)")
+    p.add_argument("--out", type=Path, help="store directory to write or extend")
+    p.add_argument("--list-topics", action="store_true", help="list each log's topics and exit")
+    p.add_argument("--camera-topic", help="image topic (default: the only one)")
+    p.add_argument("--pose-topic", help="pose topic (PoseInFrame, PoseStamped, Odometry)")
+    p.add_argument(
+        "--poses", type=Path, help="external ground truth: TUM (timestamps) or KITTI file"
+    )
+    p.add_argument("--poses-format", choices=["tum", "kitti"], default="tum")
+    p.add_argument(
+        "--max-pose-gap",
+        type=float,
+        default=0.25,
+        metavar="SECONDS",
+        help="interpolate only between pose samples at most this far apart (default 0.25)",
+    )
+    p.add_argument("--sequence", help="sequence name (default: the log's file name)")
+    p.add_argument(
+        "--encoding",
+        choices=["auto", "png", "jpeg", "raw"],
+        default="auto",
+        help="auto: keep JPEG/PNG bytes, raw images as PNG",
+    )
+    p.add_argument("--resize", help="store frames at WIDTHxHEIGHT")
+    p.add_argument(
+        "--salvage",
+        action="store_true",
+        help="keep the frames around damage instead of failing; the report lists what was lost",
+    )
+    _add_engine_options(p)
+    p.set_defaults(run=_run_mcap)
+
+
+def _run_mcap(args) -> None:
+    from ingest.from_kitti import parse_size
+
+    if args.list_topics:
+        from ingest.mcap.reader import list_topics
+
+        for log in args.logs:
+            topics = list_topics(log)
+            print(f"{log}:")
+            for t in topics:
+                count = "?" if t.message_count is None else str(t.message_count)
+                print(
+                    f"  {t.topic:<32} {t.schema_name:<42} {t.message_encoding:<9} {count:>7} msgs  {t.role or ''}"
+                )
+        return
+    if args.out is None:
+        raise _usage("ingest mcap: --out is required (or --list-topics)")
+    from ingest.from_mcap import McapOptions, ingest_mcap
+
+    options = McapOptions(
+        camera_topic=args.camera_topic,
+        pose_topic=args.pose_topic,
+        poses_file=args.poses,
+        poses_format=args.poses_format,
+        max_pose_gap_s=args.max_pose_gap,
+        encoding=args.encoding,
+        resize=parse_size(args.resize) if args.resize else None,
+        salvage=args.salvage,
+    )
+    report = ingest_mcap(
+        args.logs,
+        args.out,
+        options,
+        sequence=args.sequence,
+        frames_per_shard=args.frames_per_shard,
+        overwrite=args.overwrite,
+        progress=not args.quiet,
+        workers=args.workers,
+        ray_address=args.ray,
+    )
+    print(report.summary())
+
+
+class _usage(Exception):  # noqa: N801 - reads as a verb at the raise
+    pass
 
 
 def _add_inspect(sub) -> None:
@@ -189,6 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_kitti(sub)
+    _add_mcap(sub)
     _add_synth(sub)
     _add_inspect(sub)
     _add_verify(sub)
@@ -202,6 +296,9 @@ def main(argv: list[str] | None = None) -> int:
     except PoseConvGRUError as exc:
         print(f"ingest {args.command}: error: {exc}", file=sys.stderr)
         return 1
+    except _usage as exc:
+        print(str(exc), file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"ingest {args.command}: interrupted", file=sys.stderr)
         return 130

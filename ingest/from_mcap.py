@@ -1,0 +1,228 @@
+"""``ingest mcap``: camera logs (MCAP) -> clip store, through the parallel ingest engine.
+
+One log = one sequence (named after the file; ``--sequence`` overrides for a single log).
+Frames are the camera topic's messages in log order (frame index = position in the log).
+Timestamps are the message header stamp when present and nonzero, else the log time.
+Poses come from a pose topic or a ``--poses`` file and are interpolated to each frame stamp
+(linear in translation, slerp in rotation); a frame whose bracketing pose samples are more than
+``max_pose_gap_s`` apart, or that lies outside the poses' time range, gets no pose, and the
+report says how many. A log without poses is still ingested (for inference).
+
+Compressed images (JPEG/PNG) are stored byte for byte with ``--encoding auto`` (the default),
+after a decode that proves them readable; raw images are stored as PNG.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from core.store import SequenceMeta
+from core.store.codec import encode_image
+from core.store.writer import DEFAULT_FRAMES_PER_SHARD
+from ingest.engine import IngestReport, SequencePlan, run_ingest
+from ingest.errors import IngestError
+from ingest.mcap.reader import (
+    CameraLog,
+    associate_poses,
+    poses_from_file,
+    read_frames,
+    scan_camera_log,
+)
+
+
+def sequence_name_for(path: Path) -> str:
+    """A store-safe sequence name from a log's file name."""
+    name = re.sub(r"[^A-Za-z0-9._-]", "_", path.stem).lstrip("._-") or "log"
+    return name[:128]
+
+
+@dataclass
+class McapOptions:
+    camera_topic: str | None = None
+    pose_topic: str | None = None
+    poses_file: Path | None = None
+    poses_format: str = "tum"
+    max_pose_gap_s: float = 0.25
+    encoding: str = "auto"
+    resize: tuple[int, int] | None = None
+    salvage: bool = False
+
+
+@dataclass
+class McapSource:
+    """Logs to ingest; after :meth:`plan`, it carries each log's scan for the workers."""
+
+    paths: list[Path]
+    options: McapOptions = field(default_factory=McapOptions)
+    sequence: str | None = None
+    logs: dict[str, CameraLog] = field(default_factory=dict)
+    poses: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def plan(self) -> list[SequencePlan]:
+        if self.sequence and len(self.paths) > 1:
+            raise IngestError("--sequence names one sequence; give one log, or drop --sequence")
+        names = [self.sequence or sequence_name_for(Path(p)) for p in self.paths]
+        dupes = sorted({n for n in names if names.count(n) > 1})
+        if dupes:
+            raise IngestError(f"several logs would become sequence(s) {dupes}; rename the files")
+        return [self._plan(Path(p), n) for p, n in zip(self.paths, names, strict=True)]
+
+    def _plan(self, path: Path, name: str) -> SequencePlan:
+        o = self.options
+        if not path.is_file():
+            raise IngestError(f"{path}: no such file")
+        log = scan_camera_log(
+            path, camera_topic=o.camera_topic, pose_topic=o.pose_topic, salvage=o.salvage
+        )
+        n = len(log.log_times_ns)
+        if n == 0:
+            raise IngestError(f"{path}: camera topic {log.camera_topic} has no messages")
+        notes = [f"{name}: {d}" for d in log.damage]
+        gap = int(o.max_pose_gap_s * 1e9)
+        if o.poses_file is not None:
+            poses, stats = poses_from_file(
+                o.poses_file, log.stamps_ns, fmt=o.poses_format, max_gap_ns=gap
+            )
+        elif log.pose_topic is not None and len(log.pose_times_ns):
+            poses, stats = associate_poses(log.stamps_ns, log.pose_times_ns, log.poses, gap)
+        else:
+            poses, stats = np.full((n, 4, 4), np.nan), None
+            notes.append(f"{name}: no pose topic and no --poses file: stored without poses")
+        with_pose = int(np.isfinite(poses).all(axis=(1, 2)).sum())
+        if stats is not None and with_pose < n:
+            notes.append(
+                f"{name}: {n - with_pose} of {n} frames have no pose (outside the poses' time "
+                f"range, or bracketing samples more than {o.max_pose_gap_s} s apart): {stats}"
+            )
+        self.logs[name], self.poses[name] = log, poses
+        width, height = self._size(log)
+        fx = fy = cx = cy = None
+        if log.intrinsics is not None:
+            fx, fy, cx, cy = log.intrinsics
+            cw, ch = log.calibration_size or (width, height)
+            if o.resize is not None or (cw, ch) != (width, height):
+                sx, sy = (
+                    (o.resize or (width, height))[0] / cw,
+                    (o.resize or (width, height))[1] / ch,
+                )
+                fx, fy, cx, cy = fx * sx, fy * sy, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5
+        out_w, out_h = o.resize or (width, height)
+        meta = SequenceMeta(
+            source=str(path.resolve()),
+            camera=log.camera_topic,
+            width=out_w,
+            height=out_h,
+            fx=fx,
+            fy=fy,
+            cx=cx,
+            cy=cy,
+            extra={"format": "mcap", "schema": log.schema_name, "pose_topic": log.pose_topic},
+        )
+        return SequencePlan(name, meta, n, self._fingerprint(path, name), with_pose, tuple(notes))
+
+    def _size(self, log: CameraLog) -> tuple[int, int]:
+        for payload in read_frames(log, 0, len(log.log_times_ns) - 1, salvage=True):
+            if payload.rgb is not None:
+                return payload.rgb.shape[1], payload.rgb.shape[0]
+        raise IngestError(f"{log.path}: no image of {log.camera_topic} decodes")
+
+    def _fingerprint(self, path: Path, name: str) -> str:
+        st = path.stat()
+        h = hashlib.sha256()
+        with open(path, "rb") as f:
+            h.update(f.read(1 << 20))
+            f.seek(max(0, st.st_size - (1 << 20)))
+            h.update(f.read())
+        o = self.options
+        h.update(
+            repr(
+                (
+                    name,
+                    st.st_size,
+                    st.st_mtime_ns,
+                    o.camera_topic,
+                    o.pose_topic,
+                    str(o.poses_file),
+                    o.poses_format,
+                    o.max_pose_gap_s,
+                    o.encoding,
+                    o.resize,
+                    o.salvage,
+                )
+            ).encode()
+        )
+        if o.poses_file is not None:
+            h.update(Path(o.poses_file).read_bytes())
+        return h.hexdigest()
+
+    def read_chunk(self, sequence: str, first: int, last: int) -> dict[str, list]:
+        log, poses, o = self.logs[sequence], self.poses[sequence], self.options
+        rows = {
+            k: [] for k in ("frame", "timestamp_ns", "image", "encoding", "width", "height", "pose")
+        }
+        rows["notes"] = []
+        seen = set()
+        for p in read_frames(log, first, last, salvage=o.salvage):
+            seen.add(p.index)
+            if p.rgb is None:
+                if not o.salvage:
+                    raise IngestError(
+                        f"{log.path}: {p.error}; re-run with --salvage to skip such frames"
+                    )
+                rows["notes"].append(f"{sequence}: frame {p.index} skipped: {p.error}")
+                continue
+            img = p.rgb
+            if o.resize is not None:
+                img = cv2.resize(img, o.resize, interpolation=cv2.INTER_AREA)
+            if o.encoding == "auto" and o.resize is None and p.encoded is not None:
+                blob, enc = p.encoded, p.encoded_format
+            else:
+                enc = "png" if o.encoding == "auto" else o.encoding
+                blob = encode_image(img, enc)
+            pose = poses[p.index]
+            rows["frame"].append(p.index)
+            rows["timestamp_ns"].append(int(p.stamp_ns))
+            rows["image"].append(blob)
+            rows["encoding"].append(enc)
+            rows["width"].append(img.shape[1])
+            rows["height"].append(img.shape[0])
+            rows["pose"].append(pose if np.isfinite(pose).all() else None)
+        lost = sorted(set(range(first, last + 1)) - seen)
+        if lost:
+            if not o.salvage:
+                raise IngestError(f"{log.path}: frames {lost[0]}..{lost[-1]} could not be read")
+            rows["notes"].append(
+                f"{sequence}: {len(lost)} frame(s) lost to damage in {first}..{last}"
+            )
+        return rows
+
+
+def ingest_mcap(
+    logs: list[str | Path],
+    out: str | Path,
+    options: McapOptions | None = None,
+    sequence: str | None = None,
+    frames_per_shard: int = DEFAULT_FRAMES_PER_SHARD,
+    overwrite: bool = False,
+    progress: bool = True,
+    workers: int | None = 1,
+    ray_address: str | None = None,
+) -> IngestReport:
+    """Ingest MCAP camera logs into the store at ``out`` (one sequence per log)."""
+    source = McapSource([Path(p) for p in logs], options or McapOptions(), sequence)
+    return run_ingest(
+        source,
+        out,
+        workers=workers,
+        ray_address=ray_address,
+        frames_per_shard=frames_per_shard,
+        overwrite=overwrite,
+        progress=progress,
+        desc="ingest mcap",
+    )
