@@ -1,13 +1,13 @@
-"""``ingest kitti`` frames/s against a bare read + decode (+ encode) loop over the same files.
+"""Ingest throughput against bare loops over the same inputs, and scaling with workers.
 
-Two cases, each measured alternately with its own baseline in the same run (medians):
+For each source (a KITTI folder; one MCAP log of the same frames, JPEG CompressedImage):
 
-- png passthrough (the default): ingest reads each PNG, decodes it once to prove it is readable
-  and stores the original bytes. Baseline: read the file + cv2.imdecode.
-- jpeg re-encode: ingest reads, decodes and re-encodes as JPEG. Baseline: read + imdecode +
-  imencode(.jpg).
+- 1 worker vs a bare single-process loop doing the same decode work (read + decode, and for
+  re-encoding also encode). Target >= 85 %.
+- 2 workers vs 1 worker on this 2-core machine. Target >= 1.7x.
 
-Target: ingest >= 85 % of its baseline. ``python bench/ingest.py [--frames 500] [--rounds 5]``
+Rounds alternate between the contenders; medians are reported.
+``python bench/ingest.py [--frames 700] [--rounds 5]``
 """
 
 from __future__ import annotations
@@ -23,22 +23,37 @@ import numpy as np
 from ingest.from_kitti import ingest_kitti
 
 
-def bare(paths, encode: bool) -> float:
+def bare_kitti(paths, encode: bool) -> float:
     t0 = time.perf_counter()
     for p in paths:
-        data = np.fromfile(p, dtype=np.uint8)
-        bgr = cv2.imdecode(data, cv2.IMREAD_COLOR)
+        bgr = cv2.imdecode(np.fromfile(p, dtype=np.uint8), cv2.IMREAD_COLOR)
         if encode:
             cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, 95])
     return time.perf_counter() - t0
 
 
-def run_ingest(src, encoding: str) -> float:
+def timed(fn) -> float:
     out = common.OUT / "ingest_bench_store"
     shutil.rmtree(out, ignore_errors=True)
     t0 = time.perf_counter()
-    ingest_kitti(src, out, encoding=encoding, progress=False)
+    fn(out)
     return time.perf_counter() - t0
+
+
+def bench(label, n, rounds, contenders) -> list[list[str]]:
+    times = {k: [] for k in contenders}
+    for r in range(rounds):
+        for k, fn in contenders.items():
+            times[k].append(fn())
+        print(
+            f"{label} round {r}: " + ", ".join(f"{k} {n / v[-1]:.0f}/s" for k, v in times.items()),
+            flush=True,
+        )
+    med = {k: common.median(v) for k, v in times.items()}
+    base, one, two = med["bare"], med["1 worker"], med.get("2 workers")
+    rows = [[label, f"{n / base:.0f}", f"{n / one:.0f}", f"{base / one:.2f}"]]
+    rows[0] += [f"{n / two:.0f}", f"{one / two:.2f}"] if two else ["-", "-"]
+    return rows
 
 
 def main() -> None:
@@ -48,33 +63,64 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=700, help="frames per sequence (3 sequences)")
     p.add_argument("--size", default="640x192")
     p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--only", choices=["kitti", "mcap"])
     args = p.parse_args()
     w, h = (int(v) for v in args.size.split("x"))
     src = common.synthetic_kitti(args.frames, 3, w, h)
     paths = sorted(src.glob("sequences/*/image_2/*.png"))
     n = len(paths)
-    rows = [["case", "bare frames/s", "ingest frames/s", "ratio"]]
-    for encoding, encode in (("png", False), ("jpeg", True)):
-        ing, base = [], []
-        for r in range(args.rounds):
-            base.append(bare(paths, encode))
-            ing.append(run_ingest(src, encoding))
-            print(
-                f"{encoding} round {r}: bare {n / base[-1]:.0f}/s, ingest {n / ing[-1]:.0f}/s",
-                flush=True,
-            )
-        b, i = common.median(base), common.median(ing)
-        rows.append(
-            [
-                f"{encoding} ({'re-encode' if encode else 'passthrough'})",
-                f"{n / b:.0f}",
-                f"{n / i:.0f}",
-                f"{b / i:.2f}",
-            ]
-        )
+    rows = [
+        ["case", "bare frames/s", "1 worker frames/s", "ratio", "2 workers frames/s", "2w / 1w"]
+    ]
+    if args.only in (None, "kitti"):
+        for encoding in ("png", "jpeg"):
+            enc = encoding == "jpeg"
+            rows += bench(
+                f"kitti {encoding} ({'re-encode' if enc else 'passthrough'})", n, args.rounds,
+                {
+                    "bare": lambda enc=enc: bare_kitti(paths, enc),
+                    "1 worker": lambda e=encoding: timed(lambda o: ingest_kitti(src, o, encoding=e, progress=False, workers=1)),
+                    "2 workers": lambda e=encoding: timed(lambda o: ingest_kitti(src, o, encoding=e, progress=False, workers=2)),
+                },
+            )  # fmt: skip
+    if args.only in (None, "mcap"):
+        rows += bench_mcap(src, args.rounds)
     print()
-    print(f"{n} frames {w}x{h}, one process; medians of {args.rounds} rounds")
+    print(f"{n} frames {w}x{h}; medians of {args.rounds} rounds")
     print(common.table(rows))
+
+
+def bench_mcap(src, rounds) -> list[list[str]]:
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    from ingest.from_mcap import McapOptions, ingest_mcap
+
+    log = common.synthetic_mcap(src)
+
+    def bare(encode: bool) -> float:
+        t0 = time.perf_counter()
+        with open(log, "rb") as f:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _, _, _, msg in reader.iter_decoded_messages(topics=["/camera/image"]):
+                bgr = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR)
+                if encode:
+                    cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+        return time.perf_counter() - t0
+
+    n = sum(1 for _ in open(src / "sequences" / "00" / "times.txt"))
+    rows = []
+    for encoding in ("auto", "png"):
+        enc = encoding == "png"
+        rows += bench(
+            f"mcap jpeg {'-> png' if enc else 'passthrough'}", n, rounds,
+            {
+                "bare": lambda enc=enc: bare(enc),
+                "1 worker": lambda e=encoding: timed(lambda o: ingest_mcap([log], o, McapOptions(encoding=e), progress=False, workers=1)),
+                "2 workers": lambda e=encoding: timed(lambda o: ingest_mcap([log], o, McapOptions(encoding=e), progress=False, workers=2)),
+            },
+        )  # fmt: skip
+    return rows
 
 
 if __name__ == "__main__":

@@ -45,10 +45,22 @@ non-finite values. Functions that rely on ``R`` being a rotation (:func:`invert`
 from __future__ import annotations
 
 import numpy as np
-import torch
 from scipy.spatial.transform import Rotation, Slerp
 
 from core.errors import GeometryError
+
+
+class _LazyTorch:
+    """torch, imported on first use: ingest workers use the numpy half of this module only and
+    should not pay torch's import (seconds) in every new process."""
+
+    def __getattr__(self, name):
+        import torch as _torch
+
+        return getattr(_torch, name)
+
+
+torch = _LazyTorch()
 
 __all__ = [
     "INPUT_TOLERANCE",

@@ -21,7 +21,7 @@ import os
 import shutil
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -35,6 +35,7 @@ from core.store.format import SHARD_DIR, SHARD_TEMPLATE
 from core.store.writer import (
     DEFAULT_FRAMES_PER_SHARD,
     commit_sequences,
+    finish_shard,
     load_existing,
     shard_info_from_file,
     write_shard,
@@ -131,7 +132,9 @@ def _run_chunk(source: Source, root: str, chunk: Chunk) -> tuple[ShardInfo | Non
     notes = rows.pop("notes", [])  # what a salvaging source skipped, for the report
     if not rows["frame"]:
         return None, notes  # every frame of the chunk was lost; the notes say why
-    return write_shard(root, chunk.sequence, rows, span=(chunk.first, chunk.last)), notes
+    # Unfinished (temporary name, no fsync): the engine waits for the disk on its own thread.
+    info = write_shard(root, chunk.sequence, rows, span=(chunk.first, chunk.last), finish=False)
+    return info, notes
 
 
 class _LocalPool:
@@ -246,10 +249,9 @@ def run_ingest(
     total = sum(p.num_frames for p in todo)
     try:
         with tqdm(total=total, unit="frame", desc=desc, disable=None if progress else True) as bar:
-            for plan in todo:
-                _ingest_sequence(source, root, plan, frames_per_shard, pool, bar, report)
-                if on_sequence_done:
-                    on_sequence_done(plan)
+            _ingest_sequences(
+                source, root, todo, frames_per_shard, pool, bar, report, on_sequence_done
+            )
     finally:
         pool.close()
     remove_plan_dir_if_empty(root)
@@ -257,45 +259,73 @@ def run_ingest(
     return report
 
 
-def _ingest_sequence(source, root: Path, plan: SequencePlan, fps: int, pool, bar, report) -> None:
-    chunks = chunks_of(plan, fps)
+def _prepare(root: Path, plan: SequencePlan, fps: int) -> bool:
+    """Write the sequence's plan file; True when an interrupted run's shards can be reused."""
     plan_path = root / PLAN_DIR / f"{plan.name}.json"
     record = {"source_key": plan.source_key, "frames_per_shard": fps, "num_frames": plan.num_frames}
-    reusable = plan_path.is_file() and json.loads(plan_path.read_text()) == record
-    if not reusable:
-        # Shards in this folder belong to no manifest (or to the sequence being replaced,
-        # which stays listed until the commit below, so the old store stays readable).
-        stale = root / SHARD_DIR / plan.name
-        listed = {s.path for s in load_existing(root).shards if s.sequence == plan.name}
-        for f in stale.glob("*") if stale.is_dir() else []:
-            if f"{SHARD_DIR}/{plan.name}/{f.name}" not in listed:
-                f.unlink()
-        plan_path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = plan_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(record))
-        os.replace(tmp, plan_path)
-    shards: dict[Chunk, ShardInfo] = {}
+    if plan_path.is_file() and json.loads(plan_path.read_text()) == record:
+        return True
+    # Shards in this folder belong to no manifest (or to the sequence being replaced, which
+    # stays listed until its commit, so the old store stays readable meanwhile).
+    folder = root / SHARD_DIR / plan.name
+    listed = {s.path for s in load_existing(root).shards if s.sequence == plan.name}
+    for f in folder.glob("*") if folder.is_dir() else []:
+        if f"{SHARD_DIR}/{plan.name}/{f.name}" not in listed:
+            f.unlink()
+    plan_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = plan_path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(record))
+    os.replace(tmp, plan_path)
+    return False
+
+
+def _ingest_sequences(source, root: Path, plans, fps: int, pool, bar, report, on_done) -> None:
+    """All sequences' missing chunks go through one pool (so short sequences and the tail of
+    a long one keep every worker busy); each sequence is committed when its last chunk lands."""
+    chunks = {p.name: chunks_of(p, fps) for p in plans}
+    shards: dict[str, dict[Chunk, ShardInfo]] = {p.name: {} for p in plans}
+    outstanding = {p.name: 0 for p in plans}
     missing = []
-    for c in chunks:
-        if reusable and (root / c.path).is_file():
-            shards[c] = shard_info_from_file(root, c.path, plan.name)
-            report.shards_reused += 1
+    for plan in plans:
+        reusable = _prepare(root, plan, fps)
+        for c in chunks[plan.name]:
+            info = _reusable_shard(root, c, plan.name) if reusable else None
+            if info is not None:
+                shards[plan.name][c] = info
+                report.shards_reused += 1
+                bar.update(c.last - c.first + 1)
+            else:
+                missing.append(c)
+                outstanding[plan.name] += 1
+    by_name = {p.name: p for p in plans}
+    for plan in plans:
+        if outstanding[plan.name] == 0:
+            _commit(root, plan, chunks[plan.name], shards[plan.name], report, on_done)
+    with ThreadPoolExecutor(1, thread_name_prefix="fsync") as finisher:
+        finishing: dict[str, list] = {p.name: [] for p in plans}
+        for c, (info, notes) in pool.map(source, str(root), missing):
+            report.notes += notes
+            if info is not None:
+                finishing[c.sequence].append(finisher.submit(finish_shard, root, info))
+                shards[c.sequence][c] = info
+                report.shards_written += 1
             bar.update(c.last - c.first + 1)
-        else:
-            missing.append(c)
-    for c, (info, notes) in pool.map(source, str(root), missing):
-        report.notes += notes
-        if info is not None:
-            shards[c] = info
-            report.shards_written += 1
-        bar.update(c.last - c.first + 1)
+            outstanding[c.sequence] -= 1
+            if outstanding[c.sequence] == 0:
+                for f in finishing[c.sequence]:
+                    f.result()  # every shard durable and renamed before the manifest lists it
+                plan = by_name[c.sequence]
+                _commit(root, plan, chunks[plan.name], shards[plan.name], report, on_done)
+
+
+def _commit(root: Path, plan: SequencePlan, chunks, shards, report, on_done) -> None:
     if not shards:
         raise IngestError(f"sequence {plan.name}: no frame could be read; nothing was written")
     ordered = [shards[c] for c in chunks if c in shards]
     meta = plan.meta
     meta.extra = {**meta.extra, "source_key": plan.source_key}
     manifest = commit_sequences(root, {plan.name: meta}, ordered)
-    plan_path.unlink(missing_ok=True)
+    (root / PLAN_DIR / f"{plan.name}.json").unlink(missing_ok=True)
     # Files of a replaced sequence that the new manifest no longer lists.
     listed = {s.path for s in manifest.shards}
     for f in (root / SHARD_DIR / plan.name).glob("*"):
@@ -304,6 +334,18 @@ def _ingest_sequence(source, root: Path, plan: SequencePlan, fps: int, pool, bar
     report.frames[plan.name] = sum(s.num_rows for s in ordered)
     report.with_poses[plan.name] = plan.frames_with_poses
     report.notes += plan.notes
+    if on_done:
+        on_done(plan)
+
+
+def _reusable_shard(root: Path, chunk: Chunk, sequence: str) -> ShardInfo | None:
+    """A shard an interrupted run finished (renamed into place), or None to write it again."""
+    if not (root / chunk.path).is_file():
+        return None
+    try:
+        return shard_info_from_file(root, chunk.path, sequence)
+    except (OSError, ValueError):  # pa.ArrowInvalid is a ValueError: a damaged file is redone
+        return None
 
 
 def remove_plan_dir_if_empty(root: Path) -> None:

@@ -8,6 +8,7 @@ ingest workers can write shards independently and one process commits the manife
 from __future__ import annotations
 
 import hashlib
+import io
 import os
 import shutil
 from collections import deque
@@ -41,12 +42,17 @@ def check_sequence_name(name: str) -> None:
 
 
 def write_shard(
-    root: str | Path, sequence: str, rows: dict[str, list], span: tuple[int, int] | None = None
+    root: str | Path,
+    sequence: str,
+    rows: dict[str, list],
+    span: tuple[int, int] | None = None,
+    finish: bool = True,
 ) -> ShardInfo:
     """Write one shard of ``sequence`` and return its manifest entry.
 
     The file is named for ``span`` (first, last) when given (a planned chunk, so a resumed
     ingest finds it whatever frames it turned out to hold), else for its first and last frame.
+    With ``finish=False`` the shard stays at its temporary name until :func:`finish_shard`.
 
     ``rows`` maps each column of :data:`SCHEMA` except ``sequence`` to a list with one value per
     frame: ``frame`` (strictly increasing ints), ``timestamp_ns``, ``image`` (bytes),
@@ -73,7 +79,7 @@ def write_shard(
             pa.array([sequence] * n, pa.string()),
             pa.array(frames, pa.int64()),
             pa.array(rows["timestamp_ns"], pa.int64()),
-            pa.array(rows["image"], pa.binary()),
+            _binary_array(rows["image"]),
             pa.array(rows["encoding"], pa.string()),
             pa.array(rows["width"], pa.int32()),
             pa.array(rows["height"], pa.int32()),
@@ -81,28 +87,68 @@ def write_shard(
         ],
         schema=SCHEMA,
     )
-    sink = pa.BufferOutputStream()
-    with pa.ipc.new_file(sink, SCHEMA) as w:
-        w.write_batch(batch)
-    data = sink.getvalue()
     first, last = span if span is not None else (frames[0], frames[-1])
     rel = SHARD_TEMPLATE.format(sequence=sequence, first=first, last=last)
     final = Path(root) / rel
     final.parent.mkdir(parents=True, exist_ok=True)
     tmp = final.with_name(final.name + TMP_SUFFIX)
+    # The IPC stream goes straight to the file through a hashing wrapper: one pass, no copy.
     with open(tmp, "wb") as f:
-        f.write(memoryview(data))
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, final)
-    return ShardInfo(
+        hashing = _HashingWriter(f)
+        with pa.ipc.new_file(pa.PythonFile(hashing, mode="w"), SCHEMA) as w:
+            w.write_batch(batch)
+    info = ShardInfo(
         path=rel,
         sequence=sequence,
         first_frame=frames[0],
         last_frame=frames[-1],
         num_rows=n,
-        num_bytes=data.size,
-        sha256=hashlib.sha256(memoryview(data)).hexdigest(),
+        num_bytes=hashing.size,
+        sha256=hashing.digest.hexdigest(),
+    )
+    if finish:
+        finish_shard(root, info)
+    return info
+
+
+def finish_shard(root: str | Path, info: ShardInfo) -> None:
+    """Make a shard written with ``finish=False`` durable (fsync) and visible (rename).
+
+    Split from :func:`write_shard` so the ingest engine can wait for the disk on a thread of
+    its own while workers decode the next chunk.
+    """
+    final = Path(root) / info.path
+    tmp = final.with_name(final.name + TMP_SUFFIX)
+    fd = os.open(tmp, os.O_RDONLY)
+    try:
+        os.fsync(fd)  # fsync flushes the file's pages whichever descriptor wrote them
+    finally:
+        os.close(fd)
+    os.replace(tmp, final)
+
+
+class _HashingWriter(io.RawIOBase):
+    def __init__(self, f):
+        self.f, self.digest, self.size = f, hashlib.sha256(), 0
+
+    def writable(self) -> bool:
+        return True
+
+    def write(self, b) -> int:
+        self.digest.update(b)
+        self.size += len(b)
+        return self.f.write(b)
+
+
+def _binary_array(blobs: list[bytes]) -> pa.Array:
+    # pa.array() on a list of large bytes objects is ~4x slower than one join + offsets.
+    offsets = np.zeros(len(blobs) + 1, dtype=np.int64)
+    np.cumsum([len(b) for b in blobs], out=offsets[1:])
+    if offsets[-1] >= 2**31:
+        raise StoreError("a shard's images exceed 2 GiB; use fewer --frames-per-shard")
+    data = pa.py_buffer(b"".join(blobs))
+    return pa.BinaryArray.from_buffers(
+        pa.binary(), len(blobs), [None, pa.py_buffer(offsets.astype(np.int32)), data]
     )
 
 

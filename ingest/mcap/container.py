@@ -87,7 +87,9 @@ class Item:
 class ChunkDamage(Exception):
     """A chunk (or standalone record) at ``offset`` cannot be read; ``what`` says why."""
 
-    def __init__(self, offset: int, what: str, start_time: int | None = None, end_time: int | None = None):
+    def __init__(
+        self, offset: int, what: str, start_time: int | None = None, end_time: int | None = None
+    ):
         super().__init__(what)
         self.offset, self.what, self.start_time, self.end_time = offset, what, start_time, end_time
 
@@ -113,14 +115,21 @@ def read_summary(f, file_size: int) -> tuple[Summary | None, str | None]:
         return None, "no footer"
     f.seek(file_size - tail)
     raw = f.read(tail)
-    if raw[-8:] != MAGIC or raw[0] != Opcode.FOOTER or struct.unpack_from("<Q", raw, 1)[0] != _FOOTER_LEN:
+    if (
+        raw[-8:] != MAGIC
+        or raw[0] != Opcode.FOOTER
+        or struct.unpack_from("<Q", raw, 1)[0] != _FOOTER_LEN
+    ):
         return None, "no footer"
     footer = Footer.read(_stream(raw[_PREFIX:-8]))
     if footer.summary_start == 0:
         return None, None
     footer_offset = file_size - tail
     if not (len(MAGIC) <= footer.summary_start <= footer_offset):
-        return None, f"footer at byte {footer_offset} points to a summary at byte {footer.summary_start}, outside the file"
+        return (
+            None,
+            f"footer at byte {footer_offset} points to a summary at byte {footer.summary_start}, outside the file",
+        )
     f.seek(footer.summary_start)
     data = f.read(footer_offset - footer.summary_start)
     if footer.summary_crc != 0:
@@ -148,10 +157,19 @@ def read_summary(f, file_size: int) -> tuple[Summary | None, str | None]:
                 summary.statistics = Statistics.read(s)
             pos += _PREFIX + length
     except Exception as exc:  # any parse failure means the summary cannot be trusted
-        return None, f"summary record at byte {footer.summary_start + pos} does not parse ({type(exc).__name__}: {exc})"
+        return (
+            None,
+            f"summary record at byte {footer.summary_start + pos} does not parse ({type(exc).__name__}: {exc})",
+        )
     for ci in summary.chunk_indexes:
-        if ci.chunk_start_offset < len(MAGIC) or ci.chunk_start_offset + ci.chunk_length > summary.summary_start:
-            return None, f"summary chunk index points to bytes {ci.chunk_start_offset}..{ci.chunk_start_offset + ci.chunk_length}, outside the data section"
+        if (
+            ci.chunk_start_offset < len(MAGIC)
+            or ci.chunk_start_offset + ci.chunk_length > summary.summary_start
+        ):
+            return (
+                None,
+                f"summary chunk index points to bytes {ci.chunk_start_offset}..{ci.chunk_start_offset + ci.chunk_length}, outside the data section",
+            )
     return summary, None
 
 
@@ -165,9 +183,16 @@ def _chunk_records(offset: int, body: bytes) -> tuple[Chunk, list]:
     try:
         stream, n = get_chunk_data_stream(chunk, validate_crc=True)
     except CRCValidationError as exc:
-        raise ChunkDamage(offset, f"bad CRC (expected 0x{exc.expected:08x}, computed 0x{exc.actual:08x})", t0, t1) from exc
+        raise ChunkDamage(
+            offset, f"bad CRC (expected 0x{exc.expected:08x}, computed 0x{exc.actual:08x})", t0, t1
+        ) from exc
     except Exception as exc:  # zstandard.ZstdError, lz4's RuntimeError, unsupported compression
-        raise ChunkDamage(offset, f"{chunk.compression or 'uncompressed'} data does not decompress ({type(exc).__name__}: {exc})", t0, t1) from exc
+        raise ChunkDamage(
+            offset,
+            f"{chunk.compression or 'uncompressed'} data does not decompress ({type(exc).__name__}: {exc})",
+            t0,
+            t1,
+        ) from exc
     records = []
     try:
         while stream.count < n:
@@ -184,7 +209,9 @@ def _chunk_records(offset: int, body: bytes) -> tuple[Chunk, list]:
             else:
                 stream.read(length)
     except Exception as exc:
-        raise ChunkDamage(offset, f"records inside the chunk do not parse ({type(exc).__name__}: {exc})", t0, t1) from exc
+        raise ChunkDamage(
+            offset, f"records inside the chunk do not parse ({type(exc).__name__}: {exc})", t0, t1
+        ) from exc
     return chunk, records
 
 
@@ -197,7 +224,10 @@ def read_container(f, offset: int, file_size: int) -> list:
         raise ChunkDamage(offset, "file ends before the record header")
     op, length = head[0], struct.unpack_from("<Q", head, 1)[0]
     if offset + _PREFIX + length > file_size:
-        raise ChunkDamage(offset, f"{_opcode_name(op)} record needs {length} bytes but the file ends at byte {file_size}")
+        raise ChunkDamage(
+            offset,
+            f"{_opcode_name(op)} record needs {length} bytes but the file ends at byte {file_size}",
+        )
     body = f.read(length)
     if op == Opcode.CHUNK:
         return _chunk_records(offset, body)[1]
@@ -205,7 +235,9 @@ def read_container(f, offset: int, file_size: int) -> list:
         try:
             return [Message.read(_stream(body), length)]
         except Exception as exc:
-            raise ChunkDamage(offset, f"message record does not parse ({type(exc).__name__})") from exc
+            raise ChunkDamage(
+                offset, f"message record does not parse ({type(exc).__name__})"
+            ) from exc
     raise ChunkDamage(offset, f"expected a Chunk or Message record, found {_opcode_name(op)}")
 
 
@@ -235,11 +267,23 @@ def walk_indexed(f, summary: Summary, file_size: int) -> Iterator[Item | Damage]
         try:
             f.seek(ci.chunk_start_offset)
             head = f.read(_PREFIX)
-            if head[0] != Opcode.CHUNK or _PREFIX + struct.unpack_from("<Q", head, 1)[0] != ci.chunk_length:
-                raise ChunkDamage(ci.chunk_start_offset, "record header does not match the chunk index (not a chunk, or a wrong length)")
+            if (
+                head[0] != Opcode.CHUNK
+                or _PREFIX + struct.unpack_from("<Q", head, 1)[0] != ci.chunk_length
+            ):
+                raise ChunkDamage(
+                    ci.chunk_start_offset,
+                    "record header does not match the chunk index (not a chunk, or a wrong length)",
+                )
             records = read_container(f, ci.chunk_start_offset, file_size)
         except ChunkDamage as d:
-            yield Damage(ci.chunk_start_offset, d.what, ci.message_start_time, ci.message_end_time, _index_counts(f, ci, file_size))
+            yield Damage(
+                ci.chunk_start_offset,
+                d.what,
+                ci.message_start_time,
+                ci.message_end_time,
+                _index_counts(f, ci, file_size),
+            )
             continue
         for slot, rec in enumerate(records):
             if isinstance(rec, Message):
@@ -272,7 +316,11 @@ def walk_stream(f, file_size: int, state: StreamState) -> Iterator[Item | Damage
         if len(head) < _PREFIX:
             if pending:
                 yield pending
-            yield Damage(pos, f"file ends at byte {file_size} inside a record header: the file is truncated", fatal=True)
+            yield Damage(
+                pos,
+                f"file ends at byte {file_size} inside a record header: the file is truncated",
+                fatal=True,
+            )
             return
         op, length = head[0], struct.unpack_from("<Q", head, 1)[0]
         if op == 0 or pos + _PREFIX + length > file_size:
@@ -284,7 +332,7 @@ def walk_stream(f, file_size: int, state: StreamState) -> Iterator[Item | Damage
                 if len(part) == 16:
                     span = struct.unpack("<QQ", part)
             what = (
-                f"invalid opcode 0x00 (corrupt data)"
+                "invalid opcode 0x00 (corrupt data)"
                 if op == 0
                 else f"{_opcode_name(op)} record of {length} bytes runs past the end of the file at byte {file_size}: the file is truncated (or the record length is corrupt)"
             )
@@ -324,5 +372,7 @@ def walk_stream(f, file_size: int, state: StreamState) -> Iterator[Item | Damage
                 state.reached_footer = True
                 return
         except Exception as exc:  # a top-level record whose content does not parse
-            yield Damage(pos, f"{_opcode_name(op)} record does not parse ({type(exc).__name__}: {exc})")
+            yield Damage(
+                pos, f"{_opcode_name(op)} record does not parse ({type(exc).__name__}: {exc})"
+            )
         pos += _PREFIX + length

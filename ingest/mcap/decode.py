@@ -147,7 +147,9 @@ def pose_of(schema_name: str, msg: Any) -> np.ndarray:
     return T
 
 
-def calibration_of(msg: Any) -> tuple[tuple[float, float, float, float] | None, tuple[int, int] | None]:
+def calibration_of(
+    msg: Any,
+) -> tuple[tuple[float, float, float, float] | None, tuple[int, int] | None]:
     """((fx, fy, cx, cy) in pixels or None when K is all zero, (width, height) or None)."""
     K = list(getattr(msg, "K", None) or getattr(msg, "k", None) or [])
     size = (int(msg.width), int(msg.height)) if int(msg.width) and int(msg.height) else None
@@ -157,7 +159,7 @@ def calibration_of(msg: Any) -> tuple[tuple[float, float, float, float] | None, 
 
 
 def compressed_format(fmt: str, data: bytes) -> str | None:
-    """"jpeg" / "png" from a CompressedImage ``format`` string, else from the magic bytes."""
+    """ "jpeg" / "png" from a CompressedImage ``format`` string, else from the magic bytes."""
     f = fmt.lower()
     if "png" in f:
         return "png"
@@ -194,13 +196,17 @@ def _raw_to_rgb(msg: Any) -> np.ndarray:
     if bpp is None and enc in _BAYER_CODES:
         bpp = 1
     if bpp is None:
-        raise PixelDecodeError(f"raw encoding {msg.encoding!r} is not supported (rgb8, bgr8, rgba8, bgra8, mono8, bayer_*8)")
+        raise PixelDecodeError(
+            f"raw encoding {msg.encoding!r} is not supported (rgb8, bgr8, rgba8, bgra8, mono8, bayer_*8)"
+        )
     if w <= 0 or h <= 0:
         raise PixelDecodeError(f"image size {w}x{h} is empty")
     step = step or w * bpp
     data = bytes(msg.data)
     if step < w * bpp or len(data) < step * (h - 1) + w * bpp:
-        raise PixelDecodeError(f"{len(data)} data bytes do not hold {h} rows of step {step} for {w}x{h} {enc}")
+        raise PixelDecodeError(
+            f"{len(data)} data bytes do not hold {h} rows of step {step} for {w}x{h} {enc}"
+        )
     # Honour ``step``: rows may be padded beyond width * bytes-per-pixel.
     buf = np.frombuffer(data, np.uint8, count=min(len(data), step * h))
     if buf.size < step * h:

@@ -11,6 +11,7 @@ own (often ENU for ROS logs); only the camera-side axes change.
 from __future__ import annotations
 
 import os
+from decimal import Decimal
 
 import numpy as np
 
@@ -31,7 +32,9 @@ def body_to_optical(poses: np.ndarray) -> np.ndarray:
     return np.asarray(poses, dtype=np.float64) @ M
 
 
-def associate_poses(frame_stamps_ns, pose_times_ns, poses, max_gap_ns: int) -> tuple[np.ndarray, dict]:
+def associate_poses(
+    frame_stamps_ns, pose_times_ns, poses, max_gap_ns: int
+) -> tuple[np.ndarray, dict]:
     """Poses (N, 4, 4) at the frame stamps, NaN where a frame gets none, and a report.
 
     A frame at the same time as a pose sample gets that sample exactly. Otherwise it gets the
@@ -49,7 +52,13 @@ def associate_poses(frame_stamps_ns, pose_times_ns, poses, max_gap_ns: int) -> t
     if times.shape[0] != P.shape[0]:
         raise IngestError(f"associate_poses: {times.shape[0]} pose times but {P.shape[0]} poses")
     out = np.full((stamps.shape[0], 4, 4), np.nan)
-    report = {"frames": int(stamps.shape[0]), "exact": 0, "interpolated": 0, "outside_range": 0, "gap_too_large": 0}
+    report = {
+        "frames": int(stamps.shape[0]),
+        "exact": 0,
+        "interpolated": 0,
+        "outside_range": 0,
+        "gap_too_large": 0,
+    }
     if times.shape[0] == 0:
         report["outside_range"] = int(stamps.shape[0])
         report["with_pose"] = 0
@@ -72,7 +81,9 @@ def associate_poses(frame_stamps_ns, pose_times_ns, poses, max_gap_ns: int) -> t
     if interp.any():
         # Relative times keep full ns precision in float64 (int64 ns since 1970 would not).
         t0 = times[0]
-        out[interp] = interpolate_poses((times - t0).astype(np.float64), P, (stamps[interp] - t0).astype(np.float64))
+        out[interp] = interpolate_poses(
+            (times - t0).astype(np.float64), P, (stamps[interp] - t0).astype(np.float64)
+        )
     report.update(
         exact=int(exact.sum()),
         interpolated=int(interp.sum()),
@@ -83,7 +94,27 @@ def associate_poses(frame_stamps_ns, pose_times_ns, poses, max_gap_ns: int) -> t
     return out, report
 
 
-def poses_from_file(path: str | os.PathLike, frame_stamps_ns, fmt: str = "tum", max_gap_ns: int = 200_000_000) -> tuple[np.ndarray, dict]:
+def _tum_times_ns(path) -> np.ndarray:
+    """The TUM timestamp column as exact integer ns (float64 seconds since 1970 only resolve
+    ~0.2 us, which would break exact matches with frame stamps). Same line rules as read_tum."""
+    out = []
+    with open(path) as f:
+        for line in f:
+            text = line.split("#", 1)[0].strip()
+            if text:
+                out.append(
+                    int(
+                        (
+                            Decimal(text.replace(",", " ").split()[0]) * 1_000_000_000
+                        ).to_integral_value()
+                    )
+                )
+    return np.array(out, dtype=np.int64)
+
+
+def poses_from_file(
+    path: str | os.PathLike, frame_stamps_ns, fmt: str = "tum", max_gap_ns: int = 200_000_000
+) -> tuple[np.ndarray, dict]:
     """Poses for the frames from a trajectory file: ``(poses (N, 4, 4) NaN where none, report)``.
 
     ``fmt="tum"``: ``timestamp(s) tx ty tz qx qy qz qw`` lines, matched by time (seconds -> ns)
@@ -92,9 +123,8 @@ def poses_from_file(path: str | os.PathLike, frame_stamps_ns, fmt: str = "tum", 
     """
     stamps = np.asarray(frame_stamps_ns, dtype=np.int64).reshape(-1)
     if fmt == "tum":
-        times_s, P = read_tum(path)
-        times_ns = np.round(np.asarray(times_s, dtype=np.float64) * 1e9).astype(np.int64)
-        return associate_poses(stamps, times_ns, P, max_gap_ns)
+        _, P = read_tum(path)
+        return associate_poses(stamps, _tum_times_ns(path), P, max_gap_ns)
     if fmt == "kitti":
         P = read_kitti_poses(path)
         if P.shape[0] != stamps.shape[0]:
@@ -103,5 +133,12 @@ def poses_from_file(path: str | os.PathLike, frame_stamps_ns, fmt: str = "tum", 
                 "a KITTI file needs exactly one line per camera frame (use a TUM file with timestamps otherwise)"
             )
         n = int(stamps.shape[0])
-        return P.astype(np.float64), {"frames": n, "exact": n, "interpolated": 0, "outside_range": 0, "gap_too_large": 0, "with_pose": n}
+        return P.astype(np.float64), {
+            "frames": n,
+            "exact": n,
+            "interpolated": 0,
+            "outside_range": 0,
+            "gap_too_large": 0,
+            "with_pose": n,
+        }
     raise IngestError(f"poses_from_file: fmt must be 'tum' or 'kitti', got {fmt!r}")

@@ -31,8 +31,20 @@ __all__ = ["bayer_mosaic", "write_camera_log"]
 CALIBRATION_TOPIC = "/camera/calibration"
 WORLD_FRAME = "world"
 
-_COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, None: CompressionType.NONE}
-_RAW_ENCODINGS = ("rgb8", "bgr8", "mono8", "bayer_rggb8", "bayer_bggr8", "bayer_gbrg8", "bayer_grbg8")
+_COMPRESSION = {
+    "zstd": CompressionType.ZSTD,
+    "lz4": CompressionType.LZ4,
+    None: CompressionType.NONE,
+}
+_RAW_ENCODINGS = (
+    "rgb8",
+    "bgr8",
+    "mono8",
+    "bayer_rggb8",
+    "bayer_bggr8",
+    "bayer_gbrg8",
+    "bayer_grbg8",
+)
 
 
 def bayer_mosaic(rgb: np.ndarray, pattern: str) -> np.ndarray:
@@ -149,22 +161,40 @@ def write_camera_log(
     """
     ts = _check_frames(frames, timestamps_ns)
     if encoding not in ("protobuf", "ros2"):
-        raise IngestError(f"write_camera_log: encoding must be 'protobuf' or 'ros2', got {encoding!r}")
+        raise IngestError(
+            f"write_camera_log: encoding must be 'protobuf' or 'ros2', got {encoding!r}"
+        )
     if image_format not in ("jpeg", "png", "raw"):
-        raise IngestError(f"write_camera_log: image_format must be jpeg, png or raw, got {image_format!r}")
+        raise IngestError(
+            f"write_camera_log: image_format must be jpeg, png or raw, got {image_format!r}"
+        )
     if image_format == "raw" and raw_encoding not in _RAW_ENCODINGS:
-        raise IngestError(f"write_camera_log: raw_encoding must be one of {_RAW_ENCODINGS}, got {raw_encoding!r}")
+        raise IngestError(
+            f"write_camera_log: raw_encoding must be one of {_RAW_ENCODINGS}, got {raw_encoding!r}"
+        )
     if compression not in _COMPRESSION:
-        raise IngestError(f"write_camera_log: compression must be 'zstd', 'lz4' or None, got {compression!r}")
+        raise IngestError(
+            f"write_camera_log: compression must be 'zstd', 'lz4' or None, got {compression!r}"
+        )
     if poses is not None:
         poses = np.asarray(poses, dtype=np.float64)
         if poses.shape != (len(frames), 4, 4):
-            raise IngestError(f"write_camera_log: poses has shape {poses.shape}, expected ({len(frames)}, 4, 4)")
+            raise IngestError(
+                f"write_camera_log: poses has shape {poses.shape}, expected ({len(frames)}, 4, 4)"
+            )
     if pose_schema is None:
-        pose_schema = "foxglove.PoseInFrame" if encoding == "protobuf" else "geometry_msgs/msg/PoseStamped"
-    allowed = ("foxglove.PoseInFrame",) if encoding == "protobuf" else ("geometry_msgs/msg/PoseStamped", "nav_msgs/msg/Odometry")
+        pose_schema = (
+            "foxglove.PoseInFrame" if encoding == "protobuf" else "geometry_msgs/msg/PoseStamped"
+        )
+    allowed = (
+        ("foxglove.PoseInFrame",)
+        if encoding == "protobuf"
+        else ("geometry_msgs/msg/PoseStamped", "nav_msgs/msg/Odometry")
+    )
     if pose_schema not in allowed:
-        raise IngestError(f"write_camera_log: pose_schema for {encoding} must be one of {allowed}, got {pose_schema!r}")
+        raise IngestError(
+            f"write_camera_log: pose_schema for {encoding} must be one of {allowed}, got {pose_schema!r}"
+        )
 
     writer = McapWriter(
         os.fspath(path),
@@ -177,17 +207,37 @@ def write_camera_log(
         use_statistics=index,
         use_summary_offsets=index,
     )
-    writer.start(profile="ros2" if encoding == "ros2" else "", library="poseconvgru ingest.mcap.writer")
+    writer.start(
+        profile="ros2" if encoding == "ros2" else "", library="poseconvgru ingest.mcap.writer"
+    )
     out = _Channels(writer, encoding)
     h, w = np.asarray(frames[0]).shape[:2] if len(frames) else (0, 0)
     if intrinsics is not None and len(frames):
-        out.write(CALIBRATION_TOPIC, *_calibration(encoding, intrinsics, w, h, int(ts[0]) + header_offset_ns, frame_id), int(ts[0]))
+        out.write(
+            CALIBRATION_TOPIC,
+            *_calibration(encoding, intrinsics, w, h, int(ts[0]) + header_offset_ns, frame_id),
+            int(ts[0]),
+        )
     for i, frame in enumerate(frames):
         stamp = int(ts[i]) + int(header_offset_ns)
-        type_name, msg = _image(encoding, np.asarray(frame), image_format, raw_encoding, stamp, frame_id, jpeg_quality, row_padding)
+        type_name, msg = _image(
+            encoding,
+            np.asarray(frame),
+            image_format,
+            raw_encoding,
+            stamp,
+            frame_id,
+            jpeg_quality,
+            row_padding,
+        )
         out.write(camera_topic, type_name, msg, int(ts[i]))
         if poses is not None:
-            out.write(pose_topic, pose_schema, _pose(encoding, pose_schema, poses[i], stamp, frame_id), int(ts[i]))
+            out.write(
+                pose_topic,
+                pose_schema,
+                _pose(encoding, pose_schema, poses[i], stamp, frame_id),
+                int(ts[i]),
+            )
     writer.finish()
 
 
@@ -199,7 +249,9 @@ def _image(encoding, rgb, image_format, raw_encoding, stamp, frame_id, jpeg_qual
         params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)] if image_format == "jpeg" else []
         ok, buf = cv2.imencode(".jpg" if image_format == "jpeg" else ".png", bgr, params)
         if not ok:
-            raise IngestError(f"write_camera_log: cv2 could not encode a {w}x{h} frame as {image_format}")
+            raise IngestError(
+                f"write_camera_log: cv2 could not encode a {w}x{h} frame as {image_format}"
+            )
         data = buf.tobytes()
         if encoding == "protobuf":
             from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
@@ -208,7 +260,11 @@ def _image(encoding, rgb, image_format, raw_encoding, stamp, frame_id, jpeg_qual
             msg.timestamp.seconds, msg.timestamp.nanos = sec, nsec
             return "foxglove.CompressedImage", msg
         header = {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": frame_id}
-        return "sensor_msgs/msg/CompressedImage", {"header": header, "format": image_format, "data": data}
+        return "sensor_msgs/msg/CompressedImage", {
+            "header": header,
+            "format": image_format,
+            "data": data,
+        }
     pixels, bpp = _raw_pixels(rgb, raw_encoding)
     step = w * bpp + int(row_padding)
     rows = pixels.reshape(h, w * bpp)
@@ -218,7 +274,9 @@ def _image(encoding, rgb, image_format, raw_encoding, stamp, frame_id, jpeg_qual
     if encoding == "protobuf":
         from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 
-        msg = RawImage(frame_id=frame_id, width=w, height=h, encoding=raw_encoding, step=step, data=data)
+        msg = RawImage(
+            frame_id=frame_id, width=w, height=h, encoding=raw_encoding, step=step, data=data
+        )
         msg.timestamp.seconds, msg.timestamp.nanos = sec, nsec
         return "foxglove.RawImage", msg
     header = {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": frame_id}
@@ -272,7 +330,16 @@ def _calibration(encoding, intrinsics, w, h, stamp, frame_id):
     if encoding == "protobuf":
         from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 
-        msg = CameraCalibration(frame_id=frame_id, width=w, height=h, distortion_model="plumb_bob", D=[0.0] * 5, K=K, R=R, P=P)
+        msg = CameraCalibration(
+            frame_id=frame_id,
+            width=w,
+            height=h,
+            distortion_model="plumb_bob",
+            D=[0.0] * 5,
+            K=K,
+            R=R,
+            P=P,
+        )
         msg.timestamp.seconds, msg.timestamp.nanos = sec, nsec
         return "foxglove.CameraCalibration", msg
     roi = {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False}

@@ -1,0 +1,531 @@
+"""Read camera logs from MCAP files: topics, a one-pass scan, frame payloads, poses.
+
+* :func:`list_topics` - every topic with its schema, count and role (image / pose / calibration).
+* :func:`scan_camera_log` - one pass over the file that reads message headers (not pixels) and
+  returns a picklable :class:`CameraLog`: frame log times and stamps, intrinsics, poses, the
+  damage skipped, and where each frame lies in the file.
+* :func:`read_frames` - the decoded frames ``first..last`` of a scan, seeking straight to the
+  chunks that hold them; usable from a worker process that only has the CameraLog.
+
+Times are integer nanoseconds. A frame's *stamp* is its header stamp when present and nonzero,
+else its log time. Frames are numbered in log order: by log time, then by position in the file
+(so several messages at one log time keep the order they were written in).
+
+Damage: with ``salvage=False`` a truncated file, a chunk with a bad CRC, a chunk that does not
+decompress, or a record/message that does not parse raises :class:`McapDamageError` (file, byte
+offset or log time, what is wrong, and to re-run with ``--salvage``). With ``salvage=True`` the
+scan keeps every frame before the damage and, when the file's summary and chunk indexes are
+intact (or the damaged chunk's framing is), the frames after it, and lists what was lost in
+``CameraLog.damage``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import defaultdict
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+from mcap.records import Message, Schema
+
+from ingest.errors import IngestError
+from ingest.mcap import poses as _poses
+from ingest.mcap.container import (
+    MAGIC,
+    ChunkDamage,
+    Damage,
+    Item,
+    StreamState,
+    read_container,
+    read_summary,
+    walk_indexed,
+    walk_stream,
+)
+from ingest.mcap.decode import (
+    IMAGE_SCHEMAS,
+    MessageParser,
+    PixelDecodeError,
+    calibration_of,
+    decode_image,
+    pose_of,
+    role_of,
+    stamp_of,
+)
+from ingest.mcap.errors import McapDamageError, McapTopicError
+from ingest.mcap.poses import associate_poses, body_to_optical, poses_from_file
+
+__all__ = [
+    "CameraLog",
+    "FramePayload",
+    "TopicInfo",
+    "associate_poses",
+    "body_to_optical",
+    "list_topics",
+    "poses_from_file",
+    "read_frames",
+    "scan_camera_log",
+]
+
+_SALVAGE_HINT = "Re-run with --salvage to keep the frames before the damage (and after it where the file's index allows skipping the damaged part)"
+
+
+@dataclass
+class TopicInfo:
+    """One topic of an MCAP file. ``message_count`` is None when unknown (no statistics, or the
+    file is damaged); ``role`` is "image", "pose", "calibration" or None."""
+
+    topic: str
+    schema_name: str
+    schema_encoding: str
+    message_encoding: str
+    message_count: int | None
+    role: str | None
+
+
+@dataclass
+class CameraLog:
+    """What one scan of a camera log found (picklable; holds no open file).
+
+    ``log_times_ns`` / ``stamps_ns``: (N,) int64 per frame in log order; the stamp is the image
+    header stamp when present and nonzero, else the log time. ``intrinsics``: (fx, fy, cx, cy) in
+    pixels from the first calibration message, ``calibration_size``: its (width, height).
+    ``pose_times_ns`` (M,) int64 (pose stamps, same rule) and ``poses`` (M, 4, 4) float64:
+    camera-optical-to-world (KITTI axes), sorted by time. ``damage``: what a salvage scan skipped
+    (empty when clean). ``indexed``: the summary and chunk indexes are intact.
+    ``frame_offsets`` (N,) int64 / ``frame_slots`` (N,) int32: byte offset of the chunk (or
+    standalone message record) holding each frame and the frame's record position inside it;
+    ``camera_channels``: channel id -> (Schema, message encoding) of the camera topic;
+    ``file_size``: bytes at scan time (a changed file is refused by :func:`read_frames`).
+    """
+
+    path: str
+    camera_topic: str
+    schema_name: str
+    log_times_ns: np.ndarray
+    stamps_ns: np.ndarray
+    intrinsics: tuple[float, float, float, float] | None
+    calibration_size: tuple[int, int] | None
+    pose_topic: str | None
+    pose_times_ns: np.ndarray
+    poses: np.ndarray
+    damage: list[str] = field(default_factory=list)
+    indexed: bool = False
+    frame_offsets: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    frame_slots: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
+    camera_channels: dict[int, tuple[Schema, str]] = field(default_factory=dict)
+    file_size: int = 0
+
+    def __len__(self) -> int:
+        return int(self.log_times_ns.shape[0])
+
+
+@dataclass
+class FramePayload:
+    """One frame from :func:`read_frames`. ``rgb``: (H, W, 3) uint8 or None when it failed to
+    decode (then ``error`` says why, naming topic and log time). ``encoded``/``encoded_format``:
+    the original compressed bytes and "jpeg"/"png" for a CompressedImage, else None."""
+
+    index: int
+    stamp_ns: int
+    rgb: np.ndarray | None
+    encoded: bytes | None
+    encoded_format: str | None
+    error: str | None
+
+
+# ------------------------------------------------------------------------------------------------
+# Opening and topics
+
+
+class _Opened:
+    def __init__(self, path: str):
+        self.path = path
+        try:
+            self.f = open(path, "rb")
+        except OSError as exc:
+            raise IngestError(f"{path}: cannot open the MCAP file ({exc.strerror})") from exc
+        self.size = os.fstat(self.f.fileno()).st_size
+        if self.f.read(len(MAGIC)) != MAGIC:
+            self.f.close()
+            raise IngestError(
+                f"{path}: not an MCAP file (it does not start with the MCAP magic bytes); check the path"
+            )
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.f.close()
+
+
+def _schema_of(schemas: dict[int, Schema], channel) -> Schema | None:
+    return schemas.get(channel.schema_id) if channel.schema_id else None
+
+
+def _topic_line(topics: list[TopicInfo]) -> str:
+    return (
+        ", ".join(
+            f"{t.topic} ({t.schema_name or 'no schema'}, {t.message_encoding})" for t in topics
+        )
+        or "none"
+    )
+
+
+def list_topics(path: str | os.PathLike) -> list[TopicInfo]:
+    """Topics of an MCAP file, from its summary when present, else by streaming the file (a
+    damaged file is read up to the damage and its counts are reported as None)."""
+    path = os.fspath(path)
+    with _Opened(path) as o:
+        summary, _ = read_summary(o.f, o.size)
+        if summary is not None and summary.channels:
+            stats = summary.statistics
+            per_channel = dict(stats.channel_message_counts) if stats is not None else None
+            return _topic_infos(summary.channels, summary.schemas, per_channel)
+        state = StreamState()
+        counts: dict[int, int] | None = defaultdict(int)
+        for ev in walk_stream(o.f, o.size, state):
+            if isinstance(ev, Damage):
+                counts = None
+            elif counts is not None:
+                counts[ev.message.channel_id] += 1
+        return _topic_infos(state.channels, state.schemas, counts)
+
+
+def _topic_infos(channels, schemas, counts: dict[int, int] | None) -> list[TopicInfo]:
+    out: dict[str, TopicInfo] = {}
+    for cid, ch in channels.items():
+        schema = _schema_of(schemas, ch)
+        n = None if counts is None else int(counts.get(cid, 0))
+        if ch.topic in out:  # several channels on one topic: add their counts
+            info = out[ch.topic]
+            info.message_count = (
+                None if info.message_count is None or n is None else info.message_count + n
+            )
+            continue
+        name = schema.name if schema else ""
+        out[ch.topic] = TopicInfo(
+            ch.topic,
+            name,
+            schema.encoding if schema else "",
+            ch.message_encoding,
+            n,
+            role_of(name, ch.message_encoding),
+        )
+    return list(out.values())
+
+
+def _choose_camera(path: str, topics: list[TopicInfo], camera_topic: str | None) -> str:
+    images = [t for t in topics if t.role == "image"]
+    if camera_topic is not None:
+        match = [t for t in topics if t.topic == camera_topic]
+        if not match:
+            raise McapTopicError(
+                f"{path}: camera topic {camera_topic!r} is not in the file; image topics: {_topic_line(images)}; all topics: {_topic_line(topics)}"
+            )
+        if match[0].role != "image":
+            raise McapTopicError(
+                f"{path}: topic {camera_topic!r} has schema {match[0].schema_name!r} ({match[0].message_encoding}), which is not an image schema "
+                f"({', '.join(IMAGE_SCHEMAS)}); image topics: {_topic_line(images)}"
+            )
+        return camera_topic
+    if len(images) == 1:
+        return images[0].topic
+    if not images:
+        raise McapTopicError(
+            f"{path}: no camera topic: no topic has an image schema ({', '.join(IMAGE_SCHEMAS)}). "
+            f"Topics: {_topic_line(topics)}. Record or convert the images to one of these schemas."
+        )
+    raise McapTopicError(
+        f"{path}: {len(images)} camera topics: {_topic_line(images)}; pass --camera-topic to choose one"
+    )
+
+
+# ------------------------------------------------------------------------------------------------
+# Scan
+
+
+def _describe(d: Damage, camera_ids: set[int], camera_topic: str | None) -> str:
+    text = f"{'record' if d.fatal else 'chunk'} at {d.place()}: {d.what}"
+    if d.fatal:
+        return text + "; nothing after it could be read"
+    if d.lost:
+        total = sum(d.lost.values())
+        cam = sum(n for cid, n in d.lost.items() if cid in camera_ids)
+        on = f" ({cam} on {camera_topic})" if camera_topic else ""
+        return text + f", {total} messages lost{on}"
+    return text + ", an unknown number of messages lost"
+
+
+class _Collector:
+    """Per-topic results of the pass (the camera topic may only be known at the end)."""
+
+    def __init__(self, camera_topic: str | None, pose_topic: str | None):
+        self.camera_topic, self.pose_topic = camera_topic, pose_topic
+        self.parser = MessageParser()
+        self.frames: dict[str, list[tuple[int, int, int, int]]] = defaultdict(
+            list
+        )  # log, container, slot, stamp
+        self.frame_channels: dict[str, dict[int, tuple[Schema, str]]] = defaultdict(dict)
+        self.poses: dict[str, list[tuple[int, np.ndarray]]] = defaultdict(list)
+        self.calib: dict[str, tuple] = {}
+        self.errors: dict[str, list[tuple[int, int, str]]] = defaultdict(
+            list
+        )  # log time, container, why
+        self.unknown_channel = 0
+        self._roles: dict[int, tuple[str | None, str, Schema | None, str]] = {}
+
+    def add(self, item: Item, channels, schemas) -> None:
+        msg: Message = item.message
+        cid = msg.channel_id
+        if cid not in self._roles:
+            ch = channels.get(cid)
+            if ch is None:
+                self.unknown_channel += 1
+                return
+            schema = _schema_of(schemas, ch)
+            role = role_of(schema.name if schema else None, ch.message_encoding)
+            self._roles[cid] = (role, ch.topic, schema, ch.message_encoding)
+        role, topic, schema, enc = self._roles[cid]
+        if role is None:
+            return
+        if role == "image" and self.camera_topic not in (None, topic):
+            return
+        if role == "pose" and self.pose_topic not in (None, topic):
+            return
+        if role == "calibration" and topic in self.calib:
+            return
+        try:
+            obj = self.parser.parse(schema, enc, msg.data)
+            if role == "image":
+                self.frames[topic].append(
+                    (msg.log_time, item.container, item.slot, stamp_of(obj, msg.log_time))
+                )
+                self.frame_channels[topic][cid] = (schema, enc)
+            elif role == "pose":
+                self.poses[topic].append((stamp_of(obj, msg.log_time), pose_of(schema.name, obj)))
+            else:
+                self.calib[topic] = calibration_of(obj)
+        except Exception as exc:  # protobuf DecodeError, CDR reader errors, a bad quaternion
+            self.errors[topic].append(
+                (msg.log_time, item.container, f"{type(exc).__name__}: {exc}")
+            )
+
+
+def scan_camera_log(
+    path: str | os.PathLike,
+    camera_topic: str | None = None,
+    pose_topic: str | None = None,
+    salvage: bool = False,
+    *,
+    body_to_optical: bool = False,
+) -> CameraLog:
+    """One pass over an MCAP camera log (message headers only, no pixel decoding).
+
+    ``camera_topic`` None picks the only image topic (several or none: :class:`McapTopicError`
+    listing the topics). ``pose_topic`` None uses the only pose topic if there is exactly one,
+    else no poses. Pose messages are taken as camera-optical-to-world poses (KITTI axes); pass
+    ``body_to_optical=True`` when they are ROS body / camera_link poses (x forward, y left,
+    z up): they are then right-multiplied by :data:`ingest.mcap.poses.R_BODY_OPTICAL`.
+    See the module docstring for ``salvage``.
+    """
+    path = os.fspath(path)
+    damages: list[Damage] = []
+    damage_text: list[str] = []
+
+    def hit(text: str) -> None:
+        if not salvage:
+            raise McapDamageError(f"{path}: {text}. {_SALVAGE_HINT}.")
+        damage_text.append(text)
+
+    with _Opened(path) as o:
+        summary, problem = read_summary(o.f, o.size)
+        if problem and problem != "no footer":
+            hit(f"{problem}; the file was read front to back instead")
+        indexed = summary is not None and bool(summary.chunk_indexes)
+        chosen = None
+        if summary is not None and summary.channels:
+            chosen = _choose_camera(
+                path, _topic_infos(summary.channels, summary.schemas, None), camera_topic
+            )
+        coll = _Collector(chosen or camera_topic, pose_topic)
+        state = StreamState()
+        if indexed:
+            walk, channels, schemas = (
+                walk_indexed(o.f, summary, o.size),
+                summary.channels,
+                summary.schemas,
+            )
+        else:
+            walk, channels, schemas = walk_stream(o.f, o.size, state), state.channels, state.schemas
+        for ev in walk:
+            if isinstance(ev, Damage):
+                if not salvage:
+                    ids = {cid for cid, ch in channels.items() if ch.topic == chosen}
+                    hit(_describe(ev, ids, chosen))
+                damages.append(ev)
+            else:
+                coll.add(ev, channels, schemas)
+        if not indexed and not state.reached_footer and not damages:
+            hit(f"file ends at byte {o.size} without an MCAP footer: the file is truncated")
+        elif problem == "no footer" and state.reached_footer:
+            hit(
+                f"file ends at byte {o.size} without the closing magic after the footer: the file is truncated (no messages lost)"
+            )
+        if chosen is None:
+            chosen = _choose_camera(path, _topic_infos(channels, schemas, None), camera_topic)
+        all_topics = _topic_infos(channels, schemas, None)
+
+    camera_ids = {cid for cid, ch in channels.items() if ch.topic == chosen}
+    for d in damages:
+        damage_text.append(_describe(d, camera_ids, chosen))
+    if coll.unknown_channel:
+        hit(
+            f"{coll.unknown_channel} messages refer to channels whose Channel record was lost (in a damaged part of the file)"
+        )
+    for t, container, why in coll.errors.get(chosen, []):
+        hit(
+            f"message on {chosen} at log time {t} ns (record at byte {container}) does not parse ({why}); the frame is skipped"
+        )
+
+    # Pose topic: the given one, or the only one.
+    pose_topics = [t.topic for t in all_topics if t.role == "pose"]
+    if pose_topic is not None:
+        if pose_topic not in pose_topics:
+            raise McapTopicError(
+                f"{path}: pose topic {pose_topic!r} is not a pose topic of the file; pose topics: {', '.join(pose_topics) or 'none'}; all topics: {_topic_line(all_topics)}"
+            )
+        chosen_pose = pose_topic
+    else:
+        chosen_pose = pose_topics[0] if len(pose_topics) == 1 else None
+    if chosen_pose is not None:
+        for t, container, why in coll.errors.get(chosen_pose, []):
+            hit(
+                f"pose message on {chosen_pose} at log time {t} ns (record at byte {container}) does not parse or is not a pose ({why}); the pose is skipped"
+            )
+    pose_list = sorted(coll.poses.get(chosen_pose, []), key=lambda p: p[0]) if chosen_pose else []
+    pose_times = np.array([p[0] for p in pose_list], dtype=np.int64)
+    pose_mats = np.array([p[1] for p in pose_list], dtype=np.float64).reshape(-1, 4, 4)
+    if body_to_optical and len(pose_mats):
+        pose_mats = _poses.body_to_optical(pose_mats)
+
+    intrinsics, size = _pick_calibration(chosen, coll.calib)
+
+    entries = coll.frames.get(chosen, [])
+    arr = np.array(entries, dtype=np.int64).reshape(-1, 4)
+    order = np.lexsort((arr[:, 2], arr[:, 1], arr[:, 0])) if len(arr) else np.zeros(0, np.int64)
+    arr = arr[order]
+    schema_name = next(t.schema_name for t in all_topics if t.topic == chosen)
+    return CameraLog(
+        path=path,
+        camera_topic=chosen,
+        schema_name=schema_name,
+        log_times_ns=arr[:, 0].copy(),
+        stamps_ns=arr[:, 3].copy(),
+        intrinsics=intrinsics,
+        calibration_size=size,
+        pose_topic=chosen_pose,
+        pose_times_ns=pose_times,
+        poses=pose_mats,
+        damage=damage_text,
+        indexed=indexed,
+        frame_offsets=arr[:, 1].copy(),
+        frame_slots=arr[:, 2].astype(np.int32),
+        camera_channels=dict(coll.frame_channels.get(chosen, {})),
+        file_size=o.size,
+    )
+
+
+def _pick_calibration(camera_topic: str, calib: dict[str, tuple]):
+    """The only calibration topic, else the one in the camera topic's namespace."""
+    if len(calib) == 1:
+        return next(iter(calib.values()))
+    ns = camera_topic.rsplit("/", 1)[0] + "/"
+    near = [t for t in calib if t.startswith(ns)]
+    if len(near) == 1:
+        return calib[near[0]]
+    return None, None
+
+
+# ------------------------------------------------------------------------------------------------
+# Frames
+
+
+def read_frames(
+    log: CameraLog, first: int, last: int, salvage: bool = False
+) -> Iterator[FramePayload]:
+    """Decoded frames ``first..last`` (inclusive scan indices), in order.
+
+    Seeks straight to the chunk (or message record) the scan recorded for each frame, for indexed
+    and unindexed files alike, so a worker needs only the CameraLog. A frame whose payload does
+    not decode comes back with ``rgb=None`` and ``error`` set (whatever ``salvage``). A chunk
+    that is now unreadable raises :class:`McapDamageError`, or with ``salvage=True`` yields its
+    frames with ``error`` set. A file whose size changed since the scan raises IngestError.
+    """
+    n = len(log)
+    if not (0 <= first <= last < n):
+        raise IngestError(
+            f"{log.path}: frames {first}..{last} requested, but the scan of {log.camera_topic} has {n} frames (0..{n - 1})"
+        )
+    parser = MessageParser()
+    cache: dict[int, dict[int, Message] | ChunkDamage] = {}
+    with _Opened(log.path) as o:
+        if o.size != log.file_size:
+            raise IngestError(
+                f"{log.path}: the file is {o.size} bytes but was {log.file_size} when scanned; it changed since the scan, scan it again"
+            )
+        for i in range(first, last + 1):
+            off, slot, t = (
+                int(log.frame_offsets[i]),
+                int(log.frame_slots[i]),
+                int(log.log_times_ns[i]),
+            )
+            stamp = int(log.stamps_ns[i])
+            where = f"{log.camera_topic} at log time {t} ns"
+            recs = cache.get(off)
+            if recs is None:
+                try:
+                    recs = {
+                        s: r
+                        for s, r in enumerate(read_container(o.f, off, o.size))
+                        if isinstance(r, Message)
+                    }
+                except ChunkDamage as d:
+                    recs = d
+                if (
+                    len(cache) >= 4
+                ):  # frames come in log order: older chunks are rarely needed again
+                    cache.pop(next(iter(cache)))
+                cache[off] = recs
+            if isinstance(recs, ChunkDamage):
+                text = f"chunk at byte {off}: {recs.what}"
+                if not salvage:
+                    raise McapDamageError(
+                        f"{log.path}: {text} (frame {i}, {where}). {_SALVAGE_HINT}."
+                    )
+                yield FramePayload(i, stamp, None, None, None, f"{where}: {text}")
+                continue
+            msg = recs.get(slot)
+            if msg is None or msg.log_time != t or msg.channel_id not in log.camera_channels:
+                raise IngestError(
+                    f"{log.path}: record {slot} of the chunk at byte {off} is not frame {i} ({where}) found by the scan; the file changed since the scan, scan it again"
+                )
+            schema, enc = log.camera_channels[msg.channel_id]
+            try:
+                obj = parser.parse(schema, enc, msg.data)
+            except Exception as exc:  # protobuf DecodeError, CDR reader errors
+                yield FramePayload(
+                    i,
+                    stamp,
+                    None,
+                    None,
+                    None,
+                    f"{where}: message does not parse ({type(exc).__name__}: {exc})",
+                )
+                continue
+            try:
+                rgb, encoded, fmt = decode_image(schema.name, obj)
+            except PixelDecodeError as exc:
+                yield FramePayload(i, stamp, None, None, None, f"{where}: {exc}")
+                continue
+            yield FramePayload(i, stamp, rgb, encoded, fmt, None)
