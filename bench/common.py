@@ -42,3 +42,24 @@ def table(rows: list[list[str]]) -> str:
     lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
     lines.insert(1, "  ".join("-" * w for w in widths))
     return "\n".join(lines)
+
+
+def synthetic_mcap(kitti_root: Path) -> Path:
+    """Sequence 00 of a synthetic KITTI folder as one MCAP log (foxglove JPEG, zstd; cached)."""
+    import cv2
+    import numpy as np
+
+    from core.trajectory_io import read_kitti_poses
+    from ingest.mcap.writer import write_camera_log
+
+    log = OUT / f"{kitti_root.name}_00.mcap"
+    if not log.exists():
+        seq = kitti_root / "sequences" / "00"
+        paths = sorted((seq / "image_2").glob("*.png"))
+        frames = [cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in paths]
+        t = (np.loadtxt(seq / "times.txt") * 1e9).astype(np.int64)
+        poses = read_kitti_poses(kitti_root / "poses" / "00.txt")
+        tmp = log.with_suffix(".tmp")
+        write_camera_log(tmp, frames, t, poses=poses, encoding="protobuf", image_format="jpeg")
+        tmp.rename(log)
+    return log

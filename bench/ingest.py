@@ -108,7 +108,7 @@ def bench_mcap(src, rounds) -> list[list[str]]:
                     cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
         return time.perf_counter() - t0
 
-    n = sum(1 for _ in open(src / "sequences" / "00" / "times.txt"))
+    n = sum(1 for _ in open(src / "sequences" / "00" / "times.txt"))  # frames in the log
     rows = []
     for encoding in ("auto", "png"):
         enc = encoding == "png"

@@ -142,12 +142,13 @@ class _LocalPool:
 
     def __init__(self, workers: int):
         self.workers = workers
-        # forkserver: workers start clean, without the parent's threads and open files
-        self.pool = (
-            ProcessPoolExecutor(workers, mp_context=get_context("forkserver"))
-            if workers > 1
-            else None
-        )
+        self.pool = None
+        if workers > 1:
+            # forkserver: workers start clean, without the parent's threads and open files;
+            # the server imports the sources once, so each worker forks ready to decode.
+            ctx = get_context("forkserver")
+            ctx.set_forkserver_preload(["ingest.from_kitti", "ingest.from_mcap"])
+            self.pool = ProcessPoolExecutor(workers, mp_context=ctx)
 
     def map(
         self, source: Source, root: str, chunks: list[Chunk]
