@@ -20,6 +20,7 @@ import json
 import os
 import shutil
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
@@ -137,6 +138,28 @@ def _run_chunk(source: Source, root: str, chunk: Chunk) -> tuple[ShardInfo | Non
     return info, notes
 
 
+def _inline(source: Source, root: str, chunks: list[Chunk]):
+    """One worker, in this process: decode on this thread while one thread builds and writes
+    the previous shard (Arrow building, hashing and file writes release the GIL)."""
+    with ThreadPoolExecutor(1, thread_name_prefix="shard-writer") as writer:
+        pending: deque = deque()
+        for c in chunks:
+            rows = source.read_chunk(c.sequence, c.first, c.last)
+            notes = rows.pop("notes", [])
+            fut = (
+                writer.submit(write_shard, root, c.sequence, rows, (c.first, c.last), False)
+                if rows["frame"]
+                else None
+            )
+            pending.append((c, fut, notes))
+            while len(pending) > 1:
+                done, f, n = pending.popleft()
+                yield done, (f.result() if f else None, n)
+        while pending:
+            done, f, n = pending.popleft()
+            yield done, (f.result() if f else None, n)
+
+
 class _LocalPool:
     """Chunks on local worker processes; at most 2 per worker in flight (bounded memory)."""
 
@@ -154,8 +177,7 @@ class _LocalPool:
         self, source: Source, root: str, chunks: list[Chunk]
     ) -> Iterator[tuple[Chunk, tuple[ShardInfo | None, list[str]]]]:
         if self.pool is None:
-            for c in chunks:
-                yield c, _run_chunk(source, root, c)
+            yield from _inline(source, root, chunks)
             return
         todo = iter(chunks)
         running = {}
