@@ -17,7 +17,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 __all__ = [
     "CALIBRATION_SCHEMAS",
@@ -140,11 +139,24 @@ def pose_of(schema_name: str, msg: Any) -> np.ndarray:
     if not np.isfinite(q).all() or np.linalg.norm(q) < 1e-9:
         raise ValueError(f"orientation quaternion {q.tolist()} (x, y, z, w) is not a rotation")
     T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat(q).as_matrix()
+    T[:3, :3] = _quat_matrix(q / np.linalg.norm(q))
     T[:3, 3] = [p.x, p.y, p.z]
     if not np.isfinite(T).all():
         raise ValueError(f"position {T[:3, 3].tolist()} is not finite")
     return T
+
+
+def _quat_matrix(q: np.ndarray) -> np.ndarray:
+    # Closed form of scipy's Rotation.from_quat(q).as_matrix() for one unit (x, y, z, w)
+    # quaternion: a scan decodes every pose message, and the scipy object costs ~100 us each.
+    x, y, z, w = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def calibration_of(
