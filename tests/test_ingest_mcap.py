@@ -151,3 +151,57 @@ def test_real_logs_without_cameras(capsys):
         main(["mcap", str(folder / "evo_nav2_turtlebot.mcap"), "--list-topics"])
         or capsys.readouterr().out
     )
+
+
+def test_bit_flipped_chunk_fails_then_salvages_around_it(tmp_path, capsys):
+    log = tmp_path / "flip.mcap"
+    write_camera_log(
+        log, smooth_frames(30), stamps(30), encoding="ros2", image_format="png", chunk_size=20_000
+    )
+    data = bytearray(log.read_bytes())
+    data[len(data) // 2] ^= 0x40  # inside a chunk in the middle of the log
+    log.write_bytes(bytes(data))
+    assert main(["mcap", str(log), "--out", str(tmp_path / "s"), "-q"]) == 1
+    err = capsys.readouterr().err
+    assert "flip.mcap" in err and "--salvage" in err
+    assert not (tmp_path / "s" / "manifest.json").exists()
+    assert main(["mcap", str(log), "--out", str(tmp_path / "s"), "-q", "--salvage"]) == 0
+    out = capsys.readouterr().out
+    store = ClipStore.open(tmp_path / "s", verify=True)
+    kept = store.frame_ids("flip")
+    assert 0 < len(kept) < 30
+    # frames after the damage are kept too (frame ids count the readable messages: see notes)
+    np.testing.assert_array_equal(store.image("flip", len(kept) - 1), smooth_frames(30)[29])
+    assert "lost" in out
+    for pos, frame in enumerate(kept[:3]):
+        np.testing.assert_array_equal(store.image("flip", pos), smooth_frames(30)[frame])
+
+
+def test_interrupted_mcap_ingest_resumes_to_the_same_store(tmp_path, monkeypatch):
+    from ingest.from_mcap import McapSource
+
+    log = tmp_path / "run.mcap"
+    write_camera_log(
+        log,
+        smooth_frames(20),
+        stamps(20),
+        poses=make_poses(20),
+        encoding="protobuf",
+        image_format="jpeg",
+    )
+    ingest_mcap([log], tmp_path / "whole", progress=False, frames_per_shard=4)
+    real = McapSource.read_chunk
+
+    def crash(self, sequence, first, last):
+        if first == 12:
+            raise KeyboardInterrupt  # stands in for a kill at this moment
+        return real(self, sequence, first, last)
+
+    monkeypatch.setattr(McapSource, "read_chunk", crash)
+    with pytest.raises(KeyboardInterrupt):
+        ingest_mcap([log], tmp_path / "s", progress=False, frames_per_shard=4)
+    monkeypatch.setattr(McapSource, "read_chunk", real)
+    report = ingest_mcap([log], tmp_path / "s", progress=False, frames_per_shard=4)
+    assert report.shards_reused >= 2
+    a, b = ClipStore.open(tmp_path / "s", verify=True), ClipStore.open(tmp_path / "whole")
+    assert [s.sha256 for s in a.manifest.shards] == [s.sha256 for s in b.manifest.shards]
