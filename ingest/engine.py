@@ -172,6 +172,8 @@ class _LocalPool:
             ctx = get_context("forkserver")
             ctx.set_forkserver_preload(["ingest.from_kitti", "ingest.from_mcap"])
             self.pool = ProcessPoolExecutor(workers, mp_context=ctx)
+            for _ in range(workers):
+                self.pool.submit(int)  # no-op: makes the pool fork its workers now
 
     def map(
         self, source: Source, root: str, chunks: list[Chunk]
@@ -253,24 +255,25 @@ def run_ingest(
     root.mkdir(parents=True, exist_ok=True)
     report = IngestReport(store=str(root))
     t0 = time.perf_counter()
-    plans = source.plan()  # validates the whole input before anything is written
-    existing = load_existing(root)
-    todo = []
-    for plan in plans:
-        old = existing.sequences.get(plan.name)
-        if old is not None and not overwrite:
-            if old.extra.get("source_key") == plan.source_key:
-                report.skipped.append(plan.name)
-                continue
-            raise StoreError(
-                f"{root}: the store already holds sequence {plan.name} from another source or "
-                "with other options; choose another --sequence name or pass --overwrite"
-            )
-        todo.append(plan)
     workers = workers or os.cpu_count() or 1
+    # Started first: worker processes come up while the source plans (scans) its input.
     pool = _RayPool(ray_address, workers) if ray_address else _LocalPool(workers)
-    total = sum(p.num_frames for p in todo)
     try:
+        plans = source.plan()  # validates the whole input before anything is written
+        existing = load_existing(root)
+        todo = []
+        for plan in plans:
+            old = existing.sequences.get(plan.name)
+            if old is not None and not overwrite:
+                if old.extra.get("source_key") == plan.source_key:
+                    report.skipped.append(plan.name)
+                    continue
+                raise StoreError(
+                    f"{root}: the store already holds sequence {plan.name} from another source "
+                    "or with other options; choose another --sequence name or pass --overwrite"
+                )
+            todo.append(plan)
+        total = sum(p.num_frames for p in todo)
         with tqdm(total=total, unit="frame", desc=desc, disable=None if progress else True) as bar:
             _ingest_sequences(
                 source, root, todo, frames_per_shard, pool, bar, report, on_sequence_done
