@@ -33,6 +33,9 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
+_OPENED: dict[tuple[str, str, str], KittiSequence] = {}
+
+
 @dataclass
 class KittiSource:
     """Sequences of a KITTI odometry folder; picklable, so workers can read chunks of it."""
@@ -45,19 +48,14 @@ class KittiSource:
 
     def __post_init__(self):
         self.root = Path(self.root).resolve()
-        self._seqs: dict[str, KittiSequence] = {}
-
-    def __getstate__(self):
-        return {k: v for k, v in self.__dict__.items() if k != "_seqs"}
-
-    def __setstate__(self, state):
-        self.__dict__.update(state)
-        self._seqs = {}
 
     def _sequence(self, name: str) -> KittiSequence:
-        if name not in self._seqs:
-            self._seqs[name] = open_sequence(self.root, name, self.camera)
-        return self._seqs[name]
+        # Workers get a fresh unpickled source with every chunk; the process-wide cache keeps
+        # them from re-listing the folder and re-parsing the pose file for each one.
+        key = (str(self.root), name, self.camera)
+        if key not in _OPENED:
+            _OPENED[key] = open_sequence(self.root, name, self.camera)
+        return _OPENED[key]
 
     def plan(self) -> list[SequencePlan]:
         available = list_sequences(self.root)
@@ -65,7 +63,13 @@ class KittiSource:
         missing = [n for n in names if n not in available]
         if missing:
             raise IngestError(f"{self.root}: no sequence(s) {missing}; found {available}")
-        return [self._plan(self._sequence(n)) for n in names]
+        plans = []
+        for n in names:  # opened afresh each run (the folder may have changed since the last)
+            _OPENED[(str(self.root), n, self.camera)] = seq = open_sequence(
+                self.root, n, self.camera
+            )
+            plans.append(self._plan(seq))
+        return plans
 
     def _plan(self, seq: KittiSequence) -> SequencePlan:
         _, first = read_frame(seq.image_paths[0], rgb=False)
