@@ -160,6 +160,13 @@ def _inline(source: Source, root: str, chunks: list[Chunk]):
             yield done, (f.result() if f else None, n)
 
 
+def _init_worker() -> None:
+    # One process per core already: OpenCV's own thread pool would only oversubscribe them.
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
 class _LocalPool:
     """Chunks on local worker processes; at most 2 per worker in flight (bounded memory)."""
 
@@ -171,7 +178,7 @@ class _LocalPool:
             # the server imports the sources once, so each worker forks ready to decode.
             ctx = get_context("forkserver")
             ctx.set_forkserver_preload(["ingest.from_kitti", "ingest.from_mcap"])
-            self.pool = ProcessPoolExecutor(workers, mp_context=ctx)
+            self.pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker)
             for _ in range(workers):
                 self.pool.submit(int)  # no-op: makes the pool fork its workers now
 
