@@ -66,6 +66,7 @@ __all__ = [
     "INPUT_TOLERANCE",
     "RIGID_TOLERANCE",
     "check_poses",
+    "scale_intrinsics",
     "compose",
     "compose_torch",
     "interpolate_poses",
@@ -240,6 +241,16 @@ def _invert(T: np.ndarray) -> np.ndarray:
     out[..., :3, 3] = -(Rt @ T[..., :3, 3:4])[..., 0]
     out[..., 3, 3] = 1.0
     return out
+
+
+def scale_intrinsics(
+    fx: float, fy: float, cx: float, cy: float, sx: float, sy: float
+) -> tuple[float, float, float, float]:
+    """Pinhole intrinsics (pixels) of an image resized by (sx, sy): focal lengths scale, and
+    the principal point scales about pixel centres (x -> (x + 0.5) * s - 0.5), not corners."""
+    if sx == 1 and sy == 1:
+        return fx, fy, cx, cy  # exactly, without a round trip through the +-0.5
+    return fx * sx, fy * sy, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5
 
 
 def invert(T) -> np.ndarray:

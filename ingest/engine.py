@@ -160,6 +160,23 @@ def _inline(source: Source, root: str, chunks: list[Chunk]):
             yield done, (f.result() if f else None, n)
 
 
+def _bounded(chunks: list[Chunk], submit, next_done, limit: int):
+    """Keep at most ``limit`` chunks in flight (bounded memory); yield (chunk, result) as each
+    finishes. ``next_done(running)`` waits for one handle of ``running`` -> (handle, result)."""
+    todo = iter(chunks)
+    running = {}
+    for c in todo:
+        running[submit(c)] = c
+        if len(running) >= limit:
+            break
+    while running:
+        handle, result = next_done(running)
+        yield running.pop(handle), result
+        nxt = next(todo, None)
+        if nxt is not None:
+            running[submit(nxt)] = nxt
+
+
 def _init_worker() -> None:
     # One process per core already: OpenCV's own thread pool would only oversubscribe them.
     import cv2
@@ -188,20 +205,18 @@ class _LocalPool:
         if self.pool is None:
             yield from _inline(source, root, chunks)
             return
-        todo = iter(chunks)
-        running = {}
-        for c in todo:
-            running[self.pool.submit(_run_chunk, source, root, c)] = c
-            if len(running) >= 2 * self.workers:
-                break
-        while running:
+
+        def next_done(running):
             done, _ = wait(running, return_when=FIRST_COMPLETED)
-            for fut in done:
-                c = running.pop(fut)
-                yield c, fut.result()
-                nxt = next(todo, None)
-                if nxt is not None:
-                    running[self.pool.submit(_run_chunk, source, root, nxt)] = nxt
+            fut = next(iter(done))
+            return fut, fut.result()
+
+        yield from _bounded(
+            chunks,
+            lambda c: self.pool.submit(_run_chunk, source, root, c),
+            next_done,
+            2 * self.workers,
+        )
 
     def close(self) -> None:
         if self.pool is not None:
@@ -225,19 +240,12 @@ class _RayPool:
     ) -> Iterator[tuple[Chunk, tuple[ShardInfo | None, list[str]]]]:
         ray = self.ray
         src = ray.put(source)
-        todo = iter(chunks)
-        running = {}
-        for c in todo:
-            running[self.task.remote(src, root, c)] = c
-            if len(running) >= self.limit:
-                break
-        while running:
+
+        def next_done(running):
             (ref,), _ = ray.wait(list(running), num_returns=1)
-            c = running.pop(ref)
-            yield c, ray.get(ref)
-            nxt = next(todo, None)
-            if nxt is not None:
-                running[self.task.remote(src, root, nxt)] = nxt
+            return ref, ray.get(ref)
+
+        yield from _bounded(chunks, lambda c: self.task.remote(src, root, c), next_done, self.limit)
 
     def close(self) -> None:
         pass

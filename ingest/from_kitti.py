@@ -12,9 +12,10 @@ from pathlib import Path
 
 import cv2
 
+from core.geometry import scale_intrinsics
 from core.store import SequenceMeta
 from core.store.codec import encode_image
-from core.store.writer import DEFAULT_FRAMES_PER_SHARD
+from core.store.writer import DEFAULT_FRAMES_PER_SHARD, empty_rows
 from ingest.engine import IngestReport, SequencePlan, run_ingest
 from ingest.errors import IngestError
 from ingest.kitti import KittiSequence, list_sequences, open_sequence, read_frame
@@ -75,17 +76,16 @@ class KittiSource:
         _, first = read_frame(seq.image_paths[0], rgb=False)
         height, width = first.shape[:2]
         out_w, out_h = self.resize or (width, height)
-        fx, fy, cx, cy = seq.intrinsics()
-        sx, sy = out_w / width, out_h / height
+        fx, fy, cx, cy = scale_intrinsics(*seq.intrinsics(), out_w / width, out_h / height)
         meta = SequenceMeta(
             source=str(self.root),
             camera=seq.camera,
             width=out_w,
             height=out_h,
-            fx=fx * sx,
-            fy=fy * sy,
-            cx=(cx + 0.5) * sx - 0.5,  # scale pixel centres, not corners
-            cy=(cy + 0.5) * sy - 0.5,
+            fx=fx,
+            fy=fy,
+            cx=cx,
+            cy=cy,
             extra={"format": "kitti-odometry", "source_size": [width, height]},
         )
         return SequencePlan(
@@ -113,9 +113,7 @@ class KittiSource:
     def read_chunk(self, sequence: str, first: int, last: int) -> dict[str, list]:
         seq = self._sequence(sequence)
         width, height = None, None
-        rows = {
-            k: [] for k in ("frame", "timestamp_ns", "image", "encoding", "width", "height", "pose")
-        }
+        rows = empty_rows()
         passthrough = self.encoding == "png" and self.resize is None
         for i in range(first, last + 1):
             path = seq.image_paths[i]

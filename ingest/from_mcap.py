@@ -22,9 +22,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from core.geometry import scale_intrinsics
 from core.store import SequenceMeta
 from core.store.codec import encode_image
-from core.store.writer import DEFAULT_FRAMES_PER_SHARD
+from core.store.writer import DEFAULT_FRAMES_PER_SHARD, empty_rows
 from ingest.engine import IngestReport, SequencePlan, run_ingest
 from ingest.errors import IngestError
 from ingest.mcap.reader import (
@@ -102,17 +103,11 @@ class McapSource:
             )
         self.logs[name], self.poses[name] = log, poses
         width, height = self._size(log)
+        out_w, out_h = o.resize or (width, height)
         fx = fy = cx = cy = None
         if log.intrinsics is not None:
-            fx, fy, cx, cy = log.intrinsics
             cw, ch = log.calibration_size or (width, height)
-            if o.resize is not None or (cw, ch) != (width, height):
-                sx, sy = (
-                    (o.resize or (width, height))[0] / cw,
-                    (o.resize or (width, height))[1] / ch,
-                )
-                fx, fy, cx, cy = fx * sx, fy * sy, (cx + 0.5) * sx - 0.5, (cy + 0.5) * sy - 0.5
-        out_w, out_h = o.resize or (width, height)
+            fx, fy, cx, cy = scale_intrinsics(*log.intrinsics, out_w / cw, out_h / ch)
         meta = SequenceMeta(
             source=str(path.resolve()),
             camera=log.camera_topic,
@@ -163,9 +158,7 @@ class McapSource:
 
     def read_chunk(self, sequence: str, first: int, last: int) -> dict[str, list]:
         log, poses, o = self.logs[sequence], self.poses[sequence], self.options
-        rows = {
-            k: [] for k in ("frame", "timestamp_ns", "image", "encoding", "width", "height", "pose")
-        }
+        rows = empty_rows()
         rows["notes"] = []
         seen = set()
         for p in read_frames(log, first, last, salvage=o.salvage):

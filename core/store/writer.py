@@ -224,7 +224,7 @@ class StoreWriter:
         self.replace = replace
         self.manifest = load_existing(self.root)
         self._sequence: str | None = None
-        self._rows: dict[str, list] = _empty_rows()
+        self._rows: dict[str, list] = empty_rows()
         self._new_shards: list[ShardInfo] = []
         # Shards are encoded, hashed, written and fsynced on one background thread (all of it
         # releases the GIL) while the caller decodes the next frames; at most two shards wait.
@@ -251,7 +251,7 @@ class StoreWriter:
         for shard in self._new_shards:
             (self.root / shard.path).unlink(missing_ok=True)
         self._new_shards = []
-        self._rows = _empty_rows()
+        self._rows = empty_rows()
         self._sequence = None
 
     def begin_sequence(self, name: str, meta: SequenceMeta) -> None:
@@ -323,14 +323,15 @@ class StoreWriter:
             self._pending.append(
                 self._pool.submit(write_shard, self.root, self._sequence, self._rows)
             )
-            self._rows = _empty_rows()
+            self._rows = empty_rows()
 
     def _drain(self) -> None:
         while self._pending:
             self._new_shards.append(self._pending.popleft().result())
 
 
-def _empty_rows() -> dict[str, list]:
+def empty_rows() -> dict[str, list]:
+    """An empty ``rows`` dict for :func:`write_shard`: one list per column but ``sequence``."""
     return {
         k: [] for k in ("frame", "timestamp_ns", "image", "encoding", "width", "height", "pose")
     }
