@@ -50,6 +50,17 @@ def _add_kitti(sub) -> None:
     p.set_defaults(run=_run_kitti)
 
 
+def _engine_kwargs(args) -> dict:
+    """The options `_add_engine_options` added, as keyword arguments of ingest_kitti/mcap."""
+    return {
+        "frames_per_shard": args.frames_per_shard,
+        "overwrite": args.overwrite,
+        "progress": not args.quiet,
+        "workers": args.workers,
+        "ray_address": args.ray,
+    }
+
+
 def _add_engine_options(p) -> None:
     p.add_argument(
         "--workers", type=int, default=os.cpu_count(), help="worker processes (default: all cores)"
@@ -74,11 +85,7 @@ def _run_kitti(args) -> None:
         resize=parse_size(args.resize) if args.resize else None,
         encoding=args.encoding,
         camera=args.camera,
-        frames_per_shard=args.frames_per_shard,
-        overwrite=args.overwrite,
-        progress=not args.quiet,
-        workers=args.workers,
-        ray_address=args.ray,
+        **_engine_kwargs(args),
     )
     print(report.summary())
 
@@ -160,11 +167,7 @@ def _run_mcap(args) -> None:
         args.out,
         options,
         sequence=args.sequence,
-        frames_per_shard=args.frames_per_shard,
-        overwrite=args.overwrite,
-        progress=not args.quiet,
-        workers=args.workers,
-        ray_address=args.ray,
+        **_engine_kwargs(args),
     )
     print(report.summary())
 
