@@ -33,6 +33,29 @@ def _render(job) -> None:
     generate_sequence(root, name, num_frames=n, width=width, height=height, seed=seed)
 
 
+def tree_rss(pid: int) -> int:
+    """Resident bytes of process ``pid`` and all its descendants now (Linux /proc)."""
+    children: dict[int, list[int]] = {}
+    rss: dict[int, int] = {}
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+            ppid = int(stat.rsplit(")", 1)[1].split()[1])
+            pages = int((d / "statm").read_text().split()[1])
+        except (OSError, ValueError, IndexError):
+            continue  # the process ended while we looked
+        children.setdefault(ppid, []).append(int(d.name))
+        rss[int(d.name)] = pages * os.sysconf("SC_PAGE_SIZE")
+    total, todo = 0, [pid]
+    while todo:
+        p = todo.pop()
+        total += rss.get(p, 0)
+        todo += children.get(p, [])
+    return total
+
+
 def median(values: list[float]) -> float:
     return statistics.median(values)
 
@@ -44,22 +67,29 @@ def table(rows: list[list[str]]) -> str:
     return "\n".join(lines)
 
 
-def synthetic_mcap(kitti_root: Path) -> Path:
-    """Sequence 00 of a synthetic KITTI folder as one MCAP log (foxglove JPEG, zstd; cached)."""
+def synthetic_mcap(kitti_root: Path, repeats: int = 1) -> Path:
+    """Every sequence of a synthetic KITTI folder, one after the other (``repeats`` times), as
+    one MCAP log (foxglove JPEG CompressedImage + PoseInFrame, zstd chunks; cached). Each
+    sequence's trajectory continues from where the previous one ended, times run on at 10 Hz."""
     import cv2
     import numpy as np
 
     from core.trajectory_io import read_kitti_poses
     from ingest.mcap.writer import write_camera_log
 
-    log = OUT / f"{kitti_root.name}_00.mcap"
+    log = OUT / f"{kitti_root.name}_all{'' if repeats == 1 else f'_x{repeats}'}.mcap"
     if not log.exists():
-        seq = kitti_root / "sequences" / "00"
-        paths = sorted((seq / "image_2").glob("*.png"))
-        frames = [cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in paths]
-        t = (np.loadtxt(seq / "times.txt") * 1e9).astype(np.int64)
-        poses = read_kitti_poses(kitti_root / "poses" / "00.txt")
+        frames, poses = [], []
+        for seq in sorted((kitti_root / "sequences").iterdir()) * repeats:
+            paths = sorted((seq / "image_2").glob("*.png"))
+            frames += [cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in paths]
+            P = read_kitti_poses(kitti_root / "poses" / f"{seq.name}.txt")
+            base = poses[-1] if poses else np.eye(4)
+            poses += list(base @ np.linalg.inv(P[0]) @ P)
+        t = np.arange(len(frames), dtype=np.int64) * 100_000_000
         tmp = log.with_suffix(".tmp")
-        write_camera_log(tmp, frames, t, poses=poses, encoding="protobuf", image_format="jpeg")
+        write_camera_log(
+            tmp, frames, t, poses=np.stack(poses), encoding="protobuf", image_format="jpeg"
+        )
         tmp.rename(log)
     return log

@@ -63,7 +63,7 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=700, help="frames per sequence (3 sequences)")
     p.add_argument("--size", default="640x192")
     p.add_argument("--rounds", type=int, default=5)
-    p.add_argument("--only", choices=["kitti", "mcap"])
+    p.add_argument("--only", choices=["kitti", "mcap", "rss"])
     args = p.parse_args()
     w, h = (int(v) for v in args.size.split("x"))
     src = common.synthetic_kitti(args.frames, 3, w, h)
@@ -72,6 +72,9 @@ def main() -> None:
     rows = [
         ["case", "bare frames/s", "1 worker frames/s", "ratio", "2 workers frames/s", "2w / 1w"]
     ]
+    if args.only == "rss":
+        print(common.table(bench_rss(src, n)))
+        return
     if args.only in (None, "kitti"):
         for encoding in ("png", "jpeg"):
             enc = encoding == "jpeg"
@@ -88,6 +91,42 @@ def main() -> None:
     print()
     print(f"{n} frames {w}x{h}; medians of {args.rounds} rounds")
     print(common.table(rows))
+    if args.only is None:
+        print()
+        print(common.table(bench_rss(src, n)))
+
+
+def bench_rss(src, n: int) -> list[list[str]]:
+    """Peak memory of ``ingest mcap --workers 2`` (parent + workers, summed, sampled every
+    20 ms) over a log and over the same log three times as long: bounded memory means the
+    peak does not grow with the log."""
+    import subprocess
+    import sys
+
+    rows = [["log", "frames", "MB on disk", "peak RSS, all processes (MiB)", "seconds"]]
+    for repeats in (1, 3):
+        log = common.synthetic_mcap(src, repeats)
+        out = common.OUT / "ingest_rss_store"
+        shutil.rmtree(out, ignore_errors=True)
+        cmd = [sys.executable, "-m", "ingest.cli", "mcap", str(log), "--out", str(out)]
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd + ["--workers", "2", "-q"], cwd=common.ROOT)
+        peak = 0
+        while proc.poll() is None:
+            peak = max(peak, common.tree_rss(proc.pid))
+            time.sleep(0.02)
+        if proc.returncode != 0:
+            raise SystemExit(f"{cmd} failed with exit code {proc.returncode}")
+        rows.append(
+            [
+                log.name,
+                str(n * repeats),
+                f"{log.stat().st_size / 1e6:.0f}",
+                f"{peak / 2**20:.0f}",
+                f"{time.perf_counter() - t0:.1f}",
+            ]
+        )
+    return rows
 
 
 def bench_mcap(src, rounds) -> list[list[str]]:
@@ -108,7 +147,7 @@ def bench_mcap(src, rounds) -> list[list[str]]:
                     cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
         return time.perf_counter() - t0
 
-    n = sum(1 for _ in open(src / "sequences" / "00" / "times.txt"))  # frames in the log
+    n = sum(1 for _ in src.glob("sequences/*/image_2/*.png"))  # frames in the log
     rows = []
     for encoding in ("auto", "png"):
         enc = encoding == "png"

@@ -24,6 +24,7 @@ import numpy as np
 import pyarrow as pa
 
 from core.store import ClipDataset, ClipSampler, ClipSpec, ClipStore
+from core.store.writer import DEFAULT_FRAMES_PER_SHARD as FPS
 from ingest.from_kitti import ingest_kitti
 
 T = 5
@@ -55,7 +56,7 @@ def run_bare(store_dir, ds: ClipDataset, order: list[int]) -> float:
         name, start = ds._starts[i]
         frames = []
         for pos in range(start, start + T):
-            first, batch = shards[name][pos // 256]  # ingest cuts shards of 256 frames
+            first, batch = shards[name][pos // FPS]  # ingest cut shards of FPS frames
             buf = batch.column(3)[pos - first].as_buffer()
             img = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
             frames.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))

@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 from core.errors import PoseConvGRUError
+from core.store.writer import DEFAULT_FRAMES_PER_SHARD
 
 EPILOG = """\
 examples:
@@ -69,7 +70,10 @@ def _add_engine_options(p) -> None:
         "--ray", metavar="ADDRESS", help="run the chunks as Ray tasks on this cluster (e.g. auto)"
     )
     p.add_argument(
-        "--frames-per-shard", type=int, default=256, help="frames per shard = per work chunk"
+        "--frames-per-shard",
+        type=int,
+        default=DEFAULT_FRAMES_PER_SHARD,
+        help="frames per shard = per work chunk (default %(default)s)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace sequences already stored")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

@@ -180,8 +180,23 @@ def _bounded(chunks: list[Chunk], submit, next_done, limit: int):
 def _init_worker() -> None:
     # One process per core already: OpenCV's own thread pool would only oversubscribe them.
     import cv2
+    import pyarrow as pa
 
     cv2.setNumThreads(1)
+    # pyarrow imports pandas (when installed) the first time it converts a Python list:
+    # 0.4 s, paid here while the parent still plans rather than inside the first shard.
+    pa.array([0])
+
+
+def _worker_context():
+    """forkserver: workers start clean, without the parent's threads and open files; the server
+    imports the sources once, so each worker forks ready to decode (0.7 s to start here).
+
+    Not fork, though it starts in milliseconds: a child forked from a parent that had already
+    written shards hung inside pyarrow (a native lock held at fork time), measured here."""
+    ctx = get_context("forkserver")
+    ctx.set_forkserver_preload(["ingest.from_kitti", "ingest.from_mcap"])
+    return ctx
 
 
 class _LocalPool:
@@ -191,11 +206,9 @@ class _LocalPool:
         self.workers = workers
         self.pool = None
         if workers > 1:
-            # forkserver: workers start clean, without the parent's threads and open files;
-            # the server imports the sources once, so each worker forks ready to decode.
-            ctx = get_context("forkserver")
-            ctx.set_forkserver_preload(["ingest.from_kitti", "ingest.from_mcap"])
-            self.pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init_worker)
+            self.pool = ProcessPoolExecutor(
+                workers, mp_context=_worker_context(), initializer=_init_worker
+            )
             for _ in range(workers):
                 self.pool.submit(int)  # no-op: makes the pool fork its workers now
 

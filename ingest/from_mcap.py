@@ -1,7 +1,9 @@
 """``ingest mcap``: camera logs (MCAP) -> clip store, through the parallel ingest engine.
 
 One log = one sequence (named after the file; ``--sequence`` overrides for a single log).
-Frames are the camera topic's messages in log order (frame index = position in the log).
+Frames are the camera topic's messages in log order (frame number = position in the log; a
+``--salvage`` that skips a damaged chunk leaves its frames' numbers out when the chunk's index
+says how many it held, so the frames after it keep their numbers).
 Timestamps are the message header stamp when present and nonzero, else the log time.
 Poses come from a pose topic or a ``--poses`` file and are interpolated to each frame stamp
 (linear in translation, slerp in rotation); a frame whose bracketing pose samples are more than
@@ -88,7 +90,11 @@ class McapSource:
         gap = int(o.max_pose_gap_s * 1e9)
         if o.poses_file is not None:
             poses, stats = poses_from_file(
-                o.poses_file, log.stamps_ns, fmt=o.poses_format, max_gap_ns=gap
+                o.poses_file,
+                log.stamps_ns,
+                fmt=o.poses_format,
+                max_gap_ns=gap,
+                frame_ids=log.frame_ids,
             )
         elif log.pose_topic is not None and len(log.pose_times_ns):
             poses, stats = associate_poses(log.stamps_ns, log.pose_times_ns, log.poses, gap)
@@ -161,7 +167,9 @@ class McapSource:
         rows = empty_rows()
         rows["notes"] = []
         seen = set()
-        for p in read_frames(log, first, last, salvage=o.salvage):
+        # Compressed frames kept byte for byte are decoded only to prove them readable.
+        passthrough = o.encoding == "auto" and o.resize is None
+        for p in read_frames(log, first, last, salvage=o.salvage, rgb=not passthrough):
             seen.add(p.index)
             if p.rgb is None:
                 if not o.salvage:
@@ -173,13 +181,13 @@ class McapSource:
             img = p.rgb
             if o.resize is not None:
                 img = cv2.resize(img, o.resize, interpolation=cv2.INTER_AREA)
-            if o.encoding == "auto" and o.resize is None and p.encoded is not None:
+            if passthrough and p.encoded is not None:
                 blob, enc = p.encoded, p.encoded_format
             else:
                 enc = "png" if o.encoding == "auto" else o.encoding
                 blob = encode_image(img, enc)
             pose = poses[p.index]
-            rows["frame"].append(p.index)
+            rows["frame"].append(int(log.frame_ids[p.index]))
             rows["timestamp_ns"].append(int(p.stamp_ns))
             rows["image"].append(blob)
             rows["encoding"].append(enc)

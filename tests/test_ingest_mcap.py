@@ -170,11 +170,35 @@ def test_bit_flipped_chunk_fails_then_salvages_around_it(tmp_path, capsys):
     store = ClipStore.open(tmp_path / "s", verify=True)
     kept = store.frame_ids("flip")
     assert 0 < len(kept) < 30
-    # frames after the damage are kept too (frame ids count the readable messages: see notes)
-    np.testing.assert_array_equal(store.image("flip", len(kept) - 1), smooth_frames(30)[29])
+    # Frames after the damage are kept too, with the numbers the intact log gives them (the
+    # chunk index says how many frames the lost chunk held).
+    assert kept[-1] == 29 and set(np.diff(kept)) == {1, 30 - len(kept) + 1}
     assert "lost" in out
-    for pos, frame in enumerate(kept[:3]):
+    for pos, frame in enumerate(kept):
         np.testing.assert_array_equal(store.image("flip", pos), smooth_frames(30)[frame])
+    # No training clip spans the lost frames.
+    from core.store import ClipDataset, ClipSpec
+
+    write = tmp_path / "with-poses.mcap"
+    write_camera_log(
+        write,
+        smooth_frames(30),
+        stamps(30),
+        poses=make_poses(30),
+        encoding="ros2",
+        image_format="png",
+        chunk_size=20_000,
+    )
+    flipped = bytearray(write.read_bytes())
+    flipped[len(flipped) // 2] ^= 0x40
+    write.write_bytes(bytes(flipped))
+    assert main(["mcap", str(write), "--out", str(tmp_path / "p"), "-q", "--salvage"]) == 0
+    store = ClipStore.open(tmp_path / "p")
+    ids = store.frame_ids("with-poses")
+    ds = ClipDataset(store, ["with-poses"], ClipSpec(clip_length=3, clip_stride=1))
+    assert len(ds) > 0
+    for _, start in ds._starts:
+        assert ids[start + 2] - ids[start] == 2
 
 
 def test_interrupted_mcap_ingest_resumes_to_the_same_store(tmp_path, monkeypatch):

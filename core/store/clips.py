@@ -87,17 +87,21 @@ class ClipDataset(Dataset):
                         f"{store.uri}: sequence {name} has no poses; training clips need poses"
                     )
                 continue
-            starts += [(name, s) for s in self._valid_starts(poses)]
+            starts += [(name, s) for s in self._valid_starts(poses, store.frame_ids(name))]
         self._starts = starts
         self._poses = {n: store.poses(n) for n in {s[0] for s in starts}}
 
-    def _valid_starts(self, poses: np.ndarray) -> list[int]:
+    def _valid_starts(self, poses: np.ndarray, frame_ids: np.ndarray) -> list[int]:
         span = self.spec.clip_length - 1
         known = np.isfinite(poses).all(axis=(1, 2))
-        # A clip is cut only where every frame it could use (at skip 1) has a pose.
+        # A clip is cut only where every frame it could use (at skip 1) has a pose, and not
+        # across frames missing from the store (a salvaged log's lost chunk).
         bad_before = np.concatenate([[0], np.cumsum(~known)])
+        gap_before = np.concatenate([[0], np.cumsum(np.diff(frame_ids) != 1)])
         starts = np.arange(0, len(poses) - span, self.spec.clip_stride)
-        ok = bad_before[starts + span + 1] - bad_before[starts] == 0
+        ok = (bad_before[starts + span + 1] - bad_before[starts] == 0) & (
+            gap_before[starts + span] - gap_before[starts] == 0
+        )
         return starts[ok].tolist()
 
     def set_epoch(self, epoch: int) -> None:

@@ -30,7 +30,10 @@ from core.store.format import (
 )
 from core.store.manifest import Manifest, SequenceMeta, ShardInfo, write_manifest
 
-DEFAULT_FRAMES_PER_SHARD = 256
+# 64 frames (6 MB at 640x192 PNG, 50 MB at KITTI's 1241x376): a shard is also the ingest's unit
+# of work, and with 256 the last few shards of a run left a worker idle (2 workers: 1.4x one;
+# with 64: 1.5-1.9x), while the store reader does not slow down with more shards.
+DEFAULT_FRAMES_PER_SHARD = 64
 
 
 def check_sequence_name(name: str) -> None:

@@ -26,6 +26,8 @@ import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
+import lz4.frame
+import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import (
@@ -38,7 +40,6 @@ from mcap.records import (
     Schema,
     Statistics,
 )
-from mcap.stream_reader import CRCValidationError, get_chunk_data_stream
 
 MAGIC = b"\x89MCAP0\r\n"
 _PREFIX = 9  # opcode (1 byte) + record length (8 bytes)
@@ -181,11 +182,7 @@ def _chunk_records(offset: int, body: bytes) -> tuple[Chunk, list]:
         raise ChunkDamage(offset, f"chunk header does not parse ({type(exc).__name__})") from exc
     t0, t1 = chunk.message_start_time, chunk.message_end_time
     try:
-        stream, n = get_chunk_data_stream(chunk, validate_crc=True)
-    except CRCValidationError as exc:
-        raise ChunkDamage(
-            offset, f"bad CRC (expected 0x{exc.expected:08x}, computed 0x{exc.actual:08x})", t0, t1
-        ) from exc
+        data = _decompress(chunk)
     except Exception as exc:  # zstandard.ZstdError, lz4's RuntimeError, unsupported compression
         raise ChunkDamage(
             offset,
@@ -193,26 +190,71 @@ def _chunk_records(offset: int, body: bytes) -> tuple[Chunk, list]:
             t0,
             t1,
         ) from exc
-    records = []
+    if chunk.uncompressed_crc != 0:
+        crc = zlib.crc32(data)
+        if crc != chunk.uncompressed_crc:
+            raise ChunkDamage(
+                offset,
+                f"bad CRC (expected 0x{chunk.uncompressed_crc:08x}, computed 0x{crc:08x})",
+                t0,
+                t1,
+            )
     try:
-        while stream.count < n:
-            op = stream.read1()
-            length = stream.read8()
-            if stream.count + length > n:
-                raise ValueError(f"record of {length} bytes runs past the chunk end")
-            if op == Opcode.MESSAGE:
-                records.append(Message.read(stream, length))
-            elif op == Opcode.CHANNEL:
-                records.append(Channel.read(stream))
-            elif op == Opcode.SCHEMA:
-                records.append(Schema.read(stream))
-            else:
-                stream.read(length)
+        return chunk, _split_records(data)
     except Exception as exc:
         raise ChunkDamage(
             offset, f"records inside the chunk do not parse ({type(exc).__name__}: {exc})", t0, t1
         ) from exc
-    return chunk, records
+
+
+def _decompress(chunk: Chunk) -> bytes:
+    """A chunk's records, as ``mcap.stream_reader.get_chunk_data_stream`` decompresses them."""
+    if chunk.compression == "zstd":
+        return zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    if chunk.compression == "lz4":
+        return lz4.frame.decompress(chunk.data)
+    if chunk.compression:
+        raise ValueError(f"unsupported compression {chunk.compression!r}")
+    return chunk.data
+
+
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+
+def _split_records(data: bytes) -> list:
+    """The Message, Channel and Schema records of a decompressed chunk, in order.
+
+    Messages are sliced out with one struct call each rather than ``mcap.records.Message.read``
+    (five stream reads): a scan splits every chunk of a log, and this is most of its time.
+    """
+    records = []
+    n, pos = len(data), 0
+    while pos < n:
+        if pos + _PREFIX > n:
+            raise ValueError(f"record header at chunk byte {pos} runs past the chunk end")
+        op, length = data[pos], int.from_bytes(data[pos + 1 : pos + _PREFIX], "little")
+        body, end = pos + _PREFIX, pos + _PREFIX + length
+        if end > n:
+            raise ValueError(f"record of {length} bytes runs past the chunk end")
+        if op == Opcode.MESSAGE:
+            if length < _MESSAGE_HEAD.size:
+                raise ValueError(f"message record of {length} bytes is shorter than its header")
+            cid, seq, log_time, publish_time = _MESSAGE_HEAD.unpack_from(data, body)
+            records.append(
+                Message(
+                    channel_id=cid,
+                    sequence=seq,
+                    log_time=log_time,
+                    publish_time=publish_time,
+                    data=data[body + _MESSAGE_HEAD.size : end],
+                )
+            )
+        elif op == Opcode.CHANNEL:
+            records.append(Channel.read(_stream(data[body:end])))
+        elif op == Opcode.SCHEMA:
+            records.append(Schema.read(_stream(data[body:end])))
+        pos = end
+    return records
 
 
 def read_container(f, offset: int, file_size: int) -> list:

@@ -13,6 +13,7 @@ Poses: 4x4 float64 ``T_parent_child`` built from position (metres) and the unit 
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import cv2
@@ -135,26 +136,23 @@ def pose_of(schema_name: str, msg: Any) -> np.ndarray:
     else:  # Odometry and PoseWithCovarianceStamped wrap a PoseWithCovariance
         pose = msg.pose.pose
     p, o = pose.position, pose.orientation
-    q = np.array([o.x, o.y, o.z, o.w], dtype=np.float64)
-    if not np.isfinite(q).all() or np.linalg.norm(q) < 1e-9:
-        raise ValueError(f"orientation quaternion {q.tolist()} (x, y, z, w) is not a rotation")
-    T = np.eye(4)
-    T[:3, :3] = _quat_matrix(q / np.linalg.norm(q))
-    T[:3, 3] = [p.x, p.y, p.z]
-    if not np.isfinite(T).all():
-        raise ValueError(f"position {T[:3, 3].tolist()} is not finite")
-    return T
-
-
-def _quat_matrix(q: np.ndarray) -> np.ndarray:
-    # Closed form of scipy's Rotation.from_quat(q).as_matrix() for one unit (x, y, z, w)
-    # quaternion: a scan decodes every pose message, and the scipy object costs ~100 us each.
-    x, y, z, w = q
+    # Plain floats, not numpy: a scan converts every pose message and small-array calls cost
+    # ~70 us per message (a third of the scan) where this costs a few.
+    x, y, z, w = float(o.x), float(o.y), float(o.z), float(o.w)
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    if not math.isfinite(norm) or norm < 1e-9:
+        raise ValueError(f"orientation quaternion {[x, y, z, w]} (x, y, z, w) is not a rotation")
+    x, y, z, w = x / norm, y / norm, z / norm, w / norm
+    t = [float(p.x), float(p.y), float(p.z)]
+    if not all(math.isfinite(v) for v in t):
+        raise ValueError(f"position {t} is not finite")
+    # The rotation matrix of a unit quaternion (x, y, z, w), as scipy's from_quat().as_matrix().
     return np.array(
         [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w), t[0]],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w), t[1]],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y), t[2]],
+            [0.0, 0.0, 0.0, 1.0],
         ]
     )
 
@@ -184,10 +182,14 @@ def compressed_format(fmt: str, data: bytes) -> str | None:
     return None
 
 
-def decode_image(schema_name: str, msg: Any) -> tuple[np.ndarray, bytes | None, str | None]:
+def decode_image(
+    schema_name: str, msg: Any, rgb: bool = True
+) -> tuple[np.ndarray, bytes | None, str | None]:
     """(rgb (H, W, 3) uint8, original compressed bytes or None, "jpeg"/"png"/None).
 
-    Raises :class:`PixelDecodeError` with a short reason when the payload does not decode.
+    ``rgb=False`` leaves a compressed image in OpenCV's BGR order (for callers that keep the
+    original bytes and decode only to prove them readable). Raises :class:`PixelDecodeError`
+    with a short reason when the payload does not decode.
     """
     name = normalise_schema_name(schema_name)
     if name in _COMPRESSED:
@@ -198,7 +200,7 @@ def decode_image(schema_name: str, msg: Any) -> tuple[np.ndarray, bytes | None, 
         bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
         if bgr is None:
             raise PixelDecodeError(f"{fmt.upper()} does not decode ({len(data)} bytes)")
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), data, fmt
+        return (cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB) if rgb else bgr), data, fmt
     return _raw_to_rgb(msg), None, None
 
 

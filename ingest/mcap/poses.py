@@ -113,20 +113,30 @@ def _tum_times_ns(path) -> np.ndarray:
 
 
 def poses_from_file(
-    path: str | os.PathLike, frame_stamps_ns, fmt: str = "tum", max_gap_ns: int = 200_000_000
+    path: str | os.PathLike,
+    frame_stamps_ns,
+    fmt: str = "tum",
+    max_gap_ns: int = 200_000_000,
+    frame_ids=None,
 ) -> tuple[np.ndarray, dict]:
     """Poses for the frames from a trajectory file: ``(poses (N, 4, 4) NaN where none, report)``.
 
     ``fmt="tum"``: ``timestamp(s) tx ty tz qx qy qz qw`` lines, matched by time (seconds -> ns)
     through :func:`associate_poses` with ``max_gap_ns``. ``fmt="kitti"``: one 3x4 row-major pose
-    per camera frame, in frame order; the line count must equal the frame count.
+    per camera frame, in frame order; the line count must equal the frame count. ``frame_ids``
+    (N,): the frames' numbers in the log when a salvage left some out; line ``frame_ids[i]``
+    is then frame i's pose, and the file must have a line for the last frame at least.
     """
     stamps = np.asarray(frame_stamps_ns, dtype=np.int64).reshape(-1)
+    ids = np.arange(len(stamps)) if frame_ids is None else np.asarray(frame_ids, np.int64)
+    gaps = len(ids) > 0 and int(ids[-1]) != len(ids) - 1
     if fmt == "tum":
         _, P = read_tum(path)
         return associate_poses(stamps, _tum_times_ns(path), P, max_gap_ns)
     if fmt == "kitti":
         P = read_kitti_poses(path)
+        if gaps and P.shape[0] > ids[-1]:
+            P = P[ids]
         if P.shape[0] != stamps.shape[0]:
             raise IngestError(
                 f"{os.fspath(path)}: KITTI pose file has {P.shape[0]} poses but the camera log has {stamps.shape[0]} frames; "

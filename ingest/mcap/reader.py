@@ -97,6 +97,9 @@ class CameraLog:
     standalone message record) holding each frame and the frame's record position inside it;
     ``camera_channels``: channel id -> (Schema, message encoding) of the camera topic;
     ``file_size``: bytes at scan time (a changed file is refused by :func:`read_frames`).
+    ``frame_ids`` (N,) int64: each frame's number in the log, its position among the camera
+    topic's messages; equal to 0..N-1 unless a salvage skipped a chunk whose message index said
+    how many frames it held (those numbers are then left out, not reused).
     """
 
     path: str
@@ -115,6 +118,11 @@ class CameraLog:
     frame_slots: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int32))
     camera_channels: dict[int, tuple[Schema, str]] = field(default_factory=dict)
     file_size: int = 0
+    frame_ids: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.frame_ids is None:
+            self.frame_ids = np.arange(len(self.log_times_ns), dtype=np.int64)
 
     def __len__(self) -> int:
         return int(self.log_times_ns.shape[0])
@@ -412,9 +420,22 @@ def scan_camera_log(
     intrinsics, size = _pick_calibration(chosen, coll.calib)
 
     entries = coll.frames.get(chosen, [])
-    arr = np.array(entries, dtype=np.int64).reshape(-1, 4)
+    # Frames a salvage skipped, where the chunk's message index says how many (they keep their
+    # place, so the frames after a lost chunk keep the numbers an intact log gives them).
+    lost = [
+        (d.start_time, d.offset, -1, 0)
+        for d in damages
+        if d.lost and d.start_time is not None
+        for cid, k in d.lost.items()
+        if cid in camera_ids
+        for _ in range(k)
+    ]
+    arr = np.array(entries + lost, dtype=np.int64).reshape(-1, 4)
     order = np.lexsort((arr[:, 2], arr[:, 1], arr[:, 0])) if len(arr) else np.zeros(0, np.int64)
     arr = arr[order]
+    ids = np.arange(len(arr), dtype=np.int64)
+    kept = arr[:, 2] >= 0
+    arr, ids = arr[kept], ids[kept]
     schema_name = next(t.schema_name for t in all_topics if t.topic == chosen)
     return CameraLog(
         path=path,
@@ -431,6 +452,7 @@ def scan_camera_log(
         indexed=indexed,
         frame_offsets=arr[:, 1].copy(),
         frame_slots=arr[:, 2].astype(np.int32),
+        frame_ids=ids,
         camera_channels=dict(coll.frame_channels.get(chosen, {})),
         file_size=o.size,
     )
@@ -452,9 +474,11 @@ def _pick_calibration(camera_topic: str, calib: dict[str, tuple]):
 
 
 def read_frames(
-    log: CameraLog, first: int, last: int, salvage: bool = False
+    log: CameraLog, first: int, last: int, salvage: bool = False, rgb: bool = True
 ) -> Iterator[FramePayload]:
     """Decoded frames ``first..last`` (inclusive scan indices), in order.
+
+    ``rgb=False``: compressed frames' pixels stay in BGR order (see :func:`decode_image`).
 
     Seeks straight to the chunk (or message record) the scan recorded for each frame, for indexed
     and unindexed files alike, so a worker needs only the CameraLog. A frame whose payload does
@@ -524,8 +548,8 @@ def read_frames(
                 )
                 continue
             try:
-                rgb, encoded, fmt = decode_image(schema.name, obj)
+                pixels, encoded, fmt = decode_image(schema.name, obj, rgb)
             except PixelDecodeError as exc:
                 yield FramePayload(i, stamp, None, None, None, f"{where}: {exc}")
                 continue
-            yield FramePayload(i, stamp, rgb, encoded, fmt, None)
+            yield FramePayload(i, stamp, pixels, encoded, fmt, None)
