@@ -64,6 +64,9 @@ def main() -> None:
     p.add_argument("--size", default="640x192")
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--only", choices=["kitti", "mcap", "rss"])
+    p.add_argument(
+        "--mcap-repeats", type=int, default=1, help="the MCAP log holds the frames this many times"
+    )
     args = p.parse_args()
     w, h = (int(v) for v in args.size.split("x"))
     src = common.synthetic_kitti(args.frames, 3, w, h)
@@ -87,7 +90,7 @@ def main() -> None:
                 },
             )  # fmt: skip
     if args.only in (None, "mcap"):
-        rows += bench_mcap(src, args.rounds)
+        rows += bench_mcap(src, args.rounds, args.mcap_repeats)
     print()
     print(f"{n} frames {w}x{h}; medians of {args.rounds} rounds")
     print(common.table(rows))
@@ -129,13 +132,13 @@ def bench_rss(src, n: int) -> list[list[str]]:
     return rows
 
 
-def bench_mcap(src, rounds) -> list[list[str]]:
+def bench_mcap(src, rounds, repeats) -> list[list[str]]:
     from mcap.reader import make_reader
     from mcap_protobuf.decoder import DecoderFactory
 
     from ingest.from_mcap import McapOptions, ingest_mcap
 
-    log = common.synthetic_mcap(src)
+    log = common.synthetic_mcap(src, repeats)
 
     def bare(encode: bool) -> float:
         t0 = time.perf_counter()
@@ -147,12 +150,12 @@ def bench_mcap(src, rounds) -> list[list[str]]:
                     cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 1])
         return time.perf_counter() - t0
 
-    n = sum(1 for _ in src.glob("sequences/*/image_2/*.png"))  # frames in the log
+    n = repeats * sum(1 for _ in src.glob("sequences/*/image_2/*.png"))  # frames in the log
     rows = []
     for encoding in ("auto", "png"):
         enc = encoding == "png"
         rows += bench(
-            f"mcap jpeg {'-> png' if enc else 'passthrough'}", n, rounds,
+            f"mcap jpeg {'-> png' if enc else 'passthrough'} ({n} frames)", n, rounds,
             {
                 "bare": lambda enc=enc: bare(enc),
                 "1 worker": lambda e=encoding: timed(lambda o: ingest_mcap([log], o, McapOptions(encoding=e), progress=False, workers=1)),

@@ -67,6 +67,11 @@ class Source(Protocol):
         """Rows (write_shard's columns) for source frames first..last inclusive."""
         ...
 
+    def job(self, sequence: str, first: int, last: int) -> Source:
+        """The source a worker receives for one chunk: itself, or a part of it holding only
+        what that chunk needs (so that sending each chunk costs O(chunk), not O(sequence))."""
+        ...
+
 
 @dataclass(frozen=True)
 class Chunk:
@@ -226,7 +231,9 @@ class _LocalPool:
 
         yield from _bounded(
             chunks,
-            lambda c: self.pool.submit(_run_chunk, source, root, c),
+            lambda c: self.pool.submit(
+                _run_chunk, source.job(c.sequence, c.first, c.last), root, c
+            ),
             next_done,
             2 * self.workers,
         )
@@ -252,13 +259,15 @@ class _RayPool:
         self, source: Source, root: str, chunks: list[Chunk]
     ) -> Iterator[tuple[Chunk, tuple[ShardInfo | None, list[str]]]]:
         ray = self.ray
-        src = ray.put(source)
 
         def next_done(running):
             (ref,), _ = ray.wait(list(running), num_returns=1)
             return ref, ray.get(ref)
 
-        yield from _bounded(chunks, lambda c: self.task.remote(src, root, c), next_done, self.limit)
+        def submit(c: Chunk):
+            return self.task.remote(source.job(c.sequence, c.first, c.last), root, c)
+
+        yield from _bounded(chunks, submit, next_done, self.limit)
 
     def close(self) -> None:
         pass

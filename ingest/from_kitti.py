@@ -110,6 +110,9 @@ class KittiSource:
             h.update(seq.poses.tobytes())
         return h.hexdigest()
 
+    def job(self, sequence: str, first: int, last: int) -> KittiSource:
+        return self  # a few paths: each worker opens (and caches) the sequence itself
+
     def read_chunk(self, sequence: str, first: int, last: int) -> dict[str, list]:
         seq = self._sequence(sequence)
         width, height = None, None

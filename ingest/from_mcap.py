@@ -162,6 +162,16 @@ class McapSource:
             h.update(Path(o.poses_file).read_bytes())
         return h.hexdigest()
 
+    def job(self, sequence: str, first: int, last: int) -> McapSource:
+        """Just what a worker needs to read frames first..last (sent with each chunk)."""
+        log = self.logs[sequence]
+        return McapSource(
+            [],
+            self.options,
+            logs={sequence: log.window(first, last)},
+            poses={sequence: self.poses[sequence][first - log.base : last - log.base + 1]},
+        )
+
     def read_chunk(self, sequence: str, first: int, last: int) -> dict[str, list]:
         log, poses, o = self.logs[sequence], self.poses[sequence], self.options
         rows = empty_rows()
@@ -186,8 +196,8 @@ class McapSource:
             else:
                 enc = "png" if o.encoding == "auto" else o.encoding
                 blob = encode_image(img, enc)
-            pose = poses[p.index]
-            rows["frame"].append(int(log.frame_ids[p.index]))
+            pose = poses[p.index - log.base]
+            rows["frame"].append(int(log.frame_ids[p.index - log.base]))
             rows["timestamp_ns"].append(int(p.stamp_ns))
             rows["image"].append(blob)
             rows["encoding"].append(enc)

@@ -22,7 +22,9 @@ from core.store.codec import decode_image
 from core.store.format import FORMAT_VERSION, MANIFEST_NAME, SCHEMA
 from core.store.manifest import Manifest, SequenceMeta, ShardInfo
 
-DEFAULT_OPEN_SHARDS = 4
+# Memory maps kept open per reader (per DataLoader worker): 16 shards of 64 frames map as many
+# bytes as 4 of 256 did; fewer made random clip order reopen shards (0.89x a bare loop, 0.98x).
+DEFAULT_OPEN_SHARDS = 16
 
 
 @dataclass(frozen=True)

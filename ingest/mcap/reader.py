@@ -24,7 +24,7 @@ from __future__ import annotations
 import os
 from collections import defaultdict
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from mcap.records import Message, Schema
@@ -97,6 +97,7 @@ class CameraLog:
     standalone message record) holding each frame and the frame's record position inside it;
     ``camera_channels``: channel id -> (Schema, message encoding) of the camera topic;
     ``file_size``: bytes at scan time (a changed file is refused by :func:`read_frames`).
+    ``base``: the scan index of the first frame held (0, or ``first`` of a :meth:`window`).
     ``frame_ids`` (N,) int64: each frame's number in the log, its position among the camera
     topic's messages; equal to 0..N-1 unless a salvage skipped a chunk whose message index said
     how many frames it held (those numbers are then left out, not reused).
@@ -119,6 +120,7 @@ class CameraLog:
     camera_channels: dict[int, tuple[Schema, str]] = field(default_factory=dict)
     file_size: int = 0
     frame_ids: np.ndarray | None = None
+    base: int = 0
 
     def __post_init__(self) -> None:
         if self.frame_ids is None:
@@ -126,6 +128,24 @@ class CameraLog:
 
     def __len__(self) -> int:
         return int(self.log_times_ns.shape[0])
+
+    def window(self, first: int, last: int) -> CameraLog:
+        """The scan of frames ``first..last`` only (``base = first``; the pose samples, which
+        frames already got, are left out): what a worker needs to read them, a few kB to send
+        where the whole scan of a long log is megabytes."""
+        a, b = first - self.base, last - self.base + 1
+        return replace(
+            self,
+            log_times_ns=self.log_times_ns[a:b],
+            stamps_ns=self.stamps_ns[a:b],
+            pose_times_ns=self.pose_times_ns[:0],
+            poses=self.poses[:0],
+            damage=[],
+            frame_offsets=self.frame_offsets[a:b],
+            frame_slots=self.frame_slots[a:b],
+            frame_ids=self.frame_ids[a:b],
+            base=first,
+        )
 
 
 @dataclass
@@ -486,10 +506,10 @@ def read_frames(
     that is now unreadable raises :class:`McapDamageError`, or with ``salvage=True`` yields its
     frames with ``error`` set. A file whose size changed since the scan raises IngestError.
     """
-    n = len(log)
-    if not (0 <= first <= last < n):
+    n, base = len(log), log.base
+    if not (base <= first <= last < base + n):
         raise IngestError(
-            f"{log.path}: frames {first}..{last} requested, but the scan of {log.camera_topic} has {n} frames (0..{n - 1})"
+            f"{log.path}: frames {first}..{last} requested, but the scan of {log.camera_topic} has frames {base}..{base + n - 1}"
         )
     parser = MessageParser()
     cache: dict[int, dict[int, Message] | ChunkDamage] = {}
@@ -499,12 +519,13 @@ def read_frames(
                 f"{log.path}: the file is {o.size} bytes but was {log.file_size} when scanned; it changed since the scan, scan it again"
             )
         for i in range(first, last + 1):
+            k = i - base
             off, slot, t = (
-                int(log.frame_offsets[i]),
-                int(log.frame_slots[i]),
-                int(log.log_times_ns[i]),
+                int(log.frame_offsets[k]),
+                int(log.frame_slots[k]),
+                int(log.log_times_ns[k]),
             )
-            stamp = int(log.stamps_ns[i])
+            stamp = int(log.stamps_ns[k])
             where = f"{log.camera_topic} at log time {t} ns"
             recs = cache.get(off)
             if recs is None:
