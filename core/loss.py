@@ -24,6 +24,27 @@ def pose_loss(pred: Tensor, target: Tensor, beta: float) -> tuple[Tensor, Tensor
     return trans + beta * rot, trans, rot
 
 
+def consistency_loss(
+    model, frames: Tensor, target: Tensor, beta1: float, beta2: float
+) -> tuple[Tensor, Tensor, Tensor]:
+    """The "-cons" loss of the paper (its eq. for PoseConvGRU-cons): the clip forward with
+    ``beta1``, plus the same clip reversed in time with ``beta2``, whose targets are the pose of
+    each frame relative to the *next frame of the reversed clip* (the earlier one in the
+    original): ``reverse_relative`` of the forward targets. Both directions of every pair.
+
+    ``frames`` [B, T, 3, H, W] float, ``target`` [B, T-1, 6]. Returns (total, translation part,
+    rotation part), the parts averaged over both directions.
+    """
+    from core.geometry import reverse_relative_pose6_torch
+
+    pred_f, _ = model(frames)
+    pred_b, _ = model(frames.flip(1))
+    target_b = reverse_relative_pose6_torch(target.to(pred_f.dtype))
+    fwd, t_f, r_f = pose_loss(pred_f, target, beta1)
+    bwd, t_b, r_b = pose_loss(pred_b, target_b, beta2)
+    return fwd + bwd, (t_f + t_b) / 2, (r_f + r_b) / 2
+
+
 def normalise_frames(frames: Tensor) -> Tensor:
     """uint8 clips [B, T, H, W, 3] (as the clip dataset yields them) -> float [B, T, 3, H, W]
     in [-0.5, 0.5], the model's input. The channel move is done here, in one pass with the

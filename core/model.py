@@ -45,7 +45,9 @@ from torch import Tensor, nn
 
 from core.errors import ModelConfigError
 
-VARIANTS = ("PoseConvGRU", "onlyCNN")
+VARIANTS = ("PoseConvGRU", "onlyCNN", "PoseConvGRU-cons", "onlyCNN-cons")
+"""The paper's four branches. "-cons" trains the same network with the mirror-like constraint
+(the loss of the time-reversed clip added, see ``core.loss.consistency_loss``)."""
 
 # Table 1 of the paper: (name, kernel size, stride, input channels, output channels) at width 1.
 # Every layer uses padding kernel // 2 and is followed by a ReLU.
@@ -102,7 +104,17 @@ class ModelConfig:
 
     variant: str = "PoseConvGRU"
     """``"PoseConvGRU"`` (encoder + stacked ConvGRU + head) or ``"onlyCNN"`` (encoder + head, the
-    pre-training stage)."""
+    pre-training stage), each optionally ``"-cons"`` (trained with the reversed-clip loss)."""
+
+    @property
+    def architecture(self) -> str:
+        """The network: ``"PoseConvGRU"`` or ``"onlyCNN"`` (the variant without "-cons")."""
+        return self.variant.removesuffix("-cons")
+
+    @property
+    def consistency(self) -> bool:
+        """True for the "-cons" variants: the loss adds the time-reversed clip's loss."""
+        return self.variant.endswith("-cons")
 
     width: float = 1.0
     """Channel multiplier for every conv, ConvGRU and FC layer (``max(1, round(c * width))``); 1.0
@@ -422,8 +434,9 @@ class OnlyCNN(nn.Module):
 
 
 def build_model(cfg: ModelConfig) -> nn.Module:
-    """The network named by ``cfg.variant``: :class:`PoseConvGRU` or :class:`OnlyCNN`."""
+    """The network named by ``cfg.variant``: :class:`PoseConvGRU` or :class:`OnlyCNN` (a "-cons"
+    variant is the same network; only its training loss differs)."""
     cfg.validate()
-    if cfg.variant == "PoseConvGRU":
+    if cfg.architecture == "PoseConvGRU":
         return PoseConvGRU(cfg)
     return OnlyCNN(cfg)

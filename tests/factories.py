@@ -30,6 +30,16 @@ def make_images(n: int, width: int = 32, height: int = 16, seed: int = 0) -> lis
     return [rng.integers(0, 256, (height, width, 3), dtype=np.uint8) for _ in range(n)]
 
 
+def make_moving_images(n: int, width: int, height: int, seed: int = 0) -> list[np.ndarray]:
+    """A smooth random texture sliding 3 px left per frame: the direction of time is visible,
+    so a model can tell a clip from its reversal (random frames cannot)."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    tex = cv2.GaussianBlur(rng.integers(0, 256, (height, width * 2, 3), dtype=np.uint8), (5, 5), 0)
+    return [np.ascontiguousarray(np.roll(tex, -3 * k, axis=1)[:, :width]) for k in range(n)]
+
+
 def make_kitti(
     root: Path,
     sequences: dict[str, int] | None = None,
@@ -57,14 +67,17 @@ def make_store(
     frames_per_shard: int = 8,
     poses: bool = True,
     frame_step: int = 1,
+    moving: bool = False,
 ) -> Path:
-    """A store of random frames and car-like poses; frame ids step by ``frame_step``."""
+    """A store of random frames (``moving``: a sliding texture) and car-like poses; frame ids
+    step by ``frame_step``."""
     sequences = sequences or {"a": 30, "b": 21}
     with StoreWriter(root, frames_per_shard=frames_per_shard) as w:
         for i, (name, n) in enumerate(sequences.items()):
             w.begin_sequence(name, SequenceMeta(source="test", width=width, height=height))
             traj = make_poses(n, seed=i)
-            for k, img in enumerate(make_images(n, width, height, seed=i)):
+            images = (make_moving_images if moving else make_images)(n, width, height, seed=i)
+            for k, img in enumerate(images):
                 w.add_frame(
                     frame=k * frame_step,
                     timestamp_ns=k * 100_000_000,

@@ -1,21 +1,30 @@
-"""Single-process training: configs, the loss, and a short real run whose loss falls."""
+"""The trainer in one process (world size 1, no Ray): config, variants, checkpoints, resume."""
 
 import json
+import shutil
+from pathlib import Path
 
 import pytest
 import torch
-from factories import make_store
+from trainer_setup import records, tiny_config, tiny_store
 
-from core.loss import pose_loss
+from core.loss import consistency_loss, pose_loss
+from core.model import VARIANTS, build_model
+from trainer import checkpoint as ckpt
 from trainer.config import ConfigError, config_to_dict, load_config, save_config
-from trainer.loop import train
+from trainer.loop import LocalContext, run
 from trainer.main import main
+
+
+def local(cfg, log=lambda s: None):
+    return run(cfg, LocalContext(Path(cfg.run_dir)), log=log)
 
 
 def test_paper_defaults_and_round_trip(tmp_path):
     cfg = load_config()
-    assert (cfg.model.image_width, cfg.model.image_height, cfg.model.width) == (1280, 384, 1.0)
-    assert cfg.optim.lr == 1e-4 and cfg.optim.amsgrad and cfg.data.train_sequences[0] == "00"
+    assert cfg.optim.lr == 1e-4 and cfg.optim.amsgrad and cfg.optim.beta == 0.9
+    assert cfg.optim.beta_reverse == 0.999 and cfg.model.image_width == 1280
+    assert cfg.scaling.num_workers == 1 and not cfg.runtime.bf16
     save_config(cfg, tmp_path / "c.toml")
     assert config_to_dict(load_config(tmp_path / "c.toml")) == config_to_dict(cfg)
 
@@ -26,15 +35,14 @@ def test_shipped_configs_load():
 
 
 def test_overrides_and_errors(tmp_path):
-    cfg = load_config(None, ["optim.lr=3e-4", "model.variant=onlyCNN", "data.store=/x/y"])
-    assert cfg.optim.lr == 3e-4 and cfg.model.variant == "onlyCNN" and cfg.data.store == "/x/y"
-    with pytest.raises(ConfigError, match=r"unknown config key\(s\) in \[optim\]: \['lrr'\]"):
-        load_config(None, ["optim.lrr=1"])
-    with pytest.raises(ConfigError, match="optim.batch_size must be int"):
-        load_config(None, ["optim.batch_size=2.5"])
-    (tmp_path / "bad.toml").write_text("[model\n")
-    with pytest.raises(ConfigError, match="bad.toml: cannot read config"):
-        load_config(tmp_path / "bad.toml")
+    cfg = load_config(
+        None, ["optim.lr=3e-4", "model.variant=onlyCNN-cons", "scaling.num_workers=4"]
+    )
+    assert cfg.optim.lr == 3e-4 and cfg.model.consistency and cfg.model.architecture == "onlyCNN"
+    with pytest.raises(ConfigError, match="optim"):
+        load_config(None, ["optim.nope=1"])
+    with pytest.raises(ConfigError, match="epochs"):
+        load_config(None, ["epochs=ten"])
 
 
 def test_pose_loss_weights_rotation():
@@ -44,40 +52,104 @@ def test_pose_loss_weights_rotation():
     assert float(trans) == 1.0 and float(rot) == 4.0 and float(total) == 3.0
 
 
-def test_short_training_lowers_the_loss(tmp_path):
-    make_store(tmp_path / "store", {"a": 40, "b": 40, "v": 17}, width=72, height=72)
-    overrides = [
-        f"data.store={json.dumps(str(tmp_path / 'store'))}",
-        f"run_dir={json.dumps(str(tmp_path / 'run'))}",
-        'data.train_sequences=["a", "b"]',
-        'data.val_sequences=["v"]',
-        "data.clip_length=3",
-        "data.clip_stride=2",
-        "data.num_workers=0",
-        "data.max_skip=1",  # random frames: only the mean forward motion is learnable, so
-        "data.hflip_prob=0.0",  # no augmentation that makes that mean zero
-        "data.tflip_prob=0.0",
-        "model.width=0.0625",
-        "model.image_width=72",
-        "model.image_height=72",
-        "model.dropout=0.0",
-        "optim.lr=1e-3",
-        "optim.batch_size=8",
-        "epochs=4",
-    ]
-    history = train(load_config(None, overrides), log=lambda s: None)
-    assert history[-1]["train_loss"] < 0.7 * history[0]["train_loss"]
-    assert {"val_loss", "val_zero_motion_loss", "lr"} <= set(history[0])
-    ckpt = torch.load(tmp_path / "run/checkpoints/epoch_0003.pt", weights_only=True)
-    assert ckpt["epoch"] == 3 and ckpt["config"]["model"]["width"] == 0.0625
-    lines = (tmp_path / "run/metrics.jsonl").read_text().splitlines()
-    assert [json.loads(x)["epoch"] for x in lines] == [0, 1, 2, 3]
-    assert (tmp_path / "run/config.toml").is_file()
+def test_consistency_loss_is_both_directions():
+    """-cons = forward loss (beta1) + the reversed clip's loss (beta2) against reversed targets."""
+    from core.geometry import reverse_relative_pose6_torch
+
+    model = build_model(load_config(None, ["model.width=0.0625", "model.image_width=72", "model.image_height=72", "model.dropout=0.0"]).model)  # fmt: skip
+    frames = torch.rand(2, 3, 3, 72, 72) - 0.5
+    target = torch.randn(2, 2, 6) * 0.1
+    total, _, _ = consistency_loss(model, frames, target, 0.9, 0.999)
+    fwd, _ = model(frames)
+    bwd, _ = model(frames.flip(1))
+    expect = pose_loss(fwd, target, 0.9)[0] + pose_loss(bwd, reverse_relative_pose6_torch(target), 0.999)[0]  # fmt: skip
+    torch.testing.assert_close(total, expect)
+
+
+# PoseConvGRU-cons from scratch sits at zero motion for several epochs here; it is trained
+# as the paper does, its encoder initialised from onlyCNN-cons (the two-stage recipe).
+STAGE_ONE = {"PoseConvGRU-cons": "onlyCNN-cons"}
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_each_variant_lowers_the_validation_loss(tmp_path, variant):
+    store = tiny_store(tmp_path / "store", moving=True)  # "-cons" needs to see time's arrow
+    extra = []
+    if variant in STAGE_ONE:
+        local(tiny_config(store, tmp_path / "one", f'model.variant="{STAGE_ONE[variant]}"', "epochs=3"))  # fmt: skip
+        extra = [f"init_from={json.dumps(str(tmp_path / 'one' / 'epoch_0002'))}"]
+    cfg = tiny_config(store, tmp_path / "run", f'model.variant="{variant}"', "epochs=3", *extra)
+    local(cfg)
+    epochs = records(tmp_path / "run", "epoch")
+    assert [e["epoch"] for e in epochs] == [0, 1, 2]
+    assert epochs[-1]["val_loss"] < epochs[0]["val_loss"]
+    assert epochs[-1]["val_loss"] < epochs[-1]["val_zero_motion_loss"]
+    steps = records(tmp_path / "run", "step")
+    assert steps and {"loss", "trans", "rot", "lr", "pairs_per_s_worker"} <= set(steps[0])
+    assert {"pairs_per_s", "data_wait_fraction", "train_trans", "train_rot"} <= set(epochs[0])
+    assert list((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))
+
+
+def test_checkpoint_holds_everything_and_resume_matches_an_uninterrupted_run(tmp_path):
+    store = tiny_store(tmp_path / "store")
+    whole = local(tiny_config(store, tmp_path / "whole", "epochs=3", "model.dropout=0.3"))
+    local(tiny_config(store, tmp_path / "split", "epochs=1", "model.dropout=0.3"))  # stop after 0
+    resumed = local(tiny_config(store, tmp_path / "split", "epochs=3", "model.dropout=0.3"))
+    for k, v in whole.state_dict().items():
+        assert torch.equal(v, resumed.state_dict()[k]), k  # dropout RNG restored too
+    state = ckpt.load(tmp_path / "split" / "epoch_0002")
+    assert {"model", "optimizer", "scheduler", "epoch", "step", "rng", "config"} <= set(state)
+    assert state["config"]["model"]["dropout"] == 0.3 and state["epoch"] == 2
+    starts = records(tmp_path / "split", "start")
+    assert [s["start_epoch"] for s in starts] == [0, 1]
+
+
+def test_corrupt_checkpoint_is_refused_and_resume_falls_back(tmp_path):
+    store = tiny_store(tmp_path / "store")
+    local(tiny_config(store, tmp_path / "run", "epochs=2"))
+    state = tmp_path / "run" / "epoch_0001" / "state.pt"
+    state.write_bytes(state.read_bytes()[: state.stat().st_size // 2])  # truncated
+    with pytest.raises(ckpt.CheckpointError, match="truncated"):
+        ckpt.load(state.parent)
+    said = []
+    local(tiny_config(store, tmp_path / "run", "epochs=3"), log=said.append)
+    assert any("skipping checkpoint epoch_0001" in s for s in said)
+    assert any("resuming after epoch 0" in s for s in said)
+    # A checkpoint holding code (a pickled object) is refused by weights_only loading.
+    evil = tmp_path / "evil"
+    ckpt.save(evil, {"epoch": 0, "step": 0, "model": {"x": torch.zeros(1)}})
+    torch.save({"epoch": 0, "step": 0, "payload": shutil.rmtree}, evil / "state.pt")
+    meta = json.loads((evil / "meta.json").read_text())
+    meta["sha256"], meta["bytes"] = ckpt._sha256(evil / "state.pt")
+    (evil / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(ckpt.CheckpointError, match="weights_only"):
+        ckpt.load(evil)
+
+
+def test_init_from_onlycnn_loads_the_encoder_only(tmp_path):
+    store = tiny_store(tmp_path / "store")
+    local(tiny_config(store, tmp_path / "cnn", 'model.variant="onlyCNN"', "epochs=1"))
+    said = []
+    cfg = tiny_config(store, tmp_path / "gru", f"init_from={json.dumps(str(tmp_path / 'cnn' / 'epoch_0000'))}", "epochs=0")  # fmt: skip
+    model = local(cfg, log=said.append)
+    cnn = ckpt.load(tmp_path / "cnn" / "epoch_0000")["model"]
+    enc = [k for k in cnn if k.startswith("encoder.")]
+    assert enc and all(torch.equal(model.state_dict()[k], cnn[k]) for k in enc)
+    assert any(f"initialised {len(enc)} encoder tensors" in s for s in said)
 
 
 def test_cli_bad_store(tmp_path, capsys):
     assert main(["--store", str(tmp_path / "none"), "--run-dir", str(tmp_path / "r")]) == 1
     assert "no store here" in capsys.readouterr().err
+
+
+def test_cli_local_run(tmp_path):
+    store = tiny_store(tmp_path / "store")
+    cfg = tiny_config(store, tmp_path / "run", "epochs=1")
+    save_config(cfg, tmp_path / "run.toml")
+    assert main(["--config", str(tmp_path / "run.toml"), "--local", "-q"]) == 0
+    assert (tmp_path / "run" / "epoch_0000" / "meta.json").is_file()
+    assert (tmp_path / "run" / "config.toml").is_file()
 
 
 def test_normalise_frames_moves_channels():

@@ -63,7 +63,47 @@ class OptimConfig:
     batch_size: int = 4
     """Clips per step (paper: 4 clips of 11 frames = 40 pairs)."""
     beta: float = 0.9
-    """Weight of the rotation MSE (paper: beta = 0.9)."""
+    """Weight of the rotation MSE (paper: beta = 0.9; beta_1 of the "-cons" variants)."""
+    beta_reverse: float = 0.999
+    """beta_2: weight of the rotation MSE of the time-reversed clip ("-cons" variants; paper
+    0.999)."""
+    grad_clip: float = 0.0
+    """Clip the global gradient norm to this (0: off; the paper does not clip)."""
+
+
+@dataclass
+class ScalingConfig:
+    """How many Ray Train workers, and what each gets (``ray.train.ScalingConfig``)."""
+
+    num_workers: int = 1
+    """Data-parallel ranks (DDP). ``--workers`` overrides it."""
+    use_gpu: bool = False
+    """One GPU per worker and NCCL; off: CPU workers and gloo."""
+    cpus_per_worker: float = 1.0
+    """CPUs Ray reserves per worker (its DataLoader workers run inside that reservation)."""
+
+
+@dataclass
+class CheckpointConfig:
+    keep: int = 5
+    """Checkpoints kept (the newest); 0 keeps every epoch's."""
+    max_failures: int = 2
+    """Worker-group failures survived (``FailureConfig``): a dead worker is replaced and the
+    group restarts from the last checkpoint."""
+
+
+@dataclass
+class RuntimeConfig:
+    """Speed options for GPUs; off by default (on CPU they cost more than they give)."""
+
+    bf16: bool = False
+    """Autocast the forward pass to bfloat16."""
+    channels_last: bool = False
+    """Keep conv weights and activations in channels-last memory layout."""
+    compile: bool = False
+    """``torch.compile`` the model."""
+    log_every: int = 10
+    """Steps between per-step records in metrics.jsonl and TensorBoard."""
 
 
 @dataclass
@@ -76,7 +116,14 @@ class TrainConfig:
     seed: int = 0
     """Seeds the weights, the clip order and every augmentation draw."""
     run_dir: str = "runs/poseconvgru"
-    """Where checkpoints, metrics and the resolved config go."""
+    """Where checkpoints, metrics and the resolved config go (absolute under ``ray job
+    submit``: the job runs from an unpacked copy of the working directory)."""
+    init_from: str = ""
+    """A checkpoint (directory) whose matching encoder weights initialise a fresh run: the
+    paper's second stage, PoseConvGRU from a trained onlyCNN."""
+    scaling: ScalingConfig = field(default_factory=ScalingConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
 
 
 def _field_types(cls) -> dict[str, Any]:

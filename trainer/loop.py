@@ -1,26 +1,102 @@
-"""The training loop (single process in this release; Ray Train + DDP wraps it later).
+"""The per-worker training function: one rank of data-parallel PoseConvGRU training.
 
-One epoch = every training clip once, in a (seed, epoch) order, with fresh augmentation draws;
-then the validation loss on the held-out sequences (no augmentation, eval mode) and a
-checkpoint written atomically (temporary file, then rename) with the resolved config.
+:func:`run` is the whole job of one rank. Under Ray Train (``trainer.launch``) every worker
+actor calls it through :func:`train_loop_per_worker` with a :class:`RayContext`; with world
+size 1 it also runs alone in this process with a :class:`LocalContext` (``--local``, tests).
+
+One epoch = this rank's share of the training clips (``ClipSampler``: a (seed, epoch)
+permutation, every world_size-th clip, so every clip is seen once per epoch across ranks),
+read straight from the memory-mapped store by DataLoader workers, with fresh augmentation
+draws. The model is wrapped in DistributedDataParallel when the world has more than one
+rank: gradients are averaged across ranks every step. Then the validation loss (each rank
+scores its share, the sums are all-reduced), and a checkpoint reported by rank 0 (every
+rank reports: the report is a barrier).
+
+Resuming: the checkpoint Ray hands back after a failure, else the newest valid one in the
+run directory; broken ones are skipped with a message (see ``trainer.checkpoint``). The
+state holds model, optimizer, scheduler, epoch, step and every rank's torch RNG state, so a
+resumed deterministic run ends with the weights of an uninterrupted one.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import shutil
+import tempfile
 import time
-from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import torch
+import torch.distributed as dist
 from torch.utils.data import DataLoader
 
-from core.loss import normalise_frames, pose_loss
+from core.loss import consistency_loss, normalise_frames, pose_loss
 from core.model import build_model
 from core.store import ClipDataset, ClipSampler, ClipSpec, ClipStore
 from core.store.clips import collate_clips
-from trainer.config import TrainConfig, config_to_dict, save_config
+from trainer import checkpoint as ckpt
+from trainer.config import TrainConfig, config_from_dict, config_to_dict
+
+FAULT_ENV = "POSECONVGRU_FAULT"
+"""Fault injection for the recovery tests: ``rank=R,epoch=E,step=S`` kills rank R (SIGKILL) at
+that step, once per run directory."""
+
+
+# ------------------------------------------------------------------------------------------
+# Where a rank runs: alone, or as a Ray Train worker
+
+
+class LocalContext:
+    """World size 1 in this process: checkpoints go straight into the run directory."""
+
+    rank = local_rank = 0
+    world_size = 1
+
+    def __init__(self, run_dir: Path):
+        self.run_dir = run_dir
+
+    def resume_candidate(self) -> Path | None:
+        return None
+
+    def report(self, metrics: dict, directory: Path | None, name: str) -> None:
+        if directory is not None:
+            final = self.run_dir / name
+            if final.exists():
+                shutil.rmtree(final)
+            shutil.move(str(directory), final)
+
+
+class RayContext:
+    """A Ray Train worker: rank and world from ``ray.train.get_context()``, checkpoints and
+    metrics through ``ray.train.report`` (Ray persists them under RUN_DIR/epoch_NNNN)."""
+
+    def __init__(self):
+        import ray.train
+
+        self.train = ray.train
+        c = ray.train.get_context()
+        self.rank, self.world_size = c.get_world_rank(), c.get_world_size()
+        self.local_rank = c.get_local_rank()
+
+    def resume_candidate(self) -> Path | None:
+        c = self.train.get_checkpoint()
+        return Path(c.path) if c is not None else None
+
+    def report(self, metrics: dict, directory: Path | None, name: str) -> None:
+        c = self.train.Checkpoint.from_directory(str(directory)) if directory else None
+        self.train.report(metrics, checkpoint=c, checkpoint_dir_name=name)
+
+
+def train_loop_per_worker(config: dict) -> None:
+    """Ray Train's entry: ``config = {"config": <resolved TrainConfig as a dict>}``."""
+    run(config_from_dict(config["config"]), RayContext())
+
+
+# ------------------------------------------------------------------------------------------
+# Data
 
 
 def make_datasets(cfg: TrainConfig, store: ClipStore) -> tuple[ClipDataset, ClipDataset | None]:
@@ -42,46 +118,152 @@ def _loader(ds: ClipDataset, sampler, batch_size: int, workers: int) -> DataLoad
         sampler=sampler,
         num_workers=workers,
         collate_fn=collate_clips,
-        persistent_workers=False,
+        persistent_workers=False,  # re-created each epoch: workers see the new set_epoch
     )
+
+
+# ------------------------------------------------------------------------------------------
+# Loss, validation
+
+
+def _loss(model, frames, poses, cfg: TrainConfig):
+    if cfg.model.consistency:
+        return consistency_loss(model, frames, poses, cfg.optim.beta, cfg.optim.beta_reverse)
+    pred, _ = model(frames)
+    return pose_loss(pred, poses, cfg.optim.beta)
+
+
+def _zero_motion(frames, state=None):
+    """The zero-motion baseline as a model: no motion between any two frames."""
+    b, t = frames.shape[:2]
+    return frames.new_zeros(b, t - 1, 6), None
+
+
+def _all_sum(values: list[float], device) -> list[float]:
+    t = torch.tensor(values, dtype=torch.float64, device=device)
+    if dist.is_available() and dist.is_initialized():
+        dist.all_reduce(t)
+    return t.tolist()
 
 
 @torch.no_grad()
-def evaluate_loss(model, ds: ClipDataset, cfg: TrainConfig) -> dict[str, float]:
-    """Mean validation loss over every clip, plus the zero-motion baseline's loss."""
+def evaluate_loss(model, ds: ClipDataset, cfg: TrainConfig, rank=0, world=1, device="cpu"):
+    """Mean validation loss over every clip (ranks score their shares; sums all-reduced), and
+    the zero-motion baseline's loss on the same clips."""
     model.eval()
-    sums = {"loss": 0.0, "trans": 0.0, "rot": 0.0, "zero_motion_loss": 0.0}
-    n = 0
-    loader = _loader(
-        ds, ClipSampler(len(ds), shuffle=False), cfg.optim.batch_size, cfg.data.num_workers
-    )
-    for batch in loader:
-        pred, _ = model(normalise_frames(batch["frames"]))
-        total, trans, rot = pose_loss(pred, batch["poses"], cfg.optim.beta)
-        zero, _, _ = pose_loss(torch.zeros_like(pred), batch["poses"], cfg.optim.beta)
+    sums = [0.0, 0.0, 0.0, 0.0, 0.0]  # loss, trans, rot, zero motion, clips
+    sampler = ClipSampler(len(ds), rank, world, shuffle=False)
+    for batch in _loader(ds, sampler, cfg.optim.batch_size, cfg.data.num_workers):
+        frames = normalise_frames(batch["frames"].to(device))
+        poses = batch["poses"].to(device)
+        with _autocast(cfg, device):
+            total, trans, rot = _loss(model, frames, poses, cfg)
+            zero, _, _ = _loss(_zero_motion, frames, poses, cfg)  # same loss, both directions
         k = len(batch["sequence"])
-        for key, v in (("loss", total), ("trans", trans), ("rot", rot), ("zero_motion_loss", zero)):
-            sums[key] += float(v) * k
-        n += k
-    return {f"val_{k}": v / n for k, v in sums.items()}
+        for i, v in enumerate((total, trans, rot, zero)):
+            sums[i] += float(v) * k
+        sums[4] += k
+    loss, trans, rot, zero, n = _all_sum(sums, device)
+    n = max(n, 1)
+    return {
+        "val_loss": loss / n,
+        "val_trans": trans / n,
+        "val_rot": rot / n,
+        "val_zero_motion_loss": zero / n,
+    }
 
 
-def save_checkpoint(path: Path, **state) -> None:
-    """torch.save to a temporary name, then rename: a crash never leaves a half checkpoint."""
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+def _autocast(cfg: TrainConfig, device):
+    dev = torch.device(device).type
+    return torch.autocast(dev, dtype=torch.bfloat16, enabled=cfg.runtime.bf16)
 
 
-def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> list[dict]:
-    """Train ``cfg.epochs`` epochs in this process; returns one metrics dict per epoch."""
-    torch.manual_seed(cfg.seed)
+# ------------------------------------------------------------------------------------------
+# Observability (rank 0)
+
+
+class RunLog:
+    """metrics.jsonl (one JSON object per line: "start", "step", "epoch" records) and
+    TensorBoard event files under RUN_DIR/tensorboard."""
+
+    def __init__(self, run_dir: Path, enabled: bool):
+        self.enabled = enabled
+        self.path = run_dir / "metrics.jsonl"
+        self.tb = None
+        if enabled:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(run_dir / "tensorboard"))
+
+    def write(self, record: dict, step: int | None = None) -> None:
+        if not self.enabled:
+            return
+        with open(self.path, "a", encoding="utf-8") as f:
+            f.write(json.dumps(record) + "\n")
+        if self.tb is not None and step is not None:
+            kind = record["kind"]
+            for k, v in record.items():
+                if isinstance(v, (int, float)) and k not in ("epoch", "step"):
+                    self.tb.add_scalar(f"{kind}/{k}", v, step)
+            self.tb.flush()
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+# ------------------------------------------------------------------------------------------
+# The rank's job
+
+
+def _device(cfg: TrainConfig, ctx) -> torch.device:
+    if cfg.scaling.use_gpu and torch.cuda.is_available():
+        torch.cuda.set_device(ctx.local_rank)
+        return torch.device("cuda", ctx.local_rank)
+    return torch.device("cpu")
+
+
+def _resume_state(ctx, run_dir: Path, log) -> tuple[Path, dict] | None:
+    """The checkpoint to continue from: Ray's (after a worker failure), else the newest valid
+    one in the run directory; a broken one is named and the one before it used."""
+    cand = ctx.resume_candidate()
+    if cand is not None:
+        try:
+            return cand, ckpt.load(cand)
+        except ckpt.CheckpointError as exc:
+            log(f"trainer: checkpoint from Ray refused: {exc}; looking for an older one")
+    return ckpt.newest_valid(run_dir, log=log)
+
+
+def _maybe_fault(run_dir: Path, rank: int, epoch: int, step: int) -> None:
+    spec = os.environ.get(FAULT_ENV)
+    if not spec:
+        return
+    want = dict(kv.split("=") for kv in spec.split(","))
+    marker = run_dir / ".fault-injected"
+    if (int(want["rank"]), int(want["epoch"]), int(want["step"])) == (rank, epoch, step):
+        if not marker.exists():
+            marker.write_text(spec)
+            os.kill(os.getpid(), 9)
+
+
+def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
+    """Train ``cfg.epochs`` epochs as rank ``ctx.rank`` of ``ctx.world_size``; returns the
+    (unwrapped) model. Rank 0 writes metrics.jsonl, TensorBoard files and checkpoints."""
+    rank, world = ctx.rank, ctx.world_size
     run_dir = Path(cfg.run_dir)
-    (run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
-    save_config(cfg, run_dir / "config.toml")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    say = log if rank == 0 else (lambda s: None)
+    device = _device(cfg, ctx)
+    torch.manual_seed(cfg.seed)  # same initial weights on every rank (DDP broadcasts anyway)
+
     store = ClipStore.open(cfg.data.store)
     train_ds, val_ds = make_datasets(cfg, store)
-    model = build_model(cfg.model)
+    if len(train_ds) < world:
+        raise ValueError(f"{len(train_ds)} training clips cannot feed {world} workers")
+    model = build_model(cfg.model).to(device)
+    if cfg.runtime.channels_last:
+        model = model.to(memory_format=torch.channels_last)
     opt = torch.optim.Adam(
         model.parameters(),
         lr=cfg.optim.lr,
@@ -89,54 +271,157 @@ def train(cfg: TrainConfig, log: Callable[[str], None] = print) -> list[dict]:
         weight_decay=cfg.optim.weight_decay,
     )
     sched = torch.optim.lr_scheduler.StepLR(opt, cfg.optim.lr_decay_every, cfg.optim.lr_decay_gamma)
-    sampler = ClipSampler(len(train_ds), seed=cfg.seed)
+
+    start_epoch, step = 0, 0
+    resumed = _resume_state(ctx, run_dir, say)
+    if resumed is not None:
+        where, state = resumed
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        start_epoch, step = int(state["epoch"]) + 1, int(state["step"])
+        rng = state["rng"]
+        torch.set_rng_state(rng[rank] if rank < len(rng) else rng[0])
+        say(f"trainer: resuming after epoch {state['epoch']} from {where}")
+    elif cfg.init_from:
+        names = ckpt.encoder_weights(model, cfg.init_from)
+        say(f"trainer: initialised {len(names)} encoder tensors from {cfg.init_from}")
+
+    net = model
+    if world > 1:
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None
+        )
+    if cfg.runtime.compile:
+        net = torch.compile(net)
+
+    sampler = ClipSampler(len(train_ds), rank, world, seed=cfg.seed)
     loader = _loader(train_ds, sampler, cfg.optim.batch_size, cfg.data.num_workers)
-    log(
-        f"training {cfg.model.variant} (width {cfg.model.width}, "
-        f"{cfg.model.image_width}x{cfg.model.image_height}) on {len(train_ds)} clips of "
-        f"{cfg.data.clip_length} frames; validating on {len(val_ds) if val_ds else 0} clips"
+    steps_per_epoch = -(-len(range(0, len(train_ds), world)) // cfg.optim.batch_size)
+    pairs_per_clip = (cfg.data.clip_length - 1) * (2 if cfg.model.consistency else 1)
+    runlog = RunLog(run_dir, rank == 0)
+    runlog.write(
+        {
+            "kind": "start",
+            "time": time.time(),
+            "epochs": cfg.epochs,
+            "start_epoch": start_epoch,
+            "steps_per_epoch": steps_per_epoch,
+            "world_size": world,
+            "train_clips": len(train_ds),
+            "val_clips": len(val_ds) if val_ds else 0,
+        }
     )
-    history = []
-    metrics_path = run_dir / "metrics.jsonl"
-    for epoch in range(cfg.epochs):
+    say(
+        f"training {cfg.model.variant} (width {cfg.model.width}, {cfg.model.image_width}x"
+        f"{cfg.model.image_height}) on {len(train_ds)} clips of {cfg.data.clip_length} frames "
+        f"with {world} worker(s); validating on {len(val_ds) if val_ds else 0} clips"
+    )
+    for epoch in range(start_epoch, cfg.epochs):
         t0 = time.perf_counter()
         train_ds.set_epoch(epoch)
         sampler.set_epoch(epoch)
-        model.train()
-        sums, n = {"loss": 0.0, "trans": 0.0, "rot": 0.0}, 0
-        for batch in loader:
-            pred, _ = model(normalise_frames(batch["frames"]))
-            total, trans, rot = pose_loss(pred, batch["poses"], cfg.optim.beta)
-            opt.zero_grad(set_to_none=True)
-            total.backward()
-            opt.step()
-            k = len(batch["sequence"])
-            for key, v in (("loss", total), ("trans", trans), ("rot", rot)):
-                sums[key] += v.item() * k
-            n += k
-        sched.step()
-        record = {"epoch": epoch, **{f"train_{k}": v / max(n, 1) for k, v in sums.items()}}
-        if val_ds is not None and len(val_ds):
-            record.update(evaluate_loss(model, val_ds, cfg))
-        record["lr"] = opt.param_groups[0]["lr"]
-        record["seconds"] = time.perf_counter() - t0
-        history.append(record)
-        with open(metrics_path, "a", encoding="utf-8") as f:
-            f.write(json.dumps(record) + "\n")
-        save_checkpoint(
-            run_dir / "checkpoints" / f"epoch_{epoch:04d}.pt",
-            model=model.state_dict(),
-            optimizer=opt.state_dict(),
-            scheduler=sched.state_dict(),
-            epoch=epoch,
-            config=config_to_dict(cfg),
+        net.train()
+        sums = [0.0, 0.0, 0.0, 0.0]  # loss, trans, rot (clip-weighted), clips
+        wait = 0.0
+        # Shares differ by at most one clip, so one rank may run one step fewer: DDP's join
+        # lets it shadow the others' all-reduces instead of hanging them.
+        joined = (
+            net.join()
+            if isinstance(net, torch.nn.parallel.DistributedDataParallel)
+            else contextlib.nullcontext()
         )
+        with joined:
+            it = iter(loader)
+            i = 0
+            while True:
+                w0 = time.perf_counter()
+                batch = next(it, None)
+                wait += time.perf_counter() - w0
+                if batch is None:
+                    break
+                _maybe_fault(run_dir, rank, epoch, i)
+                s0 = time.perf_counter()
+                frames = normalise_frames(batch["frames"].to(device, non_blocking=True))
+                poses = batch["poses"].to(device, non_blocking=True)
+                with _autocast(cfg, device):
+                    total, trans, rot = _loss(net, frames, poses, cfg)
+                opt.zero_grad(set_to_none=True)
+                total.backward()
+                if cfg.optim.grad_clip > 0:
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip)
+                opt.step()
+                k = len(batch["sequence"])
+                for j, v in enumerate((total, trans, rot)):
+                    sums[j] += v.item() * k
+                sums[3] += k
+                step += 1
+                i += 1
+                if rank == 0 and step % cfg.runtime.log_every == 0:
+                    dt = time.perf_counter() - s0
+                    runlog.write(
+                        {
+                            "kind": "step",
+                            "epoch": epoch,
+                            "step": step,
+                            "loss": total.item(),
+                            "trans": trans.item(),
+                            "rot": rot.item(),
+                            "lr": opt.param_groups[0]["lr"],
+                            "pairs_per_s_worker": k * pairs_per_clip / max(dt, 1e-9),
+                        },
+                        step,
+                    )
+        sched.step()
+        elapsed = time.perf_counter() - t0
+        loss, trans, rot, clips, wait_all, time_all = _all_sum([*sums, wait, elapsed], device)
+        record: dict[str, Any] = {
+            "kind": "epoch",
+            "epoch": epoch,
+            "step": step,
+            "train_loss": loss / max(clips, 1),
+            "train_trans": trans / max(clips, 1),
+            "train_rot": rot / max(clips, 1),
+            "lr": opt.param_groups[0]["lr"],
+            "clips": int(clips),
+            "pairs_per_s": clips * pairs_per_clip / elapsed,
+            "pairs_per_s_worker": clips * pairs_per_clip / elapsed / world,
+            "data_wait_fraction": wait_all / max(time_all, 1e-9),
+            "seconds": elapsed,
+        }
+        if val_ds is not None and len(val_ds):
+            record.update(evaluate_loss(net, val_ds, cfg, rank, world, device))
+        rng = [torch.get_rng_state()]
+        if world > 1:
+            gathered: list = [None] * world
+            dist.all_gather_object(gathered, rng[0])
+            rng = gathered
+        tmp = None
+        if rank == 0:
+            runlog.write(record, step)
+            tmp = Path(tempfile.mkdtemp(prefix="ckpt-", dir=run_dir))
+            state = {
+                "model": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(),
+                "epoch": epoch,
+                "step": step,
+                "rng": rng,
+                "config": config_to_dict(cfg),
+            }
+            ckpt.save(tmp, state, {k: v for k, v in record.items() if k != "kind"})
+        ctx.report({k: v for k, v in record.items() if k != "kind"}, tmp, ckpt.dir_name(epoch))
+        if tmp is not None and tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)  # Ray copied it into place
         val = (
             f"  val {record['val_loss']:.4f} (zero motion {record['val_zero_motion_loss']:.4f})"
             if "val_loss" in record
             else ""
         )
-        log(
-            f"epoch {epoch:3d}  train loss {record['train_loss']:.4f}{val}  {record['seconds']:.1f} s"
+        say(
+            f"epoch {epoch:3d}  train loss {record['train_loss']:.4f}{val}  "
+            f"{record['pairs_per_s']:.1f} pairs/s  data wait {record['data_wait_fraction']:.0%}"
+            f"  {elapsed:.1f} s"
         )
-    return history
+    runlog.close()
+    return model

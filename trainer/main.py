@@ -1,7 +1,9 @@
-"""``python -m trainer.main``: train PoseConvGRU from a TOML config.
+"""``python -m trainer.main``: train PoseConvGRU from a TOML config, data-parallel on Ray Train.
 
-This release trains in one process; the same command becomes the Ray Train + DDP entry point.
-Exit codes: 0 done, 1 bad input (config, store), 2 usage, 130 interrupted.
+The same command runs directly (a private Ray instance starts) and under
+``ray job submit --working-dir . -- python -m trainer.main ...`` (it joins that cluster).
+Exit codes: 0 done, 1 bad input (config, store, checkpoint) or a failed run, 2 usage,
+130 interrupted.
 """
 
 from __future__ import annotations
@@ -16,7 +18,12 @@ from trainer.config import load_config
 EPILOG = """\
 examples:
   python -m trainer.main --config configs/cpu-demo.toml --store demo-out/store --run-dir demo-out/run
-  python -m trainer.main --config configs/paper.toml --set optim.lr=3e-4 --set model.variant=onlyCNN
+  python -m trainer.main --config configs/paper.toml --set model.variant=onlyCNN --run-dir /runs/cnn
+  python -m trainer.main --config configs/paper.toml --init-from /runs/cnn/epoch_0089 --run-dir /runs/gru
+  ray job submit --working-dir . -- python -m trainer.main --config configs/paper.toml \\
+      --store /data/kitti-store --run-dir /shared/runs/paper --workers 8
+
+A rerun with the same --run-dir resumes from its newest valid checkpoint.
 """
 
 
@@ -39,6 +46,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--store", help="clip store path or URI (data.store)")
     p.add_argument("--run-dir", help="where checkpoints and metrics go (run_dir)")
     p.add_argument("--epochs", type=int, help="number of epochs (epochs)")
+    p.add_argument(
+        "--workers", type=int, help="data-parallel Ray Train workers (scaling.num_workers)"
+    )
+    p.add_argument(
+        "--init-from",
+        metavar="CHECKPOINT",
+        help="initialise the encoder from a checkpoint (init_from)",
+    )
+    p.add_argument(
+        "--local", action="store_true", help="train in this process without Ray (world size 1)"
+    )
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     return p
 
 
@@ -51,17 +70,45 @@ def main(argv: list[str] | None = None) -> int:
         overrides.append(f"run_dir={json.dumps(args.run_dir)}")
     if args.epochs is not None:
         overrides.append(f"epochs={args.epochs}")
+    if args.workers is not None:
+        overrides.append(f"scaling.num_workers={args.workers}")
+    if args.init_from:
+        overrides.append(f"init_from={json.dumps(args.init_from)}")
     try:
-        from trainer.loop import train
-
         cfg = load_config(args.config, overrides)
-        train(cfg)
+        return train(cfg, local=args.local, progress=not args.quiet)
     except PoseConvGRUError as exc:
         print(f"trainer: error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("trainer: interrupted", file=sys.stderr)
         return 130
+    return 0
+
+
+def train(cfg, local: bool = False, progress: bool = True) -> int:
+    """One library call per command: train ``cfg``; 0 when it finished, 1 when it failed."""
+    from core.store import ClipStore
+
+    ClipStore.open(cfg.data.store)  # a wrong store path fails here, in one line, not in Ray
+    if local:
+        from pathlib import Path
+
+        from trainer.config import save_config
+        from trainer.loop import LocalContext, run
+
+        Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
+        save_config(cfg, Path(cfg.run_dir) / "config.toml")
+        run(cfg, LocalContext(Path(cfg.run_dir)))
+        return 0
+    from trainer.launch import fit
+
+    result = fit(cfg, progress=progress)
+    if result.error is not None:
+        print(f"trainer: error: the run failed: {result.error}", file=sys.stderr)
+        return 1
+    best = result.checkpoint
+    print(f"trainer: done; last checkpoint {best.path if best else 'none'}")
     return 0
 
 

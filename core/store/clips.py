@@ -95,9 +95,12 @@ class ClipDataset(Dataset):
         span = self.spec.clip_length - 1
         known = np.isfinite(poses).all(axis=(1, 2))
         # A clip is cut only where every frame it could use (at skip 1) has a pose, and not
-        # across frames missing from the store (a salvaged log's lost chunk).
+        # across frames missing from the store (a salvaged log's lost chunk): a step between
+        # frame ids larger than the sequence's usual one.
         bad_before = np.concatenate([[0], np.cumsum(~known)])
-        gap_before = np.concatenate([[0], np.cumsum(np.diff(frame_ids) != 1)])
+        steps = np.diff(frame_ids)
+        usual = np.median(steps) if len(steps) else 1
+        gap_before = np.concatenate([[0], np.cumsum(steps > usual)])
         starts = np.arange(0, len(poses) - span, self.spec.clip_stride)
         ok = (bad_before[starts + span + 1] - bad_before[starts] == 0) & (
             gap_before[starts + span] - gap_before[starts] == 0

@@ -1,0 +1,139 @@
+"""Ray Train + DDP on CPU (gloo), real Ray processes: gradient sync, sharding, failure recovery,
+and ``ray job submit`` against a ``ray start --head`` cluster."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from trainer_setup import records, tiny_config, tiny_store
+
+from trainer import checkpoint as ckpt
+from trainer.launch import fit
+from trainer.loop import FAULT_ENV, LocalContext, run
+
+pytestmark = pytest.mark.slow
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    import ray
+    import ray.cloudpickle
+
+    # The worker functions below live in this test module, which Ray's workers cannot import:
+    # ship them by value.
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+def _inspecting_worker(config):
+    """The real per-worker function, plus a record of what this rank did: its clip indices per
+    epoch and its final parameters."""
+    import trainer.loop as loop
+    from core.store import ClipSampler
+    from trainer.config import config_from_dict
+
+    cfg = config_from_dict(config["config"])
+    ctx = loop.RayContext()
+
+    class Recording(ClipSampler):
+        def __iter__(self):
+            idx = self.indices().tolist()
+            if self.shuffle:  # the training sampler, not validation's
+                out = Path(cfg.run_dir) / f"seen_rank{self.rank}_epoch{self.epoch}.json"
+                out.write_text(json.dumps(idx))
+            return iter(idx)
+
+    loop.ClipSampler = Recording
+    model = loop.run(cfg, ctx, log=lambda s: None)
+    torch.save(model.state_dict(), Path(cfg.run_dir) / f"final_rank{ctx.rank}.pt")
+
+
+def test_two_workers_sync_gradients_and_match_one_process(ray_local, tmp_path):
+    store = tiny_store(tmp_path / "store")
+    # Two ranks of 4 clips each per step = one process with 8 clips per step (shares are
+    # equal: 19 clips each), so DDP's averaged gradient equals the single process's.
+    ddp = tiny_config(store, tmp_path / "ddp", "scaling.num_workers=2")
+    result = fit(ddp, progress=False, log=lambda s: None, train_fn=_inspecting_worker)
+    assert result.error is None
+    r0 = torch.load(tmp_path / "ddp" / "final_rank0.pt", weights_only=True)
+    r1 = torch.load(tmp_path / "ddp" / "final_rank1.pt", weights_only=True)
+    for k in r0:
+        assert torch.equal(r0[k], r1[k]), f"{k} differs between ranks"
+    one = tiny_config(store, tmp_path / "one", "optim.batch_size=8")
+    single = run(one, LocalContext(tmp_path / "one"), log=lambda s: None).state_dict()
+    initial = tiny_config(store, tmp_path / "init", "epochs=0")
+    start = run(initial, LocalContext(tmp_path / "init"), log=lambda s: None).state_dict()
+    moved = sum(float((r0[k] - start[k]).abs().sum()) for k in r0)
+    assert moved > 0  # training changed the weights
+    for k in r0:
+        torch.testing.assert_close(r0[k], single[k], rtol=1e-4, atol=1e-6, msg=k)
+    # Every clip of every epoch was seen exactly once across the two ranks.
+    n = records(tmp_path / "ddp", "start")[0]["train_clips"]
+    for epoch in range(2):
+        seen = []
+        for rank in range(2):
+            seen += json.loads(
+                (tmp_path / "ddp" / f"seen_rank{rank}_epoch{epoch}.json").read_text()
+            )
+        assert sorted(seen) == list(range(n))
+    # Checkpoints through Ray Train, one per epoch, with the config inside.
+    state = ckpt.load(tmp_path / "ddp" / "epoch_0001")
+    assert state["config"]["scaling"]["num_workers"] == 2 and len(state["rng"]) == 2
+    for k in r0:
+        assert torch.equal(state["model"][k], r0[k])
+
+
+def test_killed_worker_is_replaced_and_the_run_ends_as_without_failure(
+    ray_local, tmp_path, monkeypatch
+):
+    store = tiny_store(tmp_path / "store")
+    clean = tiny_config(store, tmp_path / "clean", "scaling.num_workers=2", "epochs=3")
+    assert fit(clean, progress=False, log=lambda s: None).error is None
+    monkeypatch.setenv(FAULT_ENV, "rank=1,epoch=1,step=2")  # SIGKILL rank 1 mid-epoch 1
+    faulty = tiny_config(store, tmp_path / "faulty", "scaling.num_workers=2", "epochs=3")
+    result = fit(faulty, progress=False, log=lambda s: None)
+    assert result.error is None
+    assert (tmp_path / "faulty" / ".fault-injected").is_file()
+    starts = records(tmp_path / "faulty", "start")
+    assert [s["start_epoch"] for s in starts] == [0, 1]  # restarted from epoch 0's checkpoint
+    a = ckpt.load(tmp_path / "clean" / "epoch_0002")["model"]
+    b = ckpt.load(tmp_path / "faulty" / "epoch_0002")["model"]
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+def test_ray_job_submit_against_a_started_cluster(tmp_path):
+    ray_bin = Path(sys.executable).with_name("ray")
+    if not ray_bin.exists():
+        pytest.skip(f"{ray_bin} missing: the ray CLI is not installed beside this Python")
+    store = tiny_store(tmp_path / "store")
+    cfg_path = tmp_path / "job.toml"
+    from trainer.config import save_config
+
+    save_config(tiny_config(store, tmp_path / "run", "scaling.num_workers=2"), cfg_path)
+    temp = Path(f"/tmp/rj{os.getpid()}")  # short: it holds Unix sockets
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    port = 6390 + os.getpid() % 100
+    dash = 8270 + os.getpid() % 100
+    start = [str(ray_bin), "start", "--head", f"--port={port}", "--num-cpus=2",
+             f"--dashboard-port={dash}", f"--temp-dir={temp}", "--disable-usage-stats"]  # fmt: skip
+    subprocess.run(start, check=True, env=env, capture_output=True, timeout=120)
+    try:
+        job = subprocess.run(
+            [str(ray_bin), "job", "submit", f"--address=http://127.0.0.1:{dash}",
+             "--working-dir", str(ROOT), "--", "python", "-m", "trainer.main",
+             "--config", str(cfg_path), "-q"],
+            env=env, capture_output=True, text=True, timeout=600,
+        )  # fmt: skip
+        assert job.returncode == 0, job.stdout[-3000:] + job.stderr[-3000:]
+        assert "trainer: done" in job.stdout
+        assert ckpt.read_meta(tmp_path / "run" / "epoch_0001")["epoch"] == 1
+    finally:
+        subprocess.run([str(ray_bin), "stop", "--force"], env=env, capture_output=True, timeout=120)

@@ -1,0 +1,126 @@
+"""The driver side: a Ray Train ``TorchTrainer`` running :func:`trainer.loop.run` on N workers.
+
+Locally, ``ray.init()`` starts a private Ray instance; under ``ray job submit`` (``RAY_ADDRESS``
+set) it joins the cluster. ``ScalingConfig`` comes from the config's ``[scaling]`` table (gloo
+on CPU workers, NCCL with ``use_gpu``), ``FailureConfig(max_failures)`` and
+``CheckpointConfig(num_to_keep)`` from ``[checkpoint]``. Ray persists each epoch's checkpoint at
+``RUN_DIR/epoch_NNNN`` (``RunConfig(storage_path=RUN_DIR's parent, name=RUN_DIR's name)``).
+While ``fit()`` runs, a thread follows RUN_DIR/metrics.jsonl for the progress bar.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+from pathlib import Path
+
+from tqdm import tqdm
+
+from trainer.config import TrainConfig, config_to_dict, save_config
+
+# Measured on Ray 2.61 (FIELD-NOTES): worker prints once, no preemption watcher, a faster
+# health check, no usage stats; several seconds less per fit().
+RAY_ENV = {
+    "RAY_TRAIN_ENABLE_PRINT_PATCH": "0",
+    "RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0",
+    "RAY_TRAIN_HEALTH_CHECK_INTERVAL_S": "0.2",
+    "RAY_USAGE_STATS_ENABLED": "0",
+}
+
+
+def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
+    """Train with Ray Train; returns the ``ray.train.Result``. ``train_fn`` replaces the
+    per-worker function (tests wrap :func:`trainer.loop.run` to look inside the ranks)."""
+    for k, v in RAY_ENV.items():
+        os.environ.setdefault(k, v)
+    import ray
+    from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
+    from ray.train.torch import TorchTrainer
+
+    from trainer.loop import train_loop_per_worker
+
+    run_dir = Path(cfg.run_dir).resolve()
+    cfg.run_dir = str(run_dir)
+    cfg.data.store = _absolute(cfg.data.store)
+    if cfg.init_from:
+        cfg.init_from = _absolute(cfg.init_from)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    save_config(cfg, run_dir / "config.toml")
+    if not ray.is_initialized():
+        ray.init(
+            address=os.environ.get("RAY_ADDRESS"),
+            log_to_driver=True,
+            runtime_env={"env_vars": dict(RAY_ENV)},
+        )
+    s = cfg.scaling
+    trainer = TorchTrainer(
+        train_fn or train_loop_per_worker,
+        train_loop_config={"config": config_to_dict(cfg)},
+        scaling_config=ScalingConfig(
+            num_workers=s.num_workers,
+            use_gpu=s.use_gpu,
+            resources_per_worker={"CPU": s.cpus_per_worker, **({"GPU": 1} if s.use_gpu else {})},
+        ),
+        run_config=RunConfig(
+            name=run_dir.name,
+            storage_path=str(run_dir.parent),
+            failure_config=FailureConfig(max_failures=cfg.checkpoint.max_failures),
+            checkpoint_config=CheckpointConfig(num_to_keep=cfg.checkpoint.keep or None),
+        ),
+    )
+    log(
+        f"trainer: {s.num_workers} Ray Train worker(s) ({'GPU, nccl' if s.use_gpu else 'CPU, gloo'}); "
+        f"run directory {run_dir}"
+    )
+    stop = threading.Event()
+    bar = threading.Thread(target=_follow, args=(run_dir, stop, progress), daemon=True)
+    bar.start()
+    try:
+        return trainer.fit()
+    finally:
+        stop.set()
+        bar.join(timeout=2)
+
+
+def _absolute(path: str) -> str:
+    if "://" in path or not path:
+        return path
+    return str(Path(path).resolve())
+
+
+def _follow(run_dir: Path, stop: threading.Event, enabled: bool) -> None:
+    """Progress bar of training steps from the records rank 0 appends to metrics.jsonl."""
+    path = run_dir / "metrics.jsonl"
+    offset = path.stat().st_size if path.exists() else 0
+    bar = None
+    while not stop.wait(0.5):
+        if not path.exists():
+            continue
+        with open(path, encoding="utf-8") as f:
+            f.seek(offset)
+            chunk = f.read()
+        complete = chunk[: chunk.rfind("\n") + 1]
+        offset += len(complete.encode())
+        for line in complete.splitlines():
+            rec = json.loads(line)
+            if rec["kind"] == "start":
+                total = rec["epochs"] * rec["steps_per_epoch"]
+                done = rec["start_epoch"] * rec["steps_per_epoch"]
+                if bar is not None:
+                    bar.close()  # a restarted worker group starts over from its checkpoint
+                bar = tqdm(
+                    total=total,
+                    initial=done,
+                    unit="step",
+                    desc="train",
+                    disable=not enabled or None,
+                )
+            elif bar is not None and rec["kind"] in ("step", "epoch"):
+                bar.n = rec["step"]
+                post = {"loss": f"{rec.get('loss', rec.get('train_loss', 0)):.4f}"}
+                if "val_loss" in rec:
+                    post["val"] = f"{rec['val_loss']:.4f}"
+                bar.set_postfix(post, refresh=True)
+    if bar is not None:
+        bar.close()
