@@ -2,7 +2,7 @@
 # `make demo`: the main job on the embedded synthetic world, as a user would type it.
 #   1. render three synthetic driving sequences in the KITTI odometry layout
 #   2. ingest them into a clip store with `ingest kitti`
-#   3. train PoseConvGRU on 00 and 01 (single process), validating on 02; the loss falls
+#   3. train PoseConvGRU on 00 and 01 with 2 Ray Train DDP workers, validating on 02; the loss falls
 set -euo pipefail
 OUT=${DEMO_OUT:-demo-out}
 FRAMES=${DEMO_FRAMES:-240}
@@ -16,14 +16,14 @@ ingest synth --out "$OUT/kitti" --sequences 3 --frames "$FRAMES" --size 320x96 -
 echo "== 2/3 ingest kitti -> store"
 ingest kitti "$OUT/kitti" --out "$OUT/store"
 
-echo "== 3/3 train (configs/cpu-demo.toml, $EPOCHS epochs)"
+echo "== 3/3 train (configs/cpu-demo.toml, $EPOCHS epochs, 2 Ray Train workers)"
 python -m trainer.main --config configs/cpu-demo.toml --store "$OUT/store" --run-dir "$OUT/run" \
-  --epochs "$EPOCHS" | tee "$OUT/train.log"
+  --epochs "$EPOCHS" --workers 2 2>&1 | tee "$OUT/train.log"
 
 python - "$OUT" <<'PY'
 import json, sys
 out = sys.argv[1]
-rows = [json.loads(line) for line in open(f"{out}/run/metrics.jsonl")]
+rows = [r for r in map(json.loads, open(f"{out}/run/metrics.jsonl")) if r["kind"] == "epoch"]
 first, last = rows[0], rows[-1]
 print(f"\ntrain loss {first['train_loss']:.4f} -> {last['train_loss']:.4f}; "
       f"val loss {first['val_loss']:.4f} -> {last['val_loss']:.4f} "
@@ -36,7 +36,9 @@ demo outputs (all under $OUT/):
   $OUT/kitti/             synthetic sequences 00 01 02 in the KITTI odometry layout (PNG + poses)
   $OUT/store/             the clip store (manifest.json + shards/*/*.arrow)
   $OUT/run/config.toml    the resolved training config
-  $OUT/run/metrics.jsonl  per-epoch losses (train, val, zero-motion baseline)
-  $OUT/run/checkpoints/   one checkpoint per epoch (model, optimizer, scheduler, config)
+  $OUT/run/metrics.jsonl  per-step and per-epoch losses, throughput, data wait (JSON lines)
+  $OUT/run/tensorboard/   the same as TensorBoard event files (tensorboard --logdir $OUT/run)
+  $OUT/run/epoch_NNNN/    checkpoints through Ray Train (state.pt: model, optimizer, scheduler,
+                          RNG, config; meta.json: epoch, sha256, metrics)
   $OUT/train.log          the training log
 EOF

@@ -57,8 +57,8 @@ def test_synth_ingest_train(tmp_path):
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     rows = [json.loads(line) for line in (rundir / "metrics.jsonl").read_text().splitlines()]
-    assert [row["epoch"] for row in rows] == [0, 1]
-    assert (rundir / "checkpoints" / "epoch_0001.pt").is_file()
+    assert [row["epoch"] for row in rows if row["kind"] == "epoch"] == [0, 1]
+    assert (rundir / "epoch_0001" / "meta.json").is_file()
 
 
 def test_ingest_help_lists_commands():

@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -126,12 +127,16 @@ def test_ray_job_submit_against_a_started_cluster(tmp_path):
              f"--dashboard-port={dash}", f"--temp-dir={temp}", "--disable-usage-stats"]  # fmt: skip
     subprocess.run(start, check=True, env=env, capture_output=True, timeout=120)
     try:
-        job = subprocess.run(
-            [str(ray_bin), "job", "submit", f"--address=http://127.0.0.1:{dash}",
-             "--working-dir", str(ROOT), "--", "python", "-m", "trainer.main",
-             "--config", str(cfg_path), "-q"],
-            env=env, capture_output=True, text=True, timeout=600,
-        )  # fmt: skip
+        for _ in range(30):  # the job agent comes up a little after `ray start` returns
+            job = subprocess.run(
+                [str(ray_bin), "job", "submit", f"--address=http://127.0.0.1:{dash}",
+                 "--working-dir", str(ROOT), "--", sys.executable, "-m", "trainer.main",
+                 "--config", str(cfg_path), "-q"],
+                env=env, capture_output=True, text=True, timeout=600,
+            )  # fmt: skip
+            if "No available agent" not in job.stderr + job.stdout:
+                break
+            time.sleep(2)
         assert job.returncode == 0, job.stdout[-3000:] + job.stderr[-3000:]
         assert "trainer: done" in job.stdout
         assert ckpt.read_meta(tmp_path / "run" / "epoch_0001")["epoch"] == 1

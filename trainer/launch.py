@@ -56,7 +56,12 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
     s = cfg.scaling
     trainer = TorchTrainer(
         train_fn or train_loop_per_worker,
-        train_loop_config={"config": config_to_dict(cfg)},
+        # The driver's POSECONVGRU_* variables (fault injection) reach the workers this way:
+        # Ray's worker processes may predate them.
+        train_loop_config={
+            "config": config_to_dict(cfg),
+            "env": {k: v for k, v in os.environ.items() if k.startswith("POSECONVGRU_")},
+        },
         scaling_config=ScalingConfig(
             num_workers=s.num_workers,
             use_gpu=s.use_gpu,

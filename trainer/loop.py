@@ -91,7 +91,8 @@ class RayContext:
 
 
 def train_loop_per_worker(config: dict) -> None:
-    """Ray Train's entry: ``config = {"config": <resolved TrainConfig as a dict>}``."""
+    """Ray Train's entry: ``config = {"config": <resolved TrainConfig as a dict>, "env": {..}}``."""
+    os.environ.update(config.get("env", {}))
     run(config_from_dict(config["config"]), RayContext())
 
 
