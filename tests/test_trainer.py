@@ -138,6 +138,15 @@ def test_init_from_onlycnn_loads_the_encoder_only(tmp_path):
     assert any(f"initialised {len(enc)} encoder tensors" in s for s in said)
 
 
+def test_gpu_options_run_on_cpu_too(tmp_path):
+    """bf16 autocast and channels-last (GPU options) take the same code path on CPU."""
+    store = tiny_store(tmp_path / "store")
+    cfg = tiny_config(store, tmp_path / "run", "epochs=1", "runtime.bf16=true", "runtime.channels_last=true")  # fmt: skip
+    local(cfg)
+    (epoch,) = records(tmp_path / "run", "epoch")
+    assert epoch["train_loss"] == epoch["train_loss"] and epoch["val_loss"] > 0  # finite
+
+
 def test_cli_bad_store(tmp_path, capsys):
     assert main(["--store", str(tmp_path / "none"), "--run-dir", str(tmp_path / "r")]) == 1
     assert "no store here" in capsys.readouterr().err

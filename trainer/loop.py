@@ -286,7 +286,11 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
         say(f"trainer: resuming after epoch {state['epoch']} from {where}")
     elif cfg.init_from:
         names = ckpt.encoder_weights(model, cfg.init_from)
-        say(f"trainer: initialised {len(names)} encoder tensors from {cfg.init_from}")
+        layers = sorted({n.rsplit(".", 1)[0] for n in names})
+        say(
+            f"trainer: initialised {len(names)} encoder tensors from {cfg.init_from} "
+            f"({', '.join(layers)}); every other layer starts from Xavier init"
+        )
 
     net = model
     if world > 1:
