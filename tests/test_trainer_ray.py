@@ -1,11 +1,8 @@
-"""Ray Train + DDP on CPU (gloo), real Ray processes: gradient sync, sharding, failure recovery,
-and ``ray job submit`` against a ``ray start --head`` cluster."""
+"""Ray Train + DDP on CPU (gloo), real Ray processes: gradient sync, sharding, failure recovery.
+(``ray job submit`` against a ``ray start --head`` cluster: test_trainer_job.py.)"""
 
 import json
-import os
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -17,7 +14,6 @@ from trainer.launch import fit
 from trainer.loop import FAULT_ENV, LocalContext, run
 
 pytestmark = pytest.mark.slow
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -108,37 +104,3 @@ def test_killed_worker_is_replaced_and_the_run_ends_as_without_failure(
     b = ckpt.load(tmp_path / "faulty" / "epoch_0002")["model"]
     for k in a:
         assert torch.equal(a[k], b[k]), k
-
-
-def test_ray_job_submit_against_a_started_cluster(tmp_path):
-    ray_bin = Path(sys.executable).with_name("ray")
-    if not ray_bin.exists():
-        pytest.skip(f"{ray_bin} missing: the ray CLI is not installed beside this Python")
-    store = tiny_store(tmp_path / "store")
-    cfg_path = tmp_path / "job.toml"
-    from trainer.config import save_config
-
-    save_config(tiny_config(store, tmp_path / "run", "scaling.num_workers=2"), cfg_path)
-    temp = Path(f"/tmp/rj{os.getpid()}")  # short: it holds Unix sockets
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
-    port = 6390 + os.getpid() % 100
-    dash = 8270 + os.getpid() % 100
-    start = [str(ray_bin), "start", "--head", f"--port={port}", "--num-cpus=2",
-             f"--dashboard-port={dash}", f"--temp-dir={temp}", "--disable-usage-stats"]  # fmt: skip
-    subprocess.run(start, check=True, env=env, capture_output=True, timeout=120)
-    try:
-        for _ in range(30):  # the job agent comes up a little after `ray start` returns
-            job = subprocess.run(
-                [str(ray_bin), "job", "submit", f"--address=http://127.0.0.1:{dash}",
-                 "--working-dir", str(ROOT), "--", sys.executable, "-m", "trainer.main",
-                 "--config", str(cfg_path), "-q"],
-                env=env, capture_output=True, text=True, timeout=600,
-            )  # fmt: skip
-            if "No available agent" not in job.stderr + job.stdout:
-                break
-            time.sleep(2)
-        assert job.returncode == 0, job.stdout[-3000:] + job.stderr[-3000:]
-        assert "trainer: done" in job.stdout
-        assert ckpt.read_meta(tmp_path / "run" / "epoch_0001")["epoch"] == 1
-    finally:
-        subprocess.run([str(ray_bin), "stop", "--force"], env=env, capture_output=True, timeout=120)

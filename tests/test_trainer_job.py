@@ -1,0 +1,62 @@
+"""``ray start --head`` + ``ray job submit -- python -m trainer.main`` + ``ray stop``, end to end.
+
+In its own module so that no other Ray instance of the test session is alive meanwhile."""
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from trainer_setup import tiny_config, tiny_store
+
+from trainer import checkpoint as ckpt
+from trainer.config import save_config
+
+pytestmark = pytest.mark.slow
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ray_job_submit_against_a_started_cluster(tmp_path):
+    ray_bin = Path(sys.executable).with_name("ray")
+    if not ray_bin.exists():
+        pytest.skip(f"{ray_bin} missing: the ray CLI is not installed beside this Python")
+    store = tiny_store(tmp_path / "store")
+    cfg_path = tmp_path / "job.toml"
+    save_config(tiny_config(store, tmp_path / "run", "scaling.num_workers=2"), cfg_path)
+    temp = Path(f"/tmp/rj{os.getpid()}")  # short: it holds Unix sockets
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    dash = free_port()
+    # Every port Ray would take by default is chosen free, so a stray Ray elsewhere on the
+    # machine cannot make the job agent fail to bind.
+    start = [str(ray_bin), "start", "--head", f"--port={free_port()}", "--num-cpus=2",
+             f"--dashboard-port={dash}", f"--dashboard-agent-listen-port={free_port()}",
+             f"--dashboard-agent-grpc-port={free_port()}", f"--metrics-export-port={free_port()}",
+             f"--runtime-env-agent-port={free_port()}", f"--temp-dir={temp}",
+             "--disable-usage-stats"]  # fmt: skip
+    subprocess.run(start, check=True, env=env, capture_output=True, timeout=120)
+    try:
+        deadline = time.monotonic() + 90
+        while True:  # the job agent comes up a little after `ray start` returns
+            job = subprocess.run(
+                [str(ray_bin), "job", "submit", f"--address=http://127.0.0.1:{dash}",
+                 "--working-dir", str(ROOT), "--", sys.executable, "-m", "trainer.main",
+                 "--config", str(cfg_path), "-q"],
+                env=env, capture_output=True, text=True, timeout=400,
+            )  # fmt: skip
+            if "No available agent" not in job.stderr + job.stdout or time.monotonic() > deadline:
+                break
+            time.sleep(2)
+        assert job.returncode == 0, job.stdout[-3000:] + job.stderr[-3000:]
+        assert "trainer: done" in job.stdout
+        assert ckpt.read_meta(tmp_path / "run" / "epoch_0001")["epoch"] == 1
+    finally:
+        subprocess.run([str(ray_bin), "stop", "--force"], env=env, capture_output=True, timeout=120)
