@@ -50,28 +50,53 @@ def _check_rotation(R: np.ndarray, where: str) -> None:
 
 def read_kitti_poses(source: PathOrFile) -> np.ndarray:
     """Read a KITTI pose file into an (N, 4, 4) float64 array of camera-to-world transforms."""
-    rows = []
+    frames, poses = _read_kitti(source, indexed=False)
+    return poses
+
+
+def read_kitti_poses_indexed(source: PathOrFile) -> tuple[np.ndarray, np.ndarray]:
+    """(frame indices (N,) int64, poses (N, 4, 4)) of a KITTI pose file with 12 numbers per row
+    (frame = row number) or 13 (``frame_idx`` then the 12; the kitti-odom-eval result format,
+    for trajectories that skip frames)."""
+    return _read_kitti(source, indexed=True)
+
+
+def _read_kitti(source: PathOrFile, indexed: bool) -> tuple[np.ndarray, np.ndarray]:
+    rows, frames = [], []
+    allowed = (12, 13) if indexed else (12,)
     with _open(source, "r") as (f, name):
         for lineno, line in enumerate(f, start=1):
             fields = line.split()
             if not fields:
                 continue
-            if len(fields) != 12:
+            if len(fields) not in allowed:
+                what = "12 numbers (row-major 3x4 [R|t])" + (
+                    " or 13 (frame, then the 12)" if indexed else ""
+                )
                 raise PoseFileError(
-                    f"{name}:{lineno}: KITTI pose files must have 12 numbers per row "
-                    f"(row-major 3x4 [R|t]), found {len(fields)}"
+                    f"{name}:{lineno}: KITTI pose files must have {what} per row, found {len(fields)}"
                 )
             try:
                 values = [float(v) for v in fields]
             except ValueError as exc:
                 raise PoseFileError(f"{name}:{lineno}: not a number ({exc})") from None
+            if len(values) == 13:
+                frame, values = values[0], values[1:]
+                if frame != int(frame) or frame < 0:
+                    raise PoseFileError(f"{name}:{lineno}: frame index {frame} is not a count")
+                frames.append(int(frame))
+            else:
+                frames.append(len(rows))
             T = np.eye(4)
             T[:3, :] = np.asarray(values).reshape(3, 4)
             _check_rotation(T[:3, :3], f"{name}:{lineno}")
             rows.append(T)
     if not rows:
-        return np.zeros((0, 4, 4))
-    return np.stack(rows)
+        return np.zeros(0, np.int64), np.zeros((0, 4, 4))
+    idx = np.asarray(frames, dtype=np.int64)
+    if np.any(np.diff(idx) <= 0):
+        raise PoseFileError(f"{name}: frame indices must increase from row to row")
+    return idx, np.stack(rows)
 
 
 def write_kitti_poses(dest: PathOrFile, poses: np.ndarray) -> None:

@@ -192,7 +192,7 @@ class RunLog:
         self.path = run_dir / "metrics.jsonl"
         self.tb = None
         if enabled:
-            from torch.utils.tensorboard import SummaryWriter
+            from tensorboardX import SummaryWriter
 
             self.tb = SummaryWriter(str(run_dir / "tensorboard"))
 

@@ -1,0 +1,241 @@
+"""Trajectory metrics: the KITTI odometry devkit's t_rel / r_rel, ATE and RPE. numpy only.
+
+Poses are (N, 4, 4) camera-to-world transforms (KITTI camera axes, metres), ground truth ``gt``
+and estimate ``est`` for the same N frames; an estimate may miss frames (rows of NaN), which
+the segment metric skips as the devkit skips frames absent from a result file.
+
+**KITTI (devkit ``evaluate_odometry.cpp``).** Path length ``d_i`` = cumulative ground-truth
+distance. Segments start at every 10th frame ``f``; for each length L in 100, 200, ..., 800 m
+the end frame ``l`` is the first whose ``d_l > d_f + L`` (no such frame: no segment). Error
+pose ``E = inv(inv(P_f) P_l) @ (inv(G_f) G_l)``; rotation error = ``arccos((tr(E_R) - 1) / 2)``,
+translation error = ``|E_t|``, both divided by L. ``t_rel`` = mean translation error x 100 (%),
+``r_rel`` = mean rotation error in degrees x 100 (deg / 100 m), means over all segments of the
+sequence. Segment speed = ``L / (0.1 (l - f + 1))`` m/s (KITTI's 10 Hz); errors by length
+average the segments of each L and by speed those within 2 m/s of 2, 4, ..., 24 m/s, each kept
+only with at least 3 segments, as the devkit's plots do.
+
+**Alignment** (``align``): ``"none"``; ``"scale"`` (positions scaled by the least-squares factor
+``sum(g . p) / sum(p . p)``); ``"se3"`` / ``"sim3"`` (Umeyama on positions, without / with
+scale). Both trajectories are first re-based to the first estimated frame, as kitti-odom-eval
+does: this changes nothing in the segment errors (they are relative) but fixes the origin the
+alignment and ATE see. Monocular methods need ``scale`` or ``sim3``.
+
+**ATE**: RMSE of position differences after alignment (m). **RPE** per frame pair: translation
+(m) and rotation (deg) of ``inv(inv(P_i) P_{i+1}) @ (inv(G_i) G_{i+1})``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.errors import GeometryError
+
+LENGTHS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
+STEP = 10
+FRAME_PERIOD_S = 0.1
+SPEEDS = tuple(float(s) for s in range(2, 25, 2))
+ALIGNMENTS = ("none", "scale", "se3", "sim3")
+
+
+@dataclass
+class Segments:
+    """Every devkit segment of a sequence (one row each)."""
+
+    first: np.ndarray  # (S,) int first frame
+    length: np.ndarray  # (S,) float metres (L)
+    t_err: np.ndarray  # (S,) translation error per metre
+    r_err: np.ndarray  # (S,) rotation error, radians per metre
+    speed: np.ndarray  # (S,) m/s
+
+    def __len__(self) -> int:
+        return int(self.first.shape[0])
+
+
+@dataclass
+class KittiResult:
+    """The KITTI numbers of one sequence. ``t_rel`` %, ``r_rel`` deg / 100 m (NaN without
+    segments); ``by_length`` / ``by_speed``: {L or speed: (t %, r deg/100 m, segments)}."""
+
+    t_rel: float
+    r_rel: float
+    segments: int
+    ate: float
+    align: str
+    scale: float
+    by_length: dict[float, tuple[float, float, int]] = field(default_factory=dict)
+    by_speed: dict[float, tuple[float, float, int]] = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return {
+            "t_rel": self.t_rel,
+            "r_rel": self.r_rel,
+            "ate": self.ate,
+            "segments": self.segments,
+            "align": self.align,
+            "scale": self.scale,
+            "by_length": {f"{k:g}": list(v) for k, v in self.by_length.items()},
+            "by_speed": {f"{k:g}": list(v) for k, v in self.by_speed.items()},
+        }
+
+
+def _check_pair(gt, est) -> tuple[np.ndarray, np.ndarray]:
+    gt = np.asarray(gt, dtype=np.float64)
+    est = np.asarray(est, dtype=np.float64)
+    if gt.ndim != 3 or gt.shape[1:] != (4, 4):
+        raise GeometryError(f"ground truth must be (N, 4, 4) poses, got {gt.shape}")
+    if est.shape != gt.shape:
+        raise GeometryError(
+            f"estimate has shape {est.shape} but the ground truth {gt.shape}: one pose per "
+            "ground-truth frame is needed (NaN rows for frames without an estimate)"
+        )
+    if not np.isfinite(gt).all():
+        raise GeometryError("ground truth has non-finite poses")
+    return gt, est
+
+
+def _inv(T: np.ndarray) -> np.ndarray:
+    # A general 4x4 inverse, not the rigid shortcut (R^T): KITTI files round rotations to
+    # 6-7 digits, and the devkit inverts them exactly; R^T moved r_rel by ~3e-4 relative.
+    return np.linalg.inv(T)
+
+
+def path_lengths(poses: np.ndarray) -> np.ndarray:
+    """(N,) cumulative distance along the positions, from 0 (metres)."""
+    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    return np.concatenate([[0.0], np.cumsum(steps)])
+
+
+def _pose_errors(gt_a, gt_b, est_a, est_b) -> tuple[np.ndarray, np.ndarray]:
+    """(translation, rotation in radians) of inv(inv(Pa) Pb) (inv(Ga) Gb), batched."""
+    d_gt = _inv(gt_a) @ gt_b
+    d_est = _inv(est_a) @ est_b
+    E = _inv(d_est) @ d_gt
+    cos = 0.5 * (np.trace(E[:, :3, :3], axis1=1, axis2=2) - 1.0)
+    return np.linalg.norm(E[:, :3, 3], axis=1), np.arccos(np.clip(cos, -1.0, 1.0))
+
+
+def kitti_segments(gt, est, lengths=LENGTHS, step: int = STEP) -> Segments:
+    """The devkit's segment errors (see the module docstring); vectorised."""
+    gt, est = _check_pair(gt, est)
+    n = len(gt)
+    dist = path_lengths(gt)
+    have = np.isfinite(est).all(axis=(1, 2))
+    firsts = np.arange(0, n, step)
+    F, L = np.meshgrid(firsts, np.asarray(lengths, dtype=np.float64), indexing="ij")
+    F, L = F.ravel(), L.ravel()
+    last = np.searchsorted(dist, dist[F] + L, side="right")  # first frame with d > d_f + L
+    ok = last < n
+    F, L, last = F[ok], L[ok], last[ok]
+    ok = have[F] & have[last]
+    F, L, last = F[ok], L[ok], last[ok]
+    if len(F) == 0:
+        z = np.zeros(0)
+        return Segments(F, z, z, z, z)
+    t, r = _pose_errors(gt[F], gt[last], est[F], est[last])
+    speed = L / (FRAME_PERIOD_S * (last - F + 1))
+    return Segments(F, L, t / L, r / L, speed)
+
+
+def umeyama(
+    src: np.ndarray, dst: np.ndarray, with_scale: bool
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """(R, t, s) minimising sum |dst - (s R src + t)|^2 for (N, 3) point sets (Umeyama 1991)."""
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / len(src)
+    U, D, Vt = np.linalg.svd(cov)
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1
+    R = U @ S @ Vt
+    var = (xs**2).sum() / len(src)
+    s = float(np.trace(np.diag(D) @ S) / var) if with_scale and var > 0 else 1.0
+    t = mu_d - s * R @ mu_s
+    return R, t, s
+
+
+def align(gt, est, how: str = "none") -> tuple[np.ndarray, np.ndarray, float]:
+    """(gt, est) re-based to the first estimated frame, and est aligned per ``how``; the scale
+    applied. Frames without an estimate stay NaN."""
+    if how not in ALIGNMENTS:
+        raise GeometryError(f"alignment {how!r}: expected one of {ALIGNMENTS}")
+    gt, est = _check_pair(gt, est)
+    have = np.isfinite(est).all(axis=(1, 2))
+    if not have.any():
+        raise GeometryError("the estimate has no finite pose")
+    i0 = int(np.argmax(have))
+    gt = _inv(gt[i0]) @ gt
+    est = est.copy()
+    est[have] = _inv(est[i0]) @ est[have]
+    p, g = est[have, :3, 3], gt[have, :3, 3]
+    scale = 1.0
+    if how == "scale":
+        denom = float((p * p).sum())
+        scale = float((g * p).sum() / denom) if denom > 0 else 1.0
+        est[have, :3, 3] *= scale
+    elif how in ("se3", "sim3"):
+        R, t, scale = umeyama(p, g, with_scale=how == "sim3")
+        A = np.eye(4)
+        A[:3, :3], A[:3, 3] = R, t
+        est[have, :3, 3] *= scale
+        est[have] = A @ est[have]
+    return gt, est, scale
+
+
+def ate(gt, est) -> float:
+    """RMSE of the position differences over frames with an estimate (metres; no alignment:
+    call :func:`align` first)."""
+    gt, est = _check_pair(gt, est)
+    have = np.isfinite(est).all(axis=(1, 2))
+    d = gt[have, :3, 3] - est[have, :3, 3]
+    return float(np.sqrt((d**2).sum(axis=1).mean()))
+
+
+def rpe(gt, est) -> tuple[np.ndarray, np.ndarray]:
+    """Per consecutive frame pair: (translation error m, rotation error deg), NaN where either
+    frame has no estimate."""
+    gt, est = _check_pair(gt, est)
+    t, r = _pose_errors(gt[:-1], gt[1:], est[:-1], est[1:])
+    have = np.isfinite(est).all(axis=(1, 2))
+    ok = have[:-1] & have[1:]
+    t[~ok] = np.nan
+    r = np.degrees(r)
+    r[~ok] = np.nan
+    return t, r
+
+
+def _grouped(values, keys, centres, width) -> dict[float, tuple[float, float, int]]:
+    t, r = values
+    out = {}
+    for c in centres:
+        m = np.abs(keys - c) < width
+        if m.sum() > 2.5:  # the devkit keeps a bin only with at least 3 segments
+            out[float(c)] = (
+                float(t[m].mean() * 100),
+                float(np.degrees(r[m].mean()) * 100),
+                int(m.sum()),
+            )
+    return out
+
+
+def kitti_metrics(gt, est, how: str = "none") -> KittiResult:
+    """t_rel, r_rel (mean over all segments), ATE, and the errors by length and by speed."""
+    g, e, scale = align(gt, est, how)
+    seg = kitti_segments(g, e)
+    if len(seg):
+        t_rel = float(seg.t_err.mean() * 100)
+        r_rel = float(np.degrees(seg.r_err.mean()) * 100)
+    else:
+        t_rel = r_rel = float("nan")
+    return KittiResult(
+        t_rel=t_rel,
+        r_rel=r_rel,
+        segments=len(seg),
+        ate=ate(g, e),
+        align=how,
+        scale=scale,
+        by_length=_grouped((seg.t_err, seg.r_err), seg.length, LENGTHS, 1.0),
+        by_speed=_grouped((seg.t_err, seg.r_err), seg.speed, SPEEDS, 2.0),
+    )
