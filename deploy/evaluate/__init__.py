@@ -1,0 +1,1 @@
+"""``evaluate``: KITTI metrics of trajectories (and, later, checkpoints, the eval service, nightly)."""

@@ -1,0 +1,86 @@
+"""The ``evaluate`` command: one parser per subcommand, each calling one library function.
+
+Exit codes: 0 success, 1 a known error (bad input; the message names the file), 2 a usage
+error, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from core.errors import PoseConvGRUError
+from core.metrics import ALIGNMENTS
+
+EPILOG = """\
+examples:
+  evaluate poses --gt ../shared/data/kitti_poses/09.txt --est results/09.txt
+  evaluate poses --gt kitti/poses --est results/ --align sim3      # monocular: scale unknown
+  evaluate poses --gt gt.tum --est est.tum --json
+
+exit codes: 0 ok, 1 bad input (message names the file), 2 usage error, 130 interrupted
+"""
+
+
+def _add_poses(sub) -> None:
+    p = sub.add_parser(
+        "poses",
+        help="KITTI metrics of pose files",
+        description="Score estimated trajectories against ground truth with the KITTI odometry "
+        "metric (t_rel %%, r_rel deg/100 m over 100-800 m segments), ATE and the errors by "
+        "length and speed. KITTI files (12 or 13 columns) or TUM files; files or folders.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--gt", type=Path, required=True, help="ground-truth file or folder")
+    p.add_argument("--est", type=Path, required=True, help="estimated file or folder")
+    p.add_argument(
+        "--align",
+        choices=ALIGNMENTS,
+        default="none",
+        help="align the estimate first: none, scale (least squares), se3, sim3 (Umeyama)",
+    )
+    p.add_argument("--json", action="store_true", help="one JSON object per sequence, a line each")
+    p.set_defaults(run=_run_poses)
+
+
+def _run_poses(args) -> int:
+    from deploy.evaluate.poses import evaluate_poses, table
+
+    scores = evaluate_poses(args.gt, args.est, args.align)
+    if args.json:
+        for s in scores:
+            print(json.dumps(s.as_dict()))
+    else:
+        print(table(scores))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="evaluate",
+        description="Evaluate visual odometry: KITTI metrics of trajectories.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    _add_poses(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except PoseConvGRUError as exc:
+        print(f"evaluate {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"evaluate {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
