@@ -64,3 +64,38 @@ def test_published_result_from_the_command_line(capsys):
     assert main(["poses", "--gt", str(folder / "10.txt"), "--est", str(est), "--json"]) == 0
     row = json.loads(capsys.readouterr().out)
     assert row["t_rel"] == pytest.approx(2.293174, abs=5e-7) and row["segments"] == 464
+
+
+def test_evaluate_checkpoint_writes_and_scores_trajectories(tmp_path, capsys):
+    import torch
+    from trainer_setup import tiny_config, tiny_store
+
+    from core.loss import normalise_frames
+    from core.store import ClipStore
+    from core.trajectory_io import read_kitti_poses
+    from deploy.evaluate.checkpoint import load_model, predict_sequence
+    from trainer.loop import LocalContext, run
+
+    store = tiny_store(tmp_path / "store")
+    cfg = tiny_config(store, tmp_path / "run", "epochs=1")
+    run(cfg, LocalContext(tmp_path / "run"), log=lambda s: None)
+    ck = tmp_path / "run" / "epoch_0000"
+    args = ["checkpoint", str(ck), "--store", str(store), "--out", str(tmp_path / "eval"), "--json"]
+    assert main(args) == 0
+    (row,) = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert row["sequence"] == "v" and row["frames"] == 17 and np.isfinite(row["ate"])
+    traj = read_kitti_poses(tmp_path / "eval" / "v.txt")
+    s = ClipStore.open(store)
+    assert traj.shape == (17, 4, 4)
+    np.testing.assert_allclose(traj[0], s.poses("v")[0], atol=1e-6)  # starts on the ground truth
+    # --state carry over windows of T = 3 equals one pass of the model over the whole sequence.
+    model, c = load_model(ck)
+    rel = predict_sequence(model, c, s, "v", state="carry")
+    frames = torch.from_numpy(np.stack([s.image("v", i) for i in range(17)]))[None]
+    with torch.no_grad():
+        whole, _ = model(normalise_frames(frames))
+    from core.geometry import pose6_to_matrix
+
+    np.testing.assert_allclose(rel, pose6_to_matrix(whole[0].double().numpy()), atol=1e-5)
+    reset = predict_sequence(model, c, s, "v", state="reset")
+    assert reset.shape == rel.shape and not np.allclose(reset, rel)  # the state matters

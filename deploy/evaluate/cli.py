@@ -19,6 +19,7 @@ examples:
   evaluate poses --gt ../shared/data/kitti_poses/09.txt --est results/09.txt
   evaluate poses --gt kitti/poses --est results/ --align sim3      # monocular: scale unknown
   evaluate poses --gt gt.tum --est est.tum --json
+  evaluate checkpoint runs/gru/epoch_0089 --store shards/ --sequences 03 04 05 --out eval/
 
 exit codes: 0 ok, 1 bad input (message names the file), 2 usage error, 130 interrupted
 """
@@ -58,6 +59,47 @@ def _run_poses(args) -> int:
     return 0
 
 
+def _add_checkpoint(sub) -> None:
+    p = sub.add_parser(
+        "checkpoint",
+        help="run a checkpoint over store sequences and score it",
+        description="Run a trained checkpoint over whole store sequences (windows of the run's "
+        "clip length T overlapping by one frame; --state reset starts each from the zero state "
+        "as training did, carry streams the state on), compose the trajectories, write them as "
+        "KITTI pose files and print their KITTI metrics.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("checkpoint", type=Path, help="checkpoint directory (RUN_DIR/epoch_NNNN)")
+    p.add_argument("--store", required=True, help="clip store path or URI")
+    p.add_argument("--sequences", nargs="+", help="default: the run's validation sequences")
+    p.add_argument("--out", type=Path, required=True, help="folder for the NN.txt trajectories")
+    p.add_argument("--align", choices=ALIGNMENTS, default="none")
+    p.add_argument("--state", choices=["reset", "carry"], default="reset")
+    p.add_argument("--json", action="store_true", help="one JSON object per sequence, a line each")
+    p.set_defaults(run=_run_checkpoint)
+
+
+def _run_checkpoint(args) -> int:
+    from deploy.evaluate.checkpoint import evaluate_checkpoint
+
+    scores = evaluate_checkpoint(
+        args.checkpoint, args.store, args.sequences, args.out, args.align, args.state
+    )
+    for s in scores:
+        if args.json:
+            print(json.dumps(s.as_dict()))
+        elif s.result is None:
+            print(f"{s.sequence}: {s.frames} frames -> {s.path} (no ground truth to score)")
+        else:
+            r = s.result
+            print(
+                f"{s.sequence}: t_rel {r.t_rel:.3f} %  r_rel {r.r_rel:.3f} deg/100m  "
+                f"ATE {r.ate:.3f} m  ({r.segments} segments) -> {s.path}"
+            )
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="evaluate",
@@ -67,6 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = p.add_subparsers(dest="command", required=True)
     _add_poses(sub)
+    _add_checkpoint(sub)
     return p
 
 

@@ -1,0 +1,109 @@
+"""``evaluate checkpoint``: run a trained model over whole store sequences and score them.
+
+The model sees a sequence as consecutive windows of T frames (T = the run's
+``data.clip_length``) that overlap by one frame, so every frame pair is predicted exactly once.
+Recurrent state (``--state``):
+
+* ``reset`` (default): every window starts from the zero state, as every training clip did;
+* ``carry``: each window continues from the previous window's state (streaming over the whole
+  sequence, which training never showed the model beyond T frames).
+
+The relative poses are composed into a trajectory starting at the ground truth's first pose
+(identity when the sequence has no poses), written as ``OUT/NAME.txt`` (KITTI format) and
+scored with :func:`core.metrics.kitti_metrics` where the store has poses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from core import geometry, metrics
+from core.loss import normalise_frames
+from core.model import build_model
+from core.store import ClipStore
+from core.trajectory_io import write_kitti_poses
+from trainer import checkpoint as ckpt
+from trainer.config import TrainConfig, config_from_dict
+
+STATES = ("reset", "carry")
+
+
+@dataclass
+class CheckpointScore:
+    sequence: str
+    frames: int
+    path: str
+    result: metrics.KittiResult | None
+
+    def as_dict(self) -> dict:
+        base = {"sequence": self.sequence, "frames": self.frames, "trajectory": self.path}
+        return {**base, **(self.result.as_dict() if self.result else {})}
+
+
+def load_model(directory: str | Path) -> tuple[torch.nn.Module, TrainConfig]:
+    """The model of a checkpoint directory (verified, weights only), in eval mode."""
+    state = ckpt.load(directory)
+    cfg = config_from_dict(state["config"])
+    model = build_model(cfg.model)
+    model.load_state_dict(state["model"])
+    return model.eval(), cfg
+
+
+@torch.no_grad()
+def predict_sequence(
+    model: torch.nn.Module, cfg: TrainConfig, store: ClipStore, sequence: str, state: str = "reset"
+) -> np.ndarray:
+    """(N-1, 4, 4) relative poses of every consecutive frame pair of a store sequence."""
+    if state not in STATES:
+        raise ValueError(f"state {state!r}: expected one of {STATES}")
+    n = store.num_frames(sequence)
+    size = (cfg.model.image_width, cfg.model.image_height)
+    T = cfg.data.clip_length
+    rel = []
+    hidden = None
+    for start in range(0, n - 1, T - 1):
+        idx = range(start, min(start + T, n))
+        frames = []
+        for p in idx:
+            img = store.image(sequence, p)
+            if (img.shape[1], img.shape[0]) != size:
+                img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+            frames.append(img)
+        x = normalise_frames(torch.from_numpy(np.stack(frames))[None])
+        pred, new_state = model(x, hidden if state == "carry" else None)
+        hidden = new_state
+        rel.append(pred[0].double().numpy())
+    pose6 = np.concatenate(rel)
+    return geometry.pose6_to_matrix(pose6)
+
+
+def evaluate_checkpoint(
+    directory: str | Path,
+    store_uri: str,
+    sequences: list[str] | None,
+    out_dir: str | Path,
+    align: str = "none",
+    state: str = "reset",
+) -> list[CheckpointScore]:
+    """Trajectories of ``sequences`` (default: the run's validation sequences), written under
+    ``out_dir``, with their KITTI metrics."""
+    model, cfg = load_model(directory)
+    store = ClipStore.open(store_uri)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    scores = []
+    for name in sequences or cfg.data.val_sequences:
+        gt = store.poses(name)
+        have_gt = bool(np.isfinite(gt).all())
+        rel = predict_sequence(model, cfg, store, name, state)
+        traj = geometry.compose(rel, gt[0] if have_gt else None)
+        path = out / f"{name}.txt"
+        write_kitti_poses(path, traj)
+        result = metrics.kitti_metrics(gt, traj, align) if have_gt else None
+        scores.append(CheckpointScore(name, len(traj), str(path), result))
+    return scores
