@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
 import shutil
 import tempfile
@@ -93,6 +94,9 @@ class RayContext:
 def train_loop_per_worker(config: dict) -> None:
     """Ray Train's entry: ``config = {"config": <resolved TrainConfig as a dict>, "env": {..}}``."""
     os.environ.update(config.get("env", {}))
+    # Ray Train logs two INFO lines per rank per report ("Reporting training result ...",
+    # "Checkpoint successfully created ..."); metrics.jsonl and the epoch line already say it.
+    logging.getLogger("ray.train").setLevel(logging.WARNING)
     run(config_from_dict(config["config"]), RayContext())
 
 

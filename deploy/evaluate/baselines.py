@@ -1,0 +1,125 @@
+"""Baselines scored beside every model, so that a number means something.
+
+All three give (N-1, 4, 4) relative poses for a store sequence (KITTI camera axes: x right,
+y down, z forward), composed and scored like a model's trajectory:
+
+* ``zero_motion``: the camera never moves.
+* ``constant_velocity``: every pair moves by the same relative pose, the mean pose6 of the
+  *training* sequences' pairs (a model that learned nothing but the average step).
+* ``classical_vo``: monocular geometric VO. Shi-Tomasi corners tracked with pyramidal KLT
+  (forward-backward checked), the essential matrix by RANSAC (``cv2.findEssentialMat``) and
+  ``cv2.recoverPose`` for R and the unit-length t, with the translation scaled to the ground
+  truth's step length per pair, as monocular evaluations do (scale is unobservable from one
+  camera). Where tracking fails (too few inliers) it repeats the previous step.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from core import geometry
+from core.store import ClipStore
+
+BASELINES = ("zero_motion", "constant_velocity", "classical_vo")
+
+
+def zero_motion(n: int) -> np.ndarray:
+    return np.tile(np.eye(4), (max(n - 1, 0), 1, 1))
+
+
+def mean_step(store: ClipStore, sequences: list[str]) -> np.ndarray:
+    """Mean relative pose6 over every pair with poses of ``sequences``."""
+    steps = []
+    for name in sequences:
+        P = store.poses(name)
+        ok = np.isfinite(P).all(axis=(1, 2))
+        good = ok[:-1] & ok[1:]
+        if good.any():
+            rel = np.linalg.inv(P[:-1][good]) @ P[1:][good]
+            steps.append(geometry.matrix_to_pose6(rel))
+    if not steps:
+        return np.zeros(6)
+    return np.concatenate(steps).mean(axis=0)
+
+
+def constant_velocity(n: int, step6: np.ndarray) -> np.ndarray:
+    return np.tile(
+        geometry.pose6_to_matrix(np.asarray(step6, dtype=np.float64)), (max(n - 1, 0), 1, 1)
+    )
+
+
+def _intrinsics(store: ClipStore, name: str, width: int, height: int) -> np.ndarray:
+    m = store.meta(name)
+    if m.fx and m.fy and m.cx is not None and m.cy is not None:
+        sx, sy = width / m.width, height / m.height
+        return np.array([[m.fx * sx, 0, m.cx * sx], [0, m.fy * sy, m.cy * sy], [0, 0, 1.0]])
+    f = 0.8 * width  # no calibration stored: a plausible focal length (~64 deg field of view)
+    return np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
+
+
+def _gray(store: ClipStore, name: str, pos: int) -> np.ndarray:
+    return cv2.cvtColor(store.image(name, pos), cv2.COLOR_RGB2GRAY)
+
+
+def classical_vo(store: ClipStore, name: str, min_inliers: int = 12) -> np.ndarray:
+    """KLT + essential matrix + recoverPose, scaled per pair by the ground truth's step."""
+    n = store.num_frames(name)
+    gt = store.poses(name)
+    prev = _gray(store, name, 0)
+    h, w = prev.shape
+    K = _intrinsics(store, name, w, h)
+    out = np.tile(np.eye(4), (max(n - 1, 0), 1, 1))
+    last = np.eye(4)
+    for i in range(1, n):
+        cur = _gray(store, name, i)
+        rel = _pair(prev, cur, K, min_inliers)
+        if rel is None:
+            rel = last.copy()
+        step = gt[i - 1 : i + 1]
+        if np.isfinite(step).all():
+            true = np.linalg.inv(step[0]) @ step[1]
+            norm = np.linalg.norm(rel[:3, 3])
+            rel[:3, 3] *= np.linalg.norm(true[:3, 3]) / norm if norm > 0 else 0.0
+        out[i - 1] = rel
+        last, prev = rel, cur
+    return out
+
+
+def _pair(prev: np.ndarray, cur: np.ndarray, K: np.ndarray, min_inliers: int) -> np.ndarray | None:
+    """Relative pose (camera i -> i+1 as T_i_{i+1}) with a unit translation, or None."""
+    p0 = cv2.goodFeaturesToTrack(prev, maxCorners=600, qualityLevel=0.01, minDistance=7)
+    if p0 is None or len(p0) < min_inliers:
+        return None
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, cur, p0, None, winSize=(21, 21), maxLevel=3)
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(cur, prev, p1, None, winSize=(21, 21), maxLevel=3)
+    good = (st[:, 0] == 1) & (st2[:, 0] == 1) & (np.linalg.norm(back - p0, axis=2)[:, 0] < 1.0)
+    a, b = p0[good, 0], p1[good, 0]
+    if len(a) < min_inliers or np.median(np.linalg.norm(a - b, axis=1)) < 0.3:
+        return None  # too few tracks, or no parallax to measure (standing still)
+    E, mask = cv2.findEssentialMat(a, b, K, method=cv2.RANSAC, prob=0.999, threshold=1.0)
+    if E is None or E.shape != (3, 3):
+        return None
+    inliers, R, t, _ = cv2.recoverPose(E, a, b, K, mask=mask)
+    if inliers < min_inliers:
+        return None
+    # recoverPose gives x_cur = R x_prev + t: the inverse is camera i+1 in camera i's frame.
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t[:, 0]
+    return np.linalg.inv(T)
+
+
+def baseline_trajectory(kind: str, store: ClipStore, name: str, train_sequences: list[str]):
+    """(N, 4, 4) trajectory of baseline ``kind`` on a sequence, from its first ground-truth pose."""
+    n = store.num_frames(name)
+    if kind == "zero_motion":
+        rel = zero_motion(n)
+    elif kind == "constant_velocity":
+        rel = constant_velocity(n, mean_step(store, train_sequences))
+    elif kind == "classical_vo":
+        rel = classical_vo(store, name)
+    else:
+        raise ValueError(f"baseline {kind!r}: expected one of {BASELINES}")
+    gt = store.poses(name)
+    start = gt[0] if np.isfinite(gt[0]).all() else None
+    return geometry.compose(rel, start)
