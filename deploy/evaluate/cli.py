@@ -20,6 +20,7 @@ examples:
   evaluate poses --gt kitti/poses --est results/ --align sim3      # monocular: scale unknown
   evaluate poses --gt gt.tum --est est.tum --json
   evaluate checkpoint runs/gru/epoch_0089 --store shards/ --sequences 03 04 05 --out eval/
+  evaluate serve runs/gru --db eval.sqlite          # score each new epoch's checkpoint, once
 
 exit codes: 0 ok, 1 bad input (message names the file), 2 usage error, 130 interrupted
 """
@@ -100,6 +101,32 @@ def _run_checkpoint(args) -> int:
     return 0
 
 
+def _add_serve(sub) -> None:
+    p = sub.add_parser(
+        "serve",
+        help="score every checkpoint of a run as it appears",
+        description="Watch RUN_DIR for epoch checkpoints (complete ones: meta.json written) and "
+        "score each exactly once into an SQLite database, even with several services or "
+        "restarts; a checkpoint that does not load is recorded as failed, not retried.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("run_dir", type=Path, help="the run directory (holds epoch_NNNN/)")
+    p.add_argument("--db", type=Path, required=True, help="SQLite database file (created)")
+    p.add_argument("--store", help="store to score on (default: the run's)")
+    p.add_argument("--sequences", nargs="+", help="default: the run's validation sequences")
+    p.add_argument("--interval", type=float, default=10.0, help="seconds between scans")
+    p.add_argument("--once", action="store_true", help="one pass, then exit")
+    p.set_defaults(run=_run_serve)
+
+
+def _run_serve(args) -> int:
+    from deploy.evaluate.service import serve
+
+    serve(args.run_dir, args.db, args.store, args.sequences, args.interval, args.once)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="evaluate",
@@ -110,6 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     _add_poses(sub)
     _add_checkpoint(sub)
+    _add_serve(sub)
     return p
 
 

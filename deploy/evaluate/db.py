@@ -1,0 +1,133 @@
+"""The evaluation database: embedded SQLite, one file, shared by every scorer of a project.
+
+Tables:
+
+* ``checkpoints(run, epoch, sha256, path, status, worker, claimed_at, finished_at, error)``:
+  one row per checkpoint *content* (sha256 of its state.pt, from meta.json). ``status`` is
+  ``claimed`` (a scorer is on it), ``done`` or ``failed`` (it did not load; never retried).
+* ``scores(run, epoch, sha256, sequence, t_rel, r_rel, ate, segments, metrics, time)``: the KITTI
+  numbers of one checkpoint on one sequence (``metrics``: the full JSON incl. by length/speed).
+
+Exactly once: a scorer *claims* a checkpoint with ``INSERT OR IGNORE`` on its primary key; SQLite
+serialises writers, so of two racing scorers one insert wins and the other sees ``rowcount``
+0 and moves on. A claim older than ``lease_s`` (its scorer died) may be taken over. Scores and
+the ``done`` status are written in one transaction.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import sqlite3
+import time
+from pathlib import Path
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS checkpoints (
+    run TEXT NOT NULL, epoch INTEGER NOT NULL, sha256 TEXT NOT NULL, path TEXT NOT NULL,
+    status TEXT NOT NULL CHECK (status IN ('claimed', 'done', 'failed')),
+    worker TEXT, claimed_at REAL, finished_at REAL, error TEXT,
+    PRIMARY KEY (run, epoch, sha256)
+);
+CREATE TABLE IF NOT EXISTS scores (
+    run TEXT NOT NULL, epoch INTEGER NOT NULL, sha256 TEXT NOT NULL, sequence TEXT NOT NULL,
+    t_rel REAL, r_rel REAL, ate REAL, segments INTEGER, metrics TEXT, time REAL,
+    PRIMARY KEY (run, epoch, sha256, sequence)
+);
+"""
+
+
+def worker_id() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+class EvalDB:
+    def __init__(self, path: str | Path, lease_s: float = 3600.0):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.lease_s = lease_s
+        # autocommit off by default in sqlite3; a 30 s busy timeout rides out a racing writer
+        self.con = sqlite3.connect(self.path, timeout=30.0, isolation_level=None)
+        self.con.execute("PRAGMA journal_mode=WAL")
+        self.con.executescript(SCHEMA)
+
+    def close(self) -> None:
+        self.con.close()
+
+    def claim(self, run: str, epoch: int, sha256: str, path: str) -> bool:
+        """True when this scorer now owns the checkpoint (new, or an expired claim)."""
+        now, me = time.time(), worker_id()
+        cur = self.con.execute(
+            "INSERT OR IGNORE INTO checkpoints (run, epoch, sha256, path, status, worker, claimed_at)"
+            " VALUES (?, ?, ?, ?, 'claimed', ?, ?)",
+            (run, epoch, sha256, path, me, now),
+        )
+        if cur.rowcount == 1:
+            return True
+        cur = self.con.execute(
+            "UPDATE checkpoints SET worker = ?, claimed_at = ? WHERE run = ? AND epoch = ? AND "
+            "sha256 = ? AND status = 'claimed' AND claimed_at < ?",
+            (me, now, run, epoch, sha256, now - self.lease_s),
+        )
+        return cur.rowcount == 1
+
+    def record(self, run: str, epoch: int, sha256: str, rows: list[dict]) -> None:
+        """The scores of a claimed checkpoint, and its ``done`` status, in one transaction."""
+        now = time.time()
+        with self.con:
+            self.con.execute("BEGIN IMMEDIATE")
+            for r in rows:
+                self.con.execute(
+                    "INSERT OR REPLACE INTO scores VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    (run, epoch, sha256, r["sequence"], _num(r.get("t_rel")),
+                     _num(r.get("r_rel")), _num(r.get("ate")), r.get("segments"),
+                     json.dumps(r), now),
+                )  # fmt: skip
+            self.con.execute(
+                "UPDATE checkpoints SET status = 'done', finished_at = ? WHERE run = ? AND "
+                "epoch = ? AND sha256 = ?",
+                (now, run, epoch, sha256),
+            )
+
+    def fail(self, run: str, epoch: int, sha256: str, error: str) -> None:
+        self.con.execute(
+            "UPDATE checkpoints SET status = 'failed', finished_at = ?, error = ? WHERE run = ? "
+            "AND epoch = ? AND sha256 = ?",
+            (time.time(), error, run, epoch, sha256),
+        )
+
+    def checkpoints(self, run: str | None = None) -> list[dict]:
+        q = "SELECT run, epoch, sha256, path, status, worker, error FROM checkpoints"
+        args: tuple = ()
+        if run is not None:
+            q, args = q + " WHERE run = ?", (run,)
+        cols = ("run", "epoch", "sha256", "path", "status", "worker", "error")
+        return [
+            dict(zip(cols, row, strict=True))
+            for row in self.con.execute(q + " ORDER BY run, epoch", args)
+        ]
+
+    def scores(self, run: str | None = None) -> list[dict]:
+        q = "SELECT run, epoch, sha256, sequence, t_rel, r_rel, ate, segments, time FROM scores"
+        args: tuple = ()
+        if run is not None:
+            q, args = q + " WHERE run = ?", (run,)
+        cols = ("run", "epoch", "sha256", "sequence", "t_rel", "r_rel", "ate", "segments", "time")
+        return [
+            dict(zip(cols, row, strict=True))
+            for row in self.con.execute(q + " ORDER BY run, epoch, sequence", args)
+        ]
+
+    def best_epoch(self, run: str) -> tuple[int, float] | None:
+        """(epoch, mean t_rel over its sequences) of the run's best scored checkpoint."""
+        row = self.con.execute(
+            "SELECT epoch, AVG(t_rel) AS t FROM scores WHERE run = ? AND t_rel IS NOT NULL "
+            "GROUP BY epoch, sha256 ORDER BY t ASC, epoch ASC LIMIT 1",
+            (run,),
+        ).fetchone()
+        return None if row is None else (int(row[0]), float(row[1]))
+
+
+def _num(v):
+    return None if v is None or v != v else float(v)  # NaN (no segments) -> NULL
