@@ -28,6 +28,14 @@ first, last = rows[0], rows[-1]
 print(f"\ntrain loss {first['train_loss']:.4f} -> {last['train_loss']:.4f}; "
       f"val loss {first['val_loss']:.4f} -> {last['val_loss']:.4f} "
       f"(zero-motion baseline {last['val_zero_motion_loss']:.4f})")
+from deploy.evaluate.db import EvalDB
+db = EvalDB(f"{out}/eval.sqlite")
+print("\nKITTI metric per epoch on the held-out sequence (scored by the eval service while training ran):")
+for r in db.scores("run"):
+    print(f"  epoch {r['epoch']}  {r['sequence']}: t_rel {r['t_rel']:.2f} %  r_rel {r['r_rel']:.2f} deg/100m  ATE {r['ate']:.2f} m")
+best = db.best_epoch("run")
+if best:
+    print(f"  best epoch: {best[0]} (t_rel {best[1]:.2f} %)")
 PY
 
 cat <<EOF
@@ -40,5 +48,7 @@ demo outputs (all under $OUT/):
   $OUT/run/tensorboard/   the same as TensorBoard event files (tensorboard --logdir $OUT/run)
   $OUT/run/epoch_NNNN/    checkpoints through Ray Train (state.pt: model, optimizer, scheduler,
                           RNG, config; meta.json: epoch, sha256, metrics)
+  $OUT/run/eval/          each epoch's trajectory on the held-out sequence (KITTI pose files)
+  $OUT/eval.sqlite        the eval database (evaluate serve $OUT/run --db $OUT/eval.sqlite --once)
   $OUT/train.log          the training log
 EOF

@@ -104,3 +104,22 @@ def test_killed_worker_is_replaced_and_the_run_ends_as_without_failure(
     b = ckpt.load(tmp_path / "faulty" / "epoch_0002")["model"]
     for k in a:
         assert torch.equal(a[k], b[k]), k
+
+
+def test_each_epoch_is_scored_during_training(ray_local, tmp_path):
+    """Ray Train's ValidationConfig runs the eval service on every reported checkpoint."""
+    from factories import make_store
+
+    from deploy.evaluate.db import EvalDB
+    from deploy.evaluate.service import serve
+
+    store = make_store(tmp_path / "store", {"a": 40, "b": 40, "v": 130}, width=72, height=72)
+    db = tmp_path / "eval.sqlite"
+    cfg = tiny_config(store, tmp_path / "run", "scaling.num_workers=2", f'eval.db="{db}"')
+    result = fit(cfg, progress=False, log=lambda s: None)
+    assert result.error is None
+    rows = EvalDB(db).scores("run")
+    assert [(r["epoch"], r["sequence"]) for r in rows] == [(0, "v"), (1, "v")]
+    assert all(r["t_rel"] > 0 for r in rows)
+    # A service started afterwards finds nothing left to score.
+    assert serve(tmp_path / "run", db, once=True, log=lambda s: None).scored == []

@@ -93,6 +93,21 @@ class CheckpointConfig:
 
 
 @dataclass
+class EvalConfig:
+    """Scoring each epoch's checkpoint with the KITTI metric while training runs."""
+
+    db: str = ""
+    """SQLite database of the eval service; empty: no scoring during training (``evaluate
+    serve RUN_DIR`` can still score the run from elsewhere)."""
+    sequences: list[str] = field(default_factory=list)
+    """Sequences to score; empty: ``data.val_sequences``."""
+    cpus: float = 0.0
+    """CPUs Ray reserves for each scoring task (Ray Train's ValidationConfig). 0 shares the
+    training workers' CPUs (a small box whose CPUs training holds); give 1+ (or a GPU node) on a
+    cluster so scoring never waits on or slows the training workers."""
+
+
+@dataclass
 class RuntimeConfig:
     """Speed options for GPUs; off by default (on CPU they cost more than they give)."""
 
@@ -124,6 +139,7 @@ class TrainConfig:
     scaling: ScalingConfig = field(default_factory=ScalingConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
 
 
 def _field_types(cls) -> dict[str, Any]:

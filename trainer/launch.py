@@ -54,6 +54,27 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
             runtime_env={"env_vars": dict(RAY_ENV)},
         )
     s = cfg.scaling
+    validation = None
+    if cfg.eval.db:
+        # The eval service during training: Ray Train runs this on every reported checkpoint,
+        # asynchronously, and merges its metrics (val_t_rel, val_r_rel) into the record.
+        from ray.train import ValidationConfig, ValidationTaskConfig
+
+        from deploy.evaluate.service import validate_checkpoint
+
+        cfg.eval.db = _absolute(cfg.eval.db)
+        validation = ValidationConfig(
+            fn=validate_checkpoint,
+            task_config=ValidationTaskConfig(
+                fn_kwargs={
+                    "run_dir": str(run_dir),
+                    "db": cfg.eval.db,
+                    "store": cfg.data.store,
+                    "sequences": cfg.eval.sequences or cfg.data.val_sequences,
+                }
+            ),
+            ray_remote_kwargs={"num_cpus": cfg.eval.cpus},
+        )
     trainer = TorchTrainer(
         train_fn or train_loop_per_worker,
         # The driver's POSECONVGRU_* variables (fault injection) reach the workers this way:
@@ -73,6 +94,7 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
             failure_config=FailureConfig(max_failures=cfg.checkpoint.max_failures),
             checkpoint_config=CheckpointConfig(num_to_keep=cfg.checkpoint.keep or None),
         ),
+        validation_config=validation,
     )
     log(
         f"trainer: {s.num_workers} Ray Train worker(s) ({'GPU, nccl' if s.use_gpu else 'CPU, gloo'}); "

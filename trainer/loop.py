@@ -62,7 +62,9 @@ class LocalContext:
     def resume_candidate(self) -> Path | None:
         return None
 
-    def report(self, metrics: dict, directory: Path | None, name: str) -> None:
+    def report(
+        self, metrics: dict, directory: Path | None, name: str, validate: bool = False
+    ) -> None:
         if directory is not None:
             final = self.run_dir / name
             if final.exists():
@@ -86,9 +88,15 @@ class RayContext:
         c = self.train.get_checkpoint()
         return Path(c.path) if c is not None else None
 
-    def report(self, metrics: dict, directory: Path | None, name: str) -> None:
+    def report(
+        self, metrics: dict, directory: Path | None, name: str, validate: bool = False
+    ) -> None:
         c = self.train.Checkpoint.from_directory(str(directory)) if directory else None
-        self.train.report(metrics, checkpoint=c, checkpoint_dir_name=name)
+        # validate: the driver's ValidationConfig scores this checkpoint in a Ray task of its
+        # own while training goes on (the eval service during training).
+        self.train.report(
+            metrics, checkpoint=c, checkpoint_dir_name=name, validation=validate and c is not None
+        )
 
 
 def train_loop_per_worker(config: dict) -> None:
@@ -419,7 +427,12 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
                 "config": config_to_dict(cfg),
             }
             ckpt.save(tmp, state, {k: v for k, v in record.items() if k != "kind"})
-        ctx.report({k: v for k, v in record.items() if k != "kind"}, tmp, ckpt.dir_name(epoch))
+        ctx.report(
+            {k: v for k, v in record.items() if k != "kind"},
+            tmp,
+            ckpt.dir_name(epoch),
+            validate=bool(cfg.eval.db),
+        )
         if tmp is not None and tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)  # Ray copied it into place
         val = (

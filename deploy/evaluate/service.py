@@ -73,6 +73,40 @@ def score_once(
     return report
 
 
+def validate_checkpoint(
+    checkpoint, run_dir: str, db: str, store: str, sequences: list[str]
+) -> dict:
+    """Ray Train ``ValidationConfig`` function: score one reported checkpoint into the eval
+    database (claimed like :func:`score_once` does, so a service watching the same run does not
+    score it again) and return its mean KITTI numbers for the run's metrics."""
+    from deploy.evaluate.checkpoint import evaluate_checkpoint
+
+    with checkpoint.as_directory() as d:
+        d = Path(d)
+        meta = ckpt.read_meta(d)
+        epoch, sha, run = int(meta["epoch"]), str(meta["sha256"]), Path(run_dir).name
+        edb = EvalDB(db)
+        try:
+            if not edb.claim(run, epoch, sha, str(Path(run_dir) / d.name)):
+                return {}
+            try:
+                out = Path(run_dir) / "eval" / ckpt.dir_name(epoch)
+                scores = evaluate_checkpoint(d, store, sequences, out)
+            except ckpt.CheckpointError as exc:
+                edb.fail(run, epoch, sha, str(exc))
+                return {}
+            edb.record(run, epoch, sha, [s.as_dict() for s in scores])
+        finally:
+            edb.close()
+    scored = [s.result for s in scores if s.result is not None and s.result.segments]
+    if not scored:
+        return {}
+    return {
+        "val_t_rel": sum(r.t_rel for r in scored) / len(scored),
+        "val_r_rel": sum(r.r_rel for r in scored) / len(scored),
+    }
+
+
 def _run_store(directory: Path) -> str:
     from trainer.config import config_from_dict
 
