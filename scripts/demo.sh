@@ -18,7 +18,7 @@ ingest kitti "$OUT/kitti" --out "$OUT/store"
 
 echo "== 3/3 train (configs/cpu-demo.toml, $EPOCHS epochs, 2 Ray Train workers)"
 python -m trainer.main --config configs/cpu-demo.toml --store "$OUT/store" --run-dir "$OUT/run" \
-  --epochs "$EPOCHS" --workers 2 2>&1 | tee "$OUT/train.log"
+  --epochs "$EPOCHS" --workers 2 --set "eval.db=\"$OUT/eval.sqlite\"" 2>&1 | tee "$OUT/train.log"
 
 python - "$OUT" <<'PY'
 import json, sys

@@ -104,7 +104,10 @@ def train_loop_per_worker(config: dict) -> None:
     os.environ.update(config.get("env", {}))
     # Ray Train logs two INFO lines per rank per report ("Reporting training result ...",
     # "Checkpoint successfully created ..."); metrics.jsonl and the epoch line already say it.
-    logging.getLogger("ray.train").setLevel(logging.WARNING)
+    # Its worker-side loggers are named by module and by file path (Ray 2.61).
+    for name in list(logging.root.manager.loggerDict):
+        if name.startswith("ray.train") or "ray/train" in name:
+            logging.getLogger(name).setLevel(logging.WARNING)
     run(config_from_dict(config["config"]), RayContext())
 
 
