@@ -70,11 +70,11 @@ def _read_kitti(source: PathOrFile, indexed: bool) -> tuple[np.ndarray, np.ndarr
             if not fields:
                 continue
             if len(fields) not in allowed:
-                what = "12 numbers (row-major 3x4 [R|t])" + (
-                    " or 13 (frame, then the 12)" if indexed else ""
+                what = "12 numbers per row (row-major 3x4 [R|t])" + (
+                    " or 13 (frame index, then the 12)" if indexed else ""
                 )
                 raise PoseFileError(
-                    f"{name}:{lineno}: KITTI pose files must have {what} per row, found {len(fields)}"
+                    f"{name}:{lineno}: KITTI pose files must have {what}, found {len(fields)}"
                 )
             try:
                 values = [float(v) for v in fields]
