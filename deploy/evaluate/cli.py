@@ -21,8 +21,10 @@ examples:
   evaluate poses --gt gt.tum --est est.tum --json
   evaluate checkpoint runs/gru/epoch_0089 --store shards/ --sequences 03 04 05 --out eval/
   evaluate serve runs/gru --db eval.sqlite          # score each new epoch's checkpoint, once
+  evaluate nightly --config deploy/nightly/nightly.toml   # exit 3 on a regression
 
-exit codes: 0 ok, 1 bad input (message names the file), 2 usage error, 130 interrupted
+exit codes: 0 ok, 1 bad input (message names the file), 2 usage error, 3 nightly regression,
+130 interrupted
 """
 
 
@@ -127,6 +129,36 @@ def _run_serve(args) -> int:
     return 0
 
 
+def _add_nightly(sub) -> None:
+    p = sub.add_parser(
+        "nightly",
+        help="score the newest checkpoints, compare with earlier nights",
+        description="Score the newest checkpoint of every configured run on the registered eval "
+        "stores, store the night in the eval database, compare each tracked metric with the "
+        "previous night and the best so far, and exit 3 when one regresses by more than the "
+        "threshold (each regression is named: run, store, sequence, metric).",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--config", type=Path, required=True, help="nightly TOML (see deploy/nightly/)")
+    p.set_defaults(run=_run_nightly)
+
+
+def _run_nightly(args) -> int:
+    from deploy.evaluate.nightly import EXIT_REGRESSION, run_nightly
+
+    r = run_nightly(args.config)
+    for row in r.rows:
+        print(
+            f"{row['run']} epoch {row['epoch']} {row['store']}/{row['sequence']}: "
+            f"t_rel {row['t_rel']} %  r_rel {row['r_rel']} deg/100m"
+        )
+    print(f"compared with: {r.compared_with or 'no earlier night'}")
+    for line in r.regressions:
+        print(f"evaluate nightly: regression: {line}", file=sys.stderr)
+    return EXIT_REGRESSION if r.regressions else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="evaluate",
@@ -138,6 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_poses(sub)
     _add_checkpoint(sub)
     _add_serve(sub)
+    _add_nightly(sub)
     return p
 
 

@@ -1,0 +1,202 @@
+"""``evaluate nightly --config nightly.toml``: score the newest checkpoint of each configured
+run on the registered eval stores, compare with earlier nights, fail on a regression.
+
+Config (TOML)::
+
+    db = "/var/lib/poseconvgru/eval.sqlite"      # the eval database (shared with the service)
+    out = "/var/lib/poseconvgru/nightly"         # NIGHT/ folders: trajectories, summary
+    threshold = 0.05                             # relative worsening that counts as regression
+    metrics = ["t_rel", "r_rel"]                 # tracked (lower is better)
+
+    [[runs]]
+    name = "paper"
+    run_dir = "/shared/runs/paper"
+
+    [[stores]]
+    name = "kitti-test"
+    store = "/shared/stores/kitti"
+    sequences = ["03", "04", "05", "06", "07", "10"]
+
+Each night's numbers go into the ``nightly`` table of the database (night, run, epoch, sha256,
+store, sequence, t_rel, r_rel, ate, segments). A tracked metric regresses when it is worse than
+the previous night's value or the best value so far by more than ``threshold`` (relative);
+every regression is named (run, store, sequence, metric, values) and the command exits 3.
+``OUT/NIGHT/summary.json`` and ``summary.md`` hold the night's table.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import tomllib
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+
+from core.errors import PoseConvGRUError
+from deploy.evaluate.db import EvalDB
+from trainer import checkpoint as ckpt
+
+EXIT_REGRESSION = 3
+
+NIGHTLY_SCHEMA = """
+CREATE TABLE IF NOT EXISTS nightly (
+    night TEXT NOT NULL, run TEXT NOT NULL, epoch INTEGER NOT NULL, sha256 TEXT NOT NULL,
+    store TEXT NOT NULL, sequence TEXT NOT NULL, t_rel REAL, r_rel REAL, ate REAL,
+    segments INTEGER, time REAL,
+    PRIMARY KEY (night, run, store, sequence)
+);
+"""
+
+
+class NightlyConfigError(PoseConvGRUError):
+    """The nightly config is missing a field or has one of the wrong kind."""
+
+
+@dataclass
+class NightlyConfig:
+    db: str
+    out: str
+    runs: list[dict]
+    stores: list[dict]
+    threshold: float = 0.05
+    metrics: list[str] = field(default_factory=lambda: ["t_rel", "r_rel"])
+
+    @staticmethod
+    def load(path: str | Path) -> NightlyConfig:
+        try:
+            raw = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise NightlyConfigError(f"{path}: cannot read the nightly config ({exc})") from None
+        for key in ("db", "out", "runs", "stores"):
+            if key not in raw:
+                raise NightlyConfigError(f"{path}: missing '{key}' (see evaluate nightly --help)")
+        for i, r in enumerate(raw["runs"]):
+            if not {"name", "run_dir"} <= set(r):
+                raise NightlyConfigError(f"{path}: runs[{i}] needs name and run_dir")
+        for i, s in enumerate(raw["stores"]):
+            if not {"name", "store"} <= set(s):
+                raise NightlyConfigError(f"{path}: stores[{i}] needs name and store")
+        bad = set(raw.get("metrics", [])) - {"t_rel", "r_rel", "ate"}
+        if bad:
+            raise NightlyConfigError(f"{path}: unknown metrics {sorted(bad)}; t_rel, r_rel, ate")
+        return NightlyConfig(**raw)
+
+
+@dataclass
+class NightResult:
+    night: str
+    rows: list[dict]
+    regressions: list[str]
+    compared_with: str | None
+
+
+def run_nightly(config: str | Path, night: str | None = None, log=print) -> NightResult:
+    """One night: see the module docstring. ``night`` defaults to the current UTC time."""
+    from deploy.evaluate.checkpoint import evaluate_checkpoint
+
+    cfg = NightlyConfig.load(config)
+    # UTC to the microsecond: names sort in time order, and two runs never share one
+    night = night or datetime.now(UTC).strftime("%Y-%m-%dT%H-%M-%S.%fZ")
+    db = EvalDB(cfg.db)
+    db.con.executescript(NIGHTLY_SCHEMA)
+    previous = db.con.execute(
+        "SELECT MAX(night) FROM nightly WHERE night < ?", (night,)
+    ).fetchone()[0]
+    rows, regressions = [], []
+    out_root = Path(cfg.out) / night
+    for run in cfg.runs:
+        found = ckpt.newest_valid(run["run_dir"], log=log)
+        if found is None:
+            raise NightlyConfigError(f"run {run['name']}: no valid checkpoint in {run['run_dir']}")
+        directory, state = found
+        meta = ckpt.read_meta(directory)
+        for st in cfg.stores:
+            out = out_root / run["name"] / st["name"]
+            scores = evaluate_checkpoint(directory, st["store"], st.get("sequences"), out)
+            for s in scores:
+                if s.result is None:
+                    continue
+                r = s.result
+                row = {
+                    "night": night, "run": run["name"], "epoch": int(meta["epoch"]),
+                    "sha256": meta["sha256"], "store": st["name"], "sequence": s.sequence,
+                    "t_rel": _num(r.t_rel), "r_rel": _num(r.r_rel), "ate": _num(r.ate),
+                    "segments": r.segments,
+                }  # fmt: skip
+                regressions += _compare(db, row, previous, cfg)
+                rows.append(row)
+    with db.con:
+        db.con.execute("BEGIN IMMEDIATE")
+        for row in rows:
+            db.con.execute(
+                "INSERT OR REPLACE INTO nightly VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (row["night"], row["run"], row["epoch"], row["sha256"], row["store"],
+                 row["sequence"], row["t_rel"], row["r_rel"], row["ate"], row["segments"],
+                 time.time()),
+            )  # fmt: skip
+    db.close()
+    _write_summary(out_root, night, rows, regressions, previous)
+    return NightResult(night, rows, regressions, previous)
+
+
+def _compare(db: EvalDB, row: dict, previous: str | None, cfg: NightlyConfig) -> list[str]:
+    found = []
+    key = (row["run"], row["store"], row["sequence"])
+    for m in cfg.metrics:
+        value = row[m]
+        if value is None:
+            continue
+        prev = None
+        if previous is not None:
+            got = db.con.execute(
+                f"SELECT {m} FROM nightly WHERE night = ? AND run = ? AND store = ? AND sequence = ?",
+                (previous, *key),
+            ).fetchone()
+            prev = got[0] if got else None
+        best = db.con.execute(
+            f"SELECT MIN({m}) FROM nightly WHERE run = ? AND store = ? AND sequence = ?", key
+        ).fetchone()[0]
+        for label, ref in (("the previous night", prev), ("the best so far", best)):
+            if ref is not None and value > ref * (1 + cfg.threshold) + 1e-12:
+                found.append(
+                    f"run {row['run']} (epoch {row['epoch']}), store {row['store']}, sequence "
+                    f"{row['sequence']}: {m} {value:.4f} is worse than {label} ({ref:.4f}) by "
+                    f"more than {cfg.threshold:.0%}"
+                )
+    return found
+
+
+def _write_summary(out: Path, night, rows, regressions, previous) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(
+        json.dumps(
+            {"night": night, "previous": previous, "rows": rows, "regressions": regressions},
+            indent=1,
+        )
+    )
+    lines = [
+        f"# Nightly evaluation {night}",
+        "",
+        f"Compared with: {previous or 'no earlier night'}",
+        "",
+    ]
+    lines += [
+        "| run | epoch | store | sequence | t_rel % | r_rel deg/100m | ATE m |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['run']} | {r['epoch']} | {r['store']} | {r['sequence']} | {_fmt(r['t_rel'])} | "
+            f"{_fmt(r['r_rel'])} | {_fmt(r['ate'])} |"
+        )
+    lines += ["", "## Regressions", ""] + ([f"- {x}" for x in regressions] or ["none"])
+    (out / "summary.md").write_text("\n".join(lines) + "\n")
+
+
+def _num(v: float) -> float | None:
+    return None if v != v else float(v)
+
+
+def _fmt(v) -> str:
+    return "-" if v is None else f"{v:.3f}"

@@ -1,0 +1,62 @@
+"""``evaluate nightly``: two nights end to end; the second sees the first; a regression fails."""
+
+import torch
+from factories import make_store
+from trainer_setup import tiny_config
+
+from deploy.evaluate.cli import main
+from deploy.evaluate.nightly import EXIT_REGRESSION, run_nightly
+from trainer import checkpoint as ckpt
+from trainer.loop import LocalContext, run
+
+
+def test_two_nights_and_a_regression(tmp_path, capsys):
+    store = make_store(tmp_path / "store", {"a": 40, "b": 40, "v": 130}, width=72, height=72)
+    rundir = tmp_path / "run"
+    run(tiny_config(store, rundir, "epochs=1"), LocalContext(rundir), log=lambda s: None)
+    config = tmp_path / "nightly.toml"
+    config.write_text(
+        f'db = "{tmp_path / "eval.sqlite"}"\nout = "{tmp_path / "nightly"}"\nthreshold = 0.05\n'
+        f'[[runs]]\nname = "tiny"\nrun_dir = "{rundir}"\n'
+        f'[[stores]]\nname = "synthetic"\nstore = "{store}"\nsequences = ["v"]\n'
+    )
+    assert main(["nightly", "--config", str(config)]) == 0
+    assert "no earlier night" in capsys.readouterr().out
+    second = run_nightly(config, log=lambda s: None)
+    assert second.compared_with is not None and not second.regressions  # same checkpoint
+    assert (tmp_path / "nightly" / second.night / "summary.md").is_file()
+    # A worse checkpoint appears: the model now claims 5 m forward per frame.
+    state = ckpt.load(rundir / "epoch_0000")
+    last = sorted(k for k in state["model"] if k.startswith("head.") and k.endswith("bias"))[-1]
+    w = last.replace("bias", "weight")
+    state["model"][w] = torch.zeros_like(state["model"][w])
+    state["model"][last] = torch.tensor([0.0, 0.0, 5.0, 0.0, 0.0, 0.0])
+    state["epoch"] = 1
+    ckpt.save(rundir / "epoch_0001", state)
+    assert main(["nightly", "--config", str(config)]) == EXIT_REGRESSION
+    err = capsys.readouterr().err
+    assert "run tiny (epoch 1)" in err and "sequence v" in err and "t_rel" in err
+    assert "previous night" in err
+
+
+def test_shipped_schedules_are_well_formed():
+    from pathlib import Path
+
+    import yaml
+
+    from deploy.evaluate.nightly import NightlyConfig
+
+    d = Path(__file__).resolve().parents[1] / "deploy" / "nightly"
+    NightlyConfig.load(d / "nightly.toml")
+    service = (d / "poseconvgru-nightly.service").read_text()
+    assert "ExecStart=" in service and "evaluate nightly --config" in service
+    assert "OnCalendar=" in (d / "poseconvgru-nightly.timer").read_text()
+    (line,) = [x for x in (d / "crontab").read_text().splitlines() if x and not x.startswith("#")]
+    assert len(line.split()[:5]) == 5 and "evaluate nightly --config" in line
+    docs = list(yaml.safe_load_all((d / "k8s-cronjob.yaml").read_text()))
+    kinds = [x["kind"] for x in docs]
+    assert "CronJob" in kinds and "ConfigMap" in kinds
+    rayjob = yaml.safe_load(
+        next(x for x in docs if x["kind"] == "ConfigMap")["data"]["rayjob.yaml"]
+    )
+    assert rayjob["kind"] == "RayJob" and "evaluate nightly" in rayjob["spec"]["entrypoint"]
