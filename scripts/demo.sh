@@ -38,6 +38,9 @@ if best:
     print(f"  best epoch: {best[0]} (t_rel {best[1]:.2f} %)")
 PY
 
+echo "== report (metrics per epoch, baselines, trajectories, errors, loss curves)"
+evaluate report "$OUT/run" --db "$OUT/eval.sqlite"
+
 cat <<EOF
 
 demo outputs (all under $OUT/):
@@ -50,5 +53,6 @@ demo outputs (all under $OUT/):
                           RNG, config; meta.json: epoch, sha256, metrics)
   $OUT/run/eval/          each epoch's trajectory on the held-out sequence (KITTI pose files)
   $OUT/eval.sqlite        the eval database (evaluate serve $OUT/run --db $OUT/eval.sqlite --once)
+  $OUT/run/report/report.html  the run's report (open it in a browser; PNG figures beside it)
   $OUT/train.log          the training log
 EOF

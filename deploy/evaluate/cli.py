@@ -22,6 +22,7 @@ examples:
   evaluate checkpoint runs/gru/epoch_0089 --store shards/ --sequences 03 04 05 --out eval/
   evaluate serve runs/gru --db eval.sqlite          # score each new epoch's checkpoint, once
   evaluate nightly --config deploy/nightly/nightly.toml   # exit 3 on a regression
+  evaluate report runs/gru --db eval.sqlite               # runs/gru/report/report.html
 
 exit codes: 0 ok, 1 bad input (message names the file), 2 usage error, 3 nightly regression,
 130 interrupted
@@ -159,6 +160,33 @@ def _run_nightly(args) -> int:
     return EXIT_REGRESSION if r.regressions else 0
 
 
+def _add_report(sub) -> None:
+    p = sub.add_parser(
+        "report",
+        help="static HTML report of a run, with figures",
+        description="Write RUN_DIR/report/report.html: the KITTI metrics per epoch and sequence "
+        "from the eval database (best epoch marked), the baselines on the same sequences, "
+        "trajectories (x-z) against ground truth and baselines, errors vs path length and "
+        "speed, and the loss curves, as PNGs beside the page.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("run_dir", type=Path)
+    p.add_argument("--db", type=Path, required=True, help="the eval database")
+    p.add_argument("--store", help="default: the run's")
+    p.add_argument("--sequences", nargs="+", help="default: the scored ones")
+    p.add_argument("--out", type=Path, help="default: RUN_DIR/report")
+    p.set_defaults(run=_run_report)
+
+
+def _run_report(args) -> int:
+    from deploy.evaluate.report import write_report
+
+    path = write_report(args.run_dir, args.db, args.store, args.sequences, args.out)
+    print(f"wrote {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="evaluate",
@@ -171,6 +199,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_checkpoint(sub)
     _add_serve(sub)
     _add_nightly(sub)
+    _add_report(sub)
     return p
 
 

@@ -1,0 +1,200 @@
+"""``evaluate report RUN_DIR``: a static HTML page of a run, with the paper's figures as PNG.
+
+``OUT/report.html`` (no server needed; open the file) holds:
+
+* the KITTI metrics per epoch and sequence from the eval database, the best epoch marked;
+* the same metrics for the baselines (zero motion, constant velocity, classical mono VO) on the
+  same sequences, so a number means something;
+* per sequence: the trajectory in the x-z plane (ground truth, the best epoch, the baselines),
+  translation and rotation error vs path length, and vs speed;
+* the training and validation loss curves (from metrics.jsonl).
+"""
+
+from __future__ import annotations
+
+import html
+import json
+from pathlib import Path
+
+import numpy as np
+
+from core import metrics
+from core.store import ClipStore
+from core.trajectory_io import read_kitti_poses
+from deploy.evaluate.baselines import BASELINES, baseline_trajectory
+from deploy.evaluate.db import EvalDB
+from trainer import checkpoint as ckpt
+from trainer.config import config_from_dict
+
+COLOURS = {"ground truth": "black", "model": "tab:red", "zero_motion": "tab:gray",
+           "constant_velocity": "tab:blue", "classical_vo": "tab:green"}  # fmt: skip
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only, no display
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def write_report(
+    run_dir: str | Path,
+    db_path: str | Path,
+    store: str | None = None,
+    sequences: list[str] | None = None,
+    out: str | Path | None = None,
+) -> Path:
+    """Write OUT/report.html (default RUN_DIR/report/) and its PNGs; returns the HTML path."""
+    run_dir = Path(run_dir)
+    out = Path(out or run_dir / "report")
+    out.mkdir(parents=True, exist_ok=True)
+    run = run_dir.name
+    db = EvalDB(db_path)
+    rows = db.scores(run)
+    best = db.best_epoch(run)
+    db.close()
+    newest = ckpt.newest_valid(run_dir, log=lambda s: None)
+    if newest is None:
+        raise ckpt.CheckpointError(f"{run_dir}: no valid checkpoint to report on")
+    cfg = config_from_dict(newest[1]["config"])
+    store_uri = store or cfg.data.store
+    seqs = sequences or sorted({r["sequence"] for r in rows}) or cfg.data.val_sequences
+    st = ClipStore.open(store_uri)
+    figures: dict[str, list[str]] = {}
+    baseline_rows = []
+    for name in seqs:
+        gt = st.poses(name)
+        if not np.isfinite(gt).all():
+            continue
+        trajs = {"ground truth": gt}
+        if best is not None:
+            p = run_dir / "eval" / ckpt.dir_name(best[0]) / f"{name}.txt"
+            if p.is_file():
+                trajs["model"] = read_kitti_poses(p)
+        results = {}
+        for kind in BASELINES:
+            trajs[kind] = baseline_trajectory(kind, st, name, cfg.data.train_sequences)
+            results[kind] = metrics.kitti_metrics(gt, trajs[kind])
+            baseline_rows.append((kind, name, results[kind]))
+        if "model" in trajs:
+            results["model"] = metrics.kitti_metrics(gt, trajs["model"])
+        figures[name] = [
+            _trajectory_png(out / f"trajectory_{name}.png", name, trajs),
+            _errors_png(out / f"errors_{name}.png", name, results),
+        ]
+    curves = _loss_png(out / "loss.png", run_dir / "metrics.jsonl")
+    page = _html(run, rows, best, baseline_rows, figures, curves)
+    path = out / "report.html"
+    path.write_text(page, encoding="utf-8")
+    return path
+
+
+def _trajectory_png(path: Path, name: str, trajs: dict[str, np.ndarray]) -> str:
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 6))
+    for label, T in trajs.items():
+        ax.plot(T[:, 0, 3], T[:, 2, 3], label=label.replace("_", " "), color=COLOURS[label],
+                lw=2 if label in ("ground truth", "model") else 1)  # fmt: skip
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("z (m)")
+    ax.set_title(f"sequence {name}: trajectory (x-z)")
+    ax.axis("equal")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path.name
+
+
+def _errors_png(path: Path, name: str, results: dict[str, metrics.KittiResult]) -> str:
+    plt = _plt()
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7))
+    for label, r in results.items():
+        for col, (table, xlabel) in enumerate(
+            ((r.by_length, "path length (m)"), (r.by_speed, "speed (m/s)"))
+        ):
+            if not table:
+                continue
+            xs = sorted(table)
+            axes[0, col].plot(xs, [table[x][0] for x in xs], "o-", label=label.replace("_", " "), color=COLOURS[label])  # fmt: skip
+            axes[1, col].plot(xs, [table[x][1] for x in xs], "o-", label=label.replace("_", " "), color=COLOURS[label])  # fmt: skip
+            axes[1, col].set_xlabel(xlabel)
+    axes[0, 0].set_ylabel("translation error (%)")
+    axes[1, 0].set_ylabel("rotation error (deg/100 m)")
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(f"sequence {name}: errors vs path length and vs speed")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return path.name
+
+
+def _loss_png(path: Path, metrics_path: Path) -> str | None:
+    if not metrics_path.is_file():
+        return None
+    epochs = {}
+    for line in metrics_path.read_text().splitlines():
+        r = json.loads(line)
+        if r.get("kind") == "epoch":
+            epochs[r["epoch"]] = r  # a resumed run rewrites an epoch: the last one counts
+    if not epochs:
+        return None
+    plt = _plt()
+    xs = sorted(epochs)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for key, label in (("train_loss", "train"), ("val_loss", "validation"), ("val_zero_motion_loss", "zero motion (validation)")):  # fmt: skip
+        ys = [epochs[x].get(key) for x in xs]
+        if any(y is not None for y in ys):
+            ax.plot(xs, ys, "o-", label=label)
+    ax.set_yscale("log")
+    ax.set_xlabel("epoch")
+    ax.set_ylabel("loss")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path.name
+
+
+def _cell(v) -> str:
+    return "-" if v is None or v != v else f"{v:.3f}"
+
+
+def _html(run, rows, best, baseline_rows, figures, curves) -> str:
+    e = html.escape
+    out = [
+        "<!doctype html><html><head><meta charset='utf-8'>",
+        f"<title>PoseConvGRU run {e(run)}</title>",
+        "<style>body{font-family:sans-serif;margin:2em;max-width:1100px}table{border-collapse:"
+        "collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}"
+        "tr.best{background:#e6f4e6;font-weight:bold}img{max-width:100%;margin:0.5em 0}</style>",
+        f"</head><body><h1>Run {e(run)}</h1>",
+    ]
+    out.append(
+        f"<p>Best epoch by mean t_rel: <b>{best[0]}</b> ({best[1]:.3f} %).</p>" if best else "<p>No scored epoch yet.</p>"
+    )  # fmt: skip
+    out.append("<h2>KITTI metrics per epoch</h2><table><tr><th>epoch</th><th>sequence</th>"
+               "<th>t_rel %</th><th>r_rel deg/100m</th><th>ATE m</th><th>segments</th></tr>")  # fmt: skip
+    for r in rows:
+        cls = " class='best'" if best and r["epoch"] == best[0] else ""
+        out.append(
+            f"<tr{cls}><td>{r['epoch']}</td><td>{e(r['sequence'])}</td><td>{_cell(r['t_rel'])}</td>"
+            f"<td>{_cell(r['r_rel'])}</td><td>{_cell(r['ate'])}</td><td>{r['segments']}</td></tr>"
+        )
+    out.append("</table><h2>Baselines (same metric, same sequences)</h2><table><tr><th>baseline"
+               "</th><th>sequence</th><th>t_rel %</th><th>r_rel deg/100m</th><th>ATE m</th></tr>")  # fmt: skip
+    for kind, name, r in baseline_rows:
+        out.append(
+            f"<tr><td>{e(kind.replace('_', ' '))}</td><td>{e(name)}</td><td>{_cell(r.t_rel)}</td>"
+            f"<td>{_cell(r.r_rel)}</td><td>{_cell(r.ate)}</td></tr>"
+        )
+    out.append("</table>")
+    for name, pngs in figures.items():
+        out.append(f"<h2>Sequence {e(name)}</h2>")
+        out += [f"<img src='{e(p)}' alt='{e(p)}'>" for p in pngs]
+    if curves:
+        out.append(f"<h2>Loss</h2><img src='{e(curves)}' alt='loss curves'>")
+    out.append("</body></html>")
+    return "\n".join(out)
