@@ -21,7 +21,9 @@ Each night's numbers go into the ``nightly`` table of the database (night, run, 
 store, sequence, t_rel, r_rel, ate, segments). A tracked metric regresses when it is worse than
 the previous night's value or the best value so far by more than ``threshold`` (relative);
 every regression is named (run, store, sequence, metric, values) and the command exits 3.
-``OUT/NIGHT/summary.json`` and ``summary.md`` hold the night's table.
+``OUT/NIGHT/summary.json`` and ``summary.md`` hold the night's table, and
+``OUT/NIGHT/RUN/report/report.html`` each run's report (``evaluate report``: metrics per epoch,
+the baselines, the figures) on the first registered store.
 """
 
 from __future__ import annotations
@@ -137,6 +139,12 @@ def run_nightly(config: str | Path, night: str | None = None, log=print) -> Nigh
             )  # fmt: skip
     db.close()
     _write_summary(out_root, night, rows, regressions, previous)
+    # Each run's report (metrics per epoch, baselines, figures) beside the night's summary.
+    from deploy.evaluate.report import write_report
+
+    for run in cfg.runs:
+        st = cfg.stores[0]
+        write_report(run["run_dir"], cfg.db, st["store"], st.get("sequences"), out_root / run["name"] / "report")  # fmt: skip
     return NightResult(night, rows, regressions, previous)
 
 
