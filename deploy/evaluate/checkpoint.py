@@ -84,16 +84,16 @@ def predict_sequence(
 
 def evaluate_checkpoint(
     directory: str | Path,
-    store_uri: str,
+    store_uri: str | None,
     sequences: list[str] | None,
     out_dir: str | Path,
     align: str = "none",
     state: str = "reset",
 ) -> list[CheckpointScore]:
-    """Trajectories of ``sequences`` (default: the run's validation sequences), written under
-    ``out_dir``, with their KITTI metrics."""
+    """Trajectories of ``sequences`` (default: the run's validation sequences) from the store
+    at ``store_uri`` (None: the run's own), written under ``out_dir``, with their KITTI metrics."""
     model, cfg = load_model(directory)
-    store = ClipStore.open(store_uri)
+    store = ClipStore.open(store_uri or cfg.data.store)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     scores = []

@@ -80,8 +80,8 @@ class EvalDB:
             for r in rows:
                 self.con.execute(
                     "INSERT OR REPLACE INTO scores VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                    (run, epoch, sha256, r["sequence"], _num(r.get("t_rel")),
-                     _num(r.get("r_rel")), _num(r.get("ate")), r.get("segments"),
+                    (run, epoch, sha256, r["sequence"], finite_or_none(r.get("t_rel")),
+                     finite_or_none(r.get("r_rel")), finite_or_none(r.get("ate")), r.get("segments"),
                      json.dumps(r), now),
                 )  # fmt: skip
             self.con.execute(
@@ -129,5 +129,6 @@ class EvalDB:
         return None if row is None else (int(row[0]), float(row[1]))
 
 
-def _num(v):
-    return None if v is None or v != v else float(v)  # NaN (no segments) -> NULL
+def finite_or_none(v) -> float | None:
+    """A metric as SQLite stores it: NaN (a sequence too short for any segment) -> NULL."""
+    return None if v is None or v != v else float(v)

@@ -36,7 +36,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from core.errors import PoseConvGRUError
-from deploy.evaluate.db import EvalDB
+from deploy.evaluate.db import EvalDB, finite_or_none
 from trainer import checkpoint as ckpt
 
 EXIT_REGRESSION = 3
@@ -123,7 +123,7 @@ def run_nightly(config: str | Path, night: str | None = None, log=print) -> Nigh
                 row = {
                     "night": night, "run": run["name"], "epoch": int(meta["epoch"]),
                     "sha256": meta["sha256"], "store": st["name"], "sequence": s.sequence,
-                    "t_rel": _num(r.t_rel), "r_rel": _num(r.r_rel), "ate": _num(r.ate),
+                    "t_rel": finite_or_none(r.t_rel), "r_rel": finite_or_none(r.r_rel), "ate": finite_or_none(r.ate),
                     "segments": r.segments,
                 }  # fmt: skip
                 regressions += _compare(db, row, previous, cfg)
@@ -200,10 +200,6 @@ def _write_summary(out: Path, night, rows, regressions, previous) -> None:
         )
     lines += ["", "## Regressions", ""] + ([f"- {x}" for x in regressions] or ["none"])
     (out / "summary.md").write_text("\n".join(lines) + "\n")
-
-
-def _num(v: float) -> float | None:
-    return None if v != v else float(v)
 
 
 def _fmt(v) -> str:

@@ -27,6 +27,34 @@ class ServeReport:
     best: tuple[int, float] | None = None
 
 
+def score_checkpoint(
+    db: EvalDB,
+    run: str,
+    directory: Path,
+    listed_as: Path,
+    store: str | None,
+    sequences: list[str] | None,
+    out: Path,
+) -> tuple[int, str, list | str | None]:
+    """Claim, score and record one complete checkpoint: ``(epoch, status, detail)`` with status
+    ``"skipped"`` (another scorer has it), ``"failed"`` (detail: why it did not load) or
+    ``"done"`` (detail: the per-sequence scores). ``listed_as``: its path in the run directory,
+    as the database records it; ``store`` None uses the run's."""
+    from deploy.evaluate.checkpoint import evaluate_checkpoint
+
+    meta = ckpt.read_meta(directory)
+    epoch, sha = int(meta["epoch"]), str(meta["sha256"])
+    if not db.claim(run, epoch, sha, str(listed_as)):
+        return epoch, "skipped", None
+    try:
+        scores = evaluate_checkpoint(directory, store, sequences, out)
+    except ckpt.CheckpointError as exc:
+        db.fail(run, epoch, sha, str(exc))
+        return epoch, "failed", str(exc)
+    db.record(run, epoch, sha, [s.as_dict() for s in scores])
+    return epoch, "done", scores
+
+
 def score_once(
     run_dir: str | Path,
     db: EvalDB,
@@ -36,35 +64,27 @@ def score_once(
     log=print,
 ) -> ServeReport:
     """One pass over the run's complete checkpoints."""
-    from deploy.evaluate.checkpoint import evaluate_checkpoint
-
     run_dir = Path(run_dir)
     run = run_dir.name
     report = ServeReport()
     for d in reversed(ckpt.listed(run_dir)):  # oldest first
         try:
-            meta = ckpt.read_meta(d)
+            ckpt.read_meta(d)
         except ckpt.CheckpointError:
             continue  # still being written (no meta.json yet) or not ours
-        epoch, sha = int(meta["epoch"]), str(meta["sha256"])
-        if not db.claim(run, epoch, sha, str(d)):
+        out = Path(out_root or run_dir / "eval") / d.name
+        epoch, status, detail = score_checkpoint(db, run, d, d, store, sequences, out)
+        if status == "skipped":
             report.skipped += 1
-            continue
-        try:
-            state_store = store or _run_store(d)
-            out = Path(out_root or run_dir / "eval") / d.name
-            scores = evaluate_checkpoint(d, state_store, sequences, out)
-        except ckpt.CheckpointError as exc:
-            db.fail(run, epoch, sha, str(exc))
+        elif status == "failed":
             report.failed.append(epoch)
-            log(f"evaluate serve: {run} epoch {epoch}: failed: {exc}")
-            continue
-        db.record(run, epoch, sha, [s.as_dict() for s in scores])
-        report.scored.append(epoch)
-        line = ", ".join(
-            f"{s.sequence} t_rel {s.result.t_rel:.2f} %" for s in scores if s.result is not None
-        )
-        log(f"evaluate serve: {run} epoch {epoch}: {line or 'no sequence with ground truth'}")
+            log(f"evaluate serve: {run} epoch {epoch}: failed: {detail}")
+        else:
+            report.scored.append(epoch)
+            line = ", ".join(
+                f"{s.sequence} t_rel {s.result.t_rel:.2f} %" for s in detail if s.result is not None
+            )
+            log(f"evaluate serve: {run} epoch {epoch}: {line or 'no sequence with ground truth'}")
     report.best = db.best_epoch(run)
     if report.scored and report.best:
         log(
@@ -79,25 +99,18 @@ def validate_checkpoint(
     """Ray Train ``ValidationConfig`` function: score one reported checkpoint into the eval
     database (claimed like :func:`score_once` does, so a service watching the same run does not
     score it again) and return its mean KITTI numbers for the run's metrics."""
-    from deploy.evaluate.checkpoint import evaluate_checkpoint
-
+    run_dir = Path(run_dir)
     with checkpoint.as_directory() as d:
         d = Path(d)
-        meta = ckpt.read_meta(d)
-        epoch, sha, run = int(meta["epoch"]), str(meta["sha256"]), Path(run_dir).name
         edb = EvalDB(db)
         try:
-            if not edb.claim(run, epoch, sha, str(Path(run_dir) / d.name)):
-                return {}
-            try:
-                out = Path(run_dir) / "eval" / ckpt.dir_name(epoch)
-                scores = evaluate_checkpoint(d, store, sequences, out)
-            except ckpt.CheckpointError as exc:
-                edb.fail(run, epoch, sha, str(exc))
-                return {}
-            edb.record(run, epoch, sha, [s.as_dict() for s in scores])
+            _, status, scores = score_checkpoint(
+                edb, run_dir.name, d, run_dir / d.name, store, sequences, run_dir / "eval" / d.name
+            )
         finally:
             edb.close()
+    if status != "done":
+        return {}
     scored = [s.result for s in scores if s.result is not None and s.result.segments]
     if not scored:
         return {}
@@ -105,12 +118,6 @@ def validate_checkpoint(
         "val_t_rel": sum(r.t_rel for r in scored) / len(scored),
         "val_r_rel": sum(r.r_rel for r in scored) / len(scored),
     }
-
-
-def _run_store(directory: Path) -> str:
-    from trainer.config import config_from_dict
-
-    return config_from_dict(ckpt.load(directory)["config"]).data.store
 
 
 def serve(
