@@ -169,11 +169,15 @@ class ClipDataset(Dataset):
         }
 
     def _image(self, name: str, pos: int) -> np.ndarray:
-        img = self.store.image(name, pos)
-        size = self.spec.image_size
-        if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
-            img = cv2.resize(img, tuple(size), interpolation=cv2.INTER_AREA)
-        return img
+        return resize_frame(self.store.image(name, pos), self.spec.image_size)
+
+
+def resize_frame(img: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
+    """``img`` (H, W, 3) at ``size`` = (width, height) pixels (None: as it is), by area
+    interpolation: the one resize rule of training, evaluation and deployed inference."""
+    if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
+        img = cv2.resize(img, tuple(size), interpolation=cv2.INTER_AREA)
+    return img
 
 
 class ClipSampler(Sampler[int]):

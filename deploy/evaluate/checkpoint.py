@@ -18,7 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
@@ -26,6 +25,7 @@ from core import geometry, metrics
 from core.loss import normalise_frames
 from core.model import build_model
 from core.store import ClipStore
+from core.store.clips import resize_frame
 from core.trajectory_io import write_kitti_poses
 from trainer import checkpoint as ckpt
 from trainer.config import TrainConfig, config_from_dict
@@ -68,12 +68,7 @@ def predict_sequence(
     hidden = None
     for start in range(0, n - 1, T - 1):
         idx = range(start, min(start + T, n))
-        frames = []
-        for p in idx:
-            img = store.image(sequence, p)
-            if (img.shape[1], img.shape[0]) != size:
-                img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
-            frames.append(img)
+        frames = [resize_frame(store.image(sequence, p), size) for p in idx]
         x = normalise_frames(torch.from_numpy(np.stack(frames))[None])
         pred, new_state = model(x, hidden if state == "carry" else None)
         hidden = new_state

@@ -152,7 +152,9 @@ class CameraLog:
 class FramePayload:
     """One frame from :func:`read_frames`. ``rgb``: (H, W, 3) uint8 or None when it failed to
     decode (then ``error`` says why, naming topic and log time). ``encoded``/``encoded_format``:
-    the original compressed bytes and "jpeg"/"png" for a CompressedImage, else None."""
+    the original compressed bytes and "jpeg"/"png" for a CompressedImage, else None.
+    ``message``: the message's serialized bytes as logged (None when its chunk is unreadable), so
+    a tool can copy the camera topic into another log unchanged."""
 
     index: int
     stamp_ns: int
@@ -160,6 +162,7 @@ class FramePayload:
     encoded: bytes | None
     encoded_format: str | None
     error: str | None
+    message: bytes | None = None
 
 
 # ------------------------------------------------------------------------------------------------
@@ -566,11 +569,12 @@ def read_frames(
                     None,
                     None,
                     f"{where}: message does not parse ({type(exc).__name__}: {exc})",
+                    msg.data,
                 )
                 continue
             try:
                 pixels, encoded, fmt = decode_image(schema.name, obj, rgb)
             except PixelDecodeError as exc:
-                yield FramePayload(i, stamp, None, None, None, f"{where}: {exc}")
+                yield FramePayload(i, stamp, None, None, None, f"{where}: {exc}", msg.data)
                 continue
-            yield FramePayload(i, stamp, pixels, encoded, fmt, None)
+            yield FramePayload(i, stamp, pixels, encoded, fmt, None, msg.data)

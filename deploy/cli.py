@@ -1,0 +1,166 @@
+"""The ``deploy`` command: ``export`` (checkpoint -> model package) and ``infer`` (model over a log).
+
+One parser per subcommand, each calling one library function (``deploy.export.export_model``,
+``deploy.infer.infer``). Exit codes: 0 success, 1 a known error (bad input; the message names
+the file), 2 a usage error, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from core.errors import PoseConvGRUError
+
+EPILOG = """\
+examples:
+  deploy export runs/gru/epoch_0089 --format onnx --out models/gru-onnx
+  deploy export runs/gru/epoch_0089 --format torchscript --out models/gru-ts
+  deploy infer models/gru-onnx drive.mcap --out vo/ --mcap-out      # open vo/drive.mcap in Foxglove
+  deploy infer models/gru-onnx kitti/sequences/05 --out vo/          # vo/05.txt, vo/05.tum + metrics
+  deploy infer models/gru-ts shards/ --sequence 05 --out vo/ --state carry
+  deploy infer runs/gru/epoch_0089 drive.mcap --out vo/               # a checkpoint runs eagerly
+
+exit codes: 0 ok, 1 bad input (message names the file), 2 usage error, 130 interrupted
+"""
+
+
+def _add_export(sub) -> None:
+    p = sub.add_parser(
+        "export",
+        help="package a checkpoint as TorchScript or ONNX",
+        description="Write a self-contained model package: the network as one frame-pair step "
+        "with the ConvGRU state as explicit inputs/outputs, and model.json (input size, "
+        "normalisation, state shapes, config, version, sha256). The exported network is checked "
+        "against PyTorch before the package is written.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("checkpoint", type=Path, help="checkpoint directory (RUN_DIR/epoch_NNNN)")
+    p.add_argument("--format", choices=["torchscript", "onnx"], required=True)
+    p.add_argument("--out", type=Path, required=True, help="package directory to create")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    p.set_defaults(run=_run_export)
+
+
+def _run_export(args) -> int:
+    from deploy.export import export_model
+    from deploy.package import read_package
+
+    path = export_model(args.checkpoint, args.format, args.out, args.overwrite)
+    m = read_package(path).manifest
+    w, h = m["input"]["width"], m["input"]["height"]
+    print(
+        f"wrote {path}/ ({m['runtime']}, {m['bytes'] / 1e6:.1f} MB, {w}x{h} input, "
+        f"{len(m['state'])} state tensor(s), version {m['model_version']})"
+    )
+    return 0
+
+
+def _add_infer(sub) -> None:
+    p = sub.add_parser(
+        "infer",
+        help="run a model over a KITTI sequence, an MCAP log or a store sequence",
+        description="Stream the frames of SOURCE through the model, carrying the ConvGRU state "
+        "(reset every training-clip length by default), compose the trajectory and write it as "
+        "KITTI and TUM files, optionally as an MCAP for Foxglove (--mcap-out: camera topic, "
+        "/vo/pose, /tf, /vo/path). Undecodable frames are reported and skipped. When the "
+        "source has ground truth, the KITTI metrics are printed.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("model", type=Path, help="package from `deploy export`, or RUN_DIR/epoch_NNNN")
+    p.add_argument("source", help="KITTI sequence folder, *.mcap log, or clip store (path or URI)")
+    p.add_argument("--out", type=Path, required=True, help="folder for the outputs")
+    p.add_argument("--sequence", help="store or KITTI root: the sequence to run on")
+    p.add_argument("--camera-topic", help="MCAP: the image topic (default: the only one)")
+    p.add_argument("--pose-topic", help="MCAP: ground-truth pose topic (default: the only one)")
+    p.add_argument(
+        "--state",
+        choices=["reset", "carry"],
+        default="reset",
+        help="reset: zero the state every --reset-every pairs (default: the training clip's "
+        "pairs, as training and `evaluate checkpoint` do); carry: never reset",
+    )
+    p.add_argument(
+        "--reset-every", type=int, help="pairs between state resets (with --state reset)"
+    )
+    p.add_argument("--mcap-out", action="store_true", help="also write OUT/NAME.mcap for Foxglove")
+    p.add_argument(
+        "--path-every", type=int, default=10, help="frames between /vo/path messages (default 10)"
+    )
+    p.add_argument("--threads", type=int, help="ONNX Runtime intra-op threads (default: all cores)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=_run_infer)
+
+
+def _run_infer(args) -> int:
+    from deploy.infer import infer
+
+    if args.state == "carry" and args.reset_every:
+        print(
+            "deploy infer: error: --reset-every goes with --state reset, not carry", file=sys.stderr
+        )
+        return 2
+    reset = 0 if args.state == "carry" else args.reset_every
+    r = infer(
+        args.model,
+        args.source,
+        args.out,
+        sequence=args.sequence,
+        camera_topic=args.camera_topic,
+        pose_topic=args.pose_topic,
+        reset_every=reset,
+        mcap_out=args.mcap_out,
+        path_every=args.path_every,
+        threads=args.threads,
+        progress=not args.quiet,
+    )
+    print(
+        f"{r.sequence}: {r.estimated} of {r.frames} frames estimated ({len(r.skipped)} skipped) "
+        f"in {r.seconds:.1f} s, {r.fps:.1f} frames/s"
+    )
+    for note in r.notes:
+        print(f"note: {note}")
+    if r.metrics is not None:
+        m = r.metrics
+        if m.segments:
+            print(
+                f"{r.sequence}: t_rel {m.t_rel:.2f} %  r_rel {m.r_rel:.2f} deg/100m  "
+                f"ATE {m.ate:.2f} m  ({m.segments} segments, KITTI metric, no alignment)"
+            )
+        else:
+            print(f"{r.sequence}: ATE {m.ate:.2f} m (too short for KITTI's 100-800 m segments)")
+    for kind, path in r.outputs.items():
+        print(f"  {kind:8s} {path}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="deploy",
+        description="Deploy a trained PoseConvGRU: export it, run it on camera logs.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    _add_export(sub)
+    _add_infer(sub)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except PoseConvGRUError as exc:
+        print(f"deploy {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"deploy {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

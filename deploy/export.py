@@ -1,0 +1,155 @@
+"""``deploy export``: a training checkpoint -> a self-contained model package (TorchScript or ONNX).
+
+Both formats hold :class:`deploy.streaming.StepModule`: one frame pair per call, the ConvGRU
+state as explicit inputs and outputs (ONNX names ``prev``, ``cur``, ``h0``.. -> ``pose``,
+``h0_out``..), uint8 frames in, normalisation inside. Shapes are static (batch 1, the training
+size): a package serves one camera stream at the size it was trained for. After writing, the
+exported network is run once against eager PyTorch on a random pair and refused when the two
+differ by more than ``tolerance`` (the tests check 1e-4 on random and synthetic-world frames).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from deploy.package import RUNTIMES, PackageError, write_package
+from deploy.streaming import StepModule
+from trainer import checkpoint as ckpt
+from trainer.config import config_from_dict, config_to_dict
+
+ONNX_OPSET = 18
+TOLERANCE = 1e-4
+
+
+def _names(n_state: int) -> tuple[list[str], list[str]]:
+    ins = ["prev", "cur", *(f"h{i}" for i in range(n_state))]
+    outs = ["pose", *(f"h{i}_out" for i in range(n_state))]
+    return ins, outs
+
+
+def _example(step: StepModule, height: int, width: int, seed: int = 0) -> tuple[torch.Tensor, ...]:
+    g = torch.Generator().manual_seed(seed)
+    frames = torch.randint(0, 256, (2, 1, height, width, 3), dtype=torch.uint8, generator=g)
+    state = [torch.randn(s, generator=g) * 0.1 for s in step.state_shapes]
+    return (frames[0], frames[1], *state)
+
+
+def _write_torchscript(step: StepModule, example, path: Path) -> None:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # TorchScript's deprecation notice; the format still loads
+        traced = torch.jit.trace(step, example, check_trace=False)
+        torch.jit.save(traced, str(path))
+
+
+def _write_onnx(step: StepModule, example, path: Path) -> None:
+    ins, outs = _names(len(example) - 2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            step,
+            example,
+            str(path),
+            input_names=ins,
+            output_names=outs,
+            opset_version=ONNX_OPSET,
+            dynamo=False,
+        )
+
+
+def export_model(
+    checkpoint: str | Path, runtime: str, out: str | Path, overwrite: bool = False
+) -> Path:
+    """Write the package of ``checkpoint`` (an ``epoch_NNNN`` directory) for ``runtime`` to ``out``."""
+    if runtime not in RUNTIMES:
+        raise PackageError(f"--format {runtime!r}: expected one of {RUNTIMES}")
+    from core.model import build_model
+
+    state = ckpt.load(checkpoint)
+    meta = ckpt.read_meta(checkpoint)
+    cfg = config_from_dict(state["config"])
+    model = build_model(cfg.model)
+    model.load_state_dict(state["model"])
+    model.eval()
+    step = StepModule(model).eval()
+    h, w = cfg.model.image_height, cfg.model.image_width
+    example = _example(step, h, w)
+    writer = _write_torchscript if runtime == "torchscript" else _write_onnx
+
+    def write(path: Path) -> None:
+        with torch.no_grad():
+            writer(step, example, path)
+        check_export(step, runtime, path, example)
+
+    ins, outs = _names(len(step.state_shapes))
+    import core
+
+    manifest = {
+        "model_version": f"{Path(checkpoint).resolve().parent.name}-epoch{meta['epoch']:04d}-{meta['sha256'][:8]}",
+        "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "software": {
+            "poseconvgru": getattr(core, "__version__", "0.1.0"),
+            "torch": torch.__version__,
+            **({"onnx_opset": ONNX_OPSET} if runtime == "onnx" else {}),
+        },
+        "variant": cfg.model.variant,
+        "input": {
+            "names": ins[:2],
+            "width": w,
+            "height": h,
+            "shape": [1, h, w, 3],
+            "dtype": "uint8",
+            "layout": "NHWC",
+            "color": "RGB",
+            "resize": "cv2.INTER_AREA to width x height",
+            "normalisation": "x / 255 - 0.5, inside the network",
+        },
+        "state": [
+            {"name": n, "output": o, "shape": list(s), "dtype": "float32", "initial": "zeros"}
+            for n, o, s in zip(ins[2:], outs[1:], step.state_shapes, strict=True)
+        ],
+        "output": {
+            "name": "pose",
+            "shape": [1, 6],
+            "dtype": "float32",
+            "meaning": "dx dy dz (metres), rx ry rz (Euler angles, radians; core.geometry) of "
+            "frame `cur` in the camera frame of `prev` (KITTI camera axes: x right, y down, z forward)",
+        },
+        "reset_every": cfg.data.clip_length - 1,
+        "checkpoint": {
+            "path": str(Path(checkpoint).resolve()),
+            "epoch": meta["epoch"],
+            "sha256": meta["sha256"],
+            "metrics": meta.get("metrics", {}),
+        },
+        "config": config_to_dict(cfg),
+    }
+    return write_package(out, runtime, write, manifest, overwrite)
+
+
+def check_export(
+    step: StepModule, runtime: str, path: Path, example, tol: float = TOLERANCE
+) -> float:
+    """Largest difference between the exported network at ``path`` and eager ``step`` on
+    ``example``; :class:`PackageError` when it exceeds ``tol`` (absolute for outputs up to 1,
+    relative above: float32 sums in another order differ in proportion to their size)."""
+    from deploy.runtime import load_runner
+
+    with torch.no_grad():
+        ref = [t.numpy() for t in step(*example)]
+    runner = load_runner(runtime, path, step.state_shapes)
+    got = runner.raw(*[t.numpy() for t in example])
+    worst = max(
+        float(np.abs(a - b).max() / max(1.0, float(np.abs(a).max())))
+        for a, b in zip(ref, got, strict=True)
+    )
+    if not worst <= tol:
+        raise PackageError(
+            f"{path}: the exported {runtime} network differs from PyTorch by {worst:.3g} (> {tol}); "
+            "not written"
+        )
+    return worst

@@ -1,0 +1,178 @@
+"""``deploy infer``: run a model over a camera log, frame by frame, and write its trajectory.
+
+The source (``deploy.sources``: KITTI sequence folder, MCAP log, store sequence) streams one
+decoded frame at a time; each frame is resized to the model's input (``resize_frame``, the rule
+training used) and stepped against the previous one (``deploy.runtime``), so memory is flat in
+the log length apart from the trajectory itself (16 doubles per frame).
+
+Recurrent state: the ConvGRU state is carried from pair to pair and reset to zeros every
+``reset_every`` pairs. The default is the training clip's pair count (``data.clip_length - 1``,
+stored in the package): the model then never runs longer from one state than it was trained
+to, and the result equals ``evaluate checkpoint --state reset`` (windows of T frames sharing one
+frame, tested). ``reset_every=0`` carries the state over the whole log (``--state carry``).
+
+A frame whose image does not decode is reported (``skipped``) and left out: the next good
+frame is paired with the last good one (a longer step, as random frame skipping showed the
+model in training). The trajectory starts at the ground truth's pose of the first frame when
+the source has one (so the two can be compared without alignment), else at the identity.
+
+Outputs in ``out_dir`` (named after the sequence, e.g. ``05``)::
+
+    NAME.txt          KITTI pose file, one row per frame (13 columns, frame position first,
+                      when some frames were skipped: the convention `evaluate poses` reads)
+    NAME.tum          TUM file: seconds (the frame stamps), tx ty tz qx qy qz qw
+    NAME.mcap         with --mcap-out: camera topic + /vo/pose, /tf, /vo/path (deploy.mcap_out)
+    summary.json      frames, skipped (with reasons), model, frames/s, KITTI metrics if GT
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from core import geometry, metrics
+from core.store.clips import resize_frame
+from core.trajectory_io import write_tum
+from deploy.runtime import open_model
+from deploy.sources import open_source
+
+
+@dataclass
+class InferResult:
+    sequence: str
+    frames: int
+    estimated: int
+    skipped: list[tuple[int, str]]
+    outputs: dict[str, str]
+    seconds: float
+    metrics: metrics.KittiResult | None = None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def fps(self) -> float:
+        return self.estimated / self.seconds if self.seconds > 0 else float("nan")
+
+
+def _write_kitti(path: Path, est: np.ndarray, have: np.ndarray) -> None:
+    rows = est[have][:, :3, :].reshape(-1, 12)
+    with open(path, "w") as f:
+        if have.all():
+            for r in rows:
+                f.write(" ".join(f"{v:.9e}" for v in r) + "\n")
+        else:
+            for i, r in zip(np.flatnonzero(have), rows, strict=True):
+                f.write(f"{i} " + " ".join(f"{v:.9e}" for v in r) + "\n")
+
+
+def infer(
+    model: str | Path,
+    source: str | Path,
+    out_dir: str | Path,
+    *,
+    sequence: str | None = None,
+    camera_topic: str | None = None,
+    pose_topic: str | None = None,
+    reset_every: int | None = None,
+    mcap_out: bool = False,
+    path_every: int = 10,
+    threads: int | None = None,
+    progress: bool = True,
+    log=print,
+) -> InferResult:
+    """Run ``model`` (package or checkpoint directory) over ``source``; see the module docstring."""
+    from tqdm import tqdm
+
+    opened = open_model(model, threads=threads)
+    runner = opened.runner
+    src = open_source(source, sequence=sequence, camera_topic=camera_topic, pose_topic=pose_topic)
+    every = opened.reset_every if reset_every is None else int(reset_every)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    name = src.name
+    n = src.num_frames
+    est = np.full((n, 4, 4), np.nan)
+    have = np.zeros(n, bool)
+    stamps = np.zeros(n, np.int64)
+    skipped: list[tuple[int, str]] = []
+    writer = None
+    if mcap_out:
+        from deploy.mcap_out import TrajectoryMcapWriter
+
+        writer = TrajectoryMcapWriter(
+            out / f"{name}.mcap",
+            camera_topic=src.camera_topic,
+            camera_schema=src.camera_schema,
+            path_every=path_every,
+        )
+    runner.reset()
+    prev = None
+    pose = None
+    pairs = 0
+    start = time.perf_counter()
+    try:
+        bar = tqdm(total=n, desc=f"infer {name}", unit="frame", disable=not progress)
+        for f in src.frames():
+            bar.update(1)
+            if writer is not None:
+                writer.image(f.stamp_ns, f.rgb, f.message)
+            if f.rgb is None:
+                skipped.append((f.pos, f.error or "no image"))
+                continue
+            img = resize_frame(f.rgb, opened.input_size)
+            if prev is None:
+                start_pose = src.gt[f.pos]
+                pose = start_pose.copy() if np.isfinite(start_pose).all() else np.eye(4)
+            else:
+                if every and pairs == every:
+                    runner.reset()
+                    pairs = 0
+                pose = pose @ geometry.pose6_to_matrix(runner.step(prev, img))
+                pairs += 1
+            prev = img
+            est[f.pos], have[f.pos], stamps[f.pos] = pose, True, f.stamp_ns
+            if writer is not None:
+                writer.pose(f.stamp_ns, pose)
+        bar.close()
+        seconds = time.perf_counter() - start
+        outputs = {}
+        if writer is not None:
+            outputs["mcap"] = str(writer.finish())
+            writer = None
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    for pos, why in skipped:
+        log(f"skipped frame {pos}: {why}")
+    kitti_path, tum_path = out / f"{name}.txt", out / f"{name}.tum"
+    _write_kitti(kitti_path, est, have)
+    write_tum(tum_path, stamps[have] / 1e9, est[have])
+    outputs = {"kitti": str(kitti_path), "tum": str(tum_path), **outputs}
+    result = InferResult(name, n, int(have.sum()), skipped, outputs, seconds, notes=src.notes)
+    if src.has_gt and have.sum() >= 2:
+        result.metrics = metrics.kitti_metrics(src.gt, est, "none")
+    summary = {
+        "sequence": name,
+        "source": str(source),
+        "source_kind": src.kind,
+        "model": opened.source,
+        "model_version": opened.version,
+        "runtime": runner.runtime,
+        "reset_every": every,
+        "frames": n,
+        "estimated": result.estimated,
+        "skipped": [{"frame": p, "why": w} for p, w in skipped],
+        "seconds": round(seconds, 3),
+        "frames_per_s": round(result.fps, 2),
+        "outputs": outputs,
+        "notes": src.notes,
+        "metrics": result.metrics.as_dict() if result.metrics else None,
+    }
+    path = out / "summary.json"
+    path.write_text(json.dumps(summary, indent=1, default=float) + "\n")
+    result.outputs["summary"] = str(path)
+    return result

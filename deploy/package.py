@@ -1,0 +1,147 @@
+"""Exported model packages: ``deploy export`` writes one, ``deploy infer`` and the runtimes read it.
+
+A package is a directory::
+
+    model.ts | model.onnx   the step network (deploy.streaming.StepModule), TorchScript or ONNX
+    model.json              the manifest, written last: what a runtime needs to feed the network
+
+The manifest (``PACKAGE_FORMAT`` 1) holds the runtime and file name, the file's sha256 and size,
+the input contract (two uint8 RGB frames ``[1, H, W, 3]`` at the model's size, resized with
+``cv2.INTER_AREA``; the network normalises ``x / 255 - 0.5`` itself), the state tensors (name,
+shape, dtype; zeros start a sequence), the output (``pose`` ``[1, 6]``: dx, dy, dz metres and
+Euler rx, ry, rz radians of the current camera in the previous one's frame), ``reset_every`` (the
+pairs per training clip: the default state-reset period of streaming), the training config, the
+source checkpoint (path, epoch, sha256, metrics), the model version and the software versions.
+
+A package is written into a temporary sibling directory and renamed into place, so a directory
+named like the package is whole; :func:`read_package` checks the checksum before anything runs.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+from core.errors import PoseConvGRUError
+
+PACKAGE_FORMAT = 1
+MANIFEST = "model.json"
+KIND = "poseconvgru-model"
+FILES = {"torchscript": "model.ts", "onnx": "model.onnx"}
+RUNTIMES = tuple(FILES)
+
+
+class PackageError(PoseConvGRUError):
+    """A model package is missing, incomplete, corrupt or not one of ours."""
+
+
+def sha256_of(path: str | Path) -> tuple[str, int]:
+    """(hex sha256, size in bytes) of a file, read in 4 MiB blocks."""
+    h, n = hashlib.sha256(), 0
+    with open(path, "rb") as f:
+        while block := f.read(1 << 22):
+            h.update(block)
+            n += len(block)
+    return h.hexdigest(), n
+
+
+@dataclass
+class ModelPackage:
+    """A verified package: its directory and manifest."""
+
+    path: Path
+    manifest: dict
+
+    @property
+    def runtime(self) -> str:
+        return self.manifest["runtime"]
+
+    @property
+    def model_file(self) -> Path:
+        return self.path / self.manifest["file"]
+
+    @property
+    def input_size(self) -> tuple[int, int]:
+        """(width, height) in pixels the frames must be resized to."""
+        i = self.manifest["input"]
+        return int(i["width"]), int(i["height"])
+
+    @property
+    def state_shapes(self) -> list[tuple[int, ...]]:
+        return [tuple(s["shape"]) for s in self.manifest["state"]]
+
+    @property
+    def reset_every(self) -> int:
+        return int(self.manifest["reset_every"])
+
+
+def read_package(path: str | Path) -> ModelPackage:
+    """The package at ``path`` after checking its manifest and checksum, or :class:`PackageError`."""
+    d = Path(path)
+    try:
+        manifest = json.loads((d / MANIFEST).read_text())
+    except FileNotFoundError:
+        raise PackageError(
+            f"{d}: no {MANIFEST}; not a model package (make one with `deploy export CKPT --format "
+            f"onnx --out {d}`), or an export that did not finish"
+        ) from None
+    except (OSError, ValueError) as exc:
+        raise PackageError(f"{d / MANIFEST}: unreadable ({exc})") from None
+    if manifest.get("kind") != KIND or manifest.get("format") != PACKAGE_FORMAT:
+        raise PackageError(
+            f"{d / MANIFEST}: kind {manifest.get('kind')!r} format {manifest.get('format')!r}, "
+            f"expected {KIND!r} format {PACKAGE_FORMAT}"
+        )
+    if manifest.get("runtime") not in FILES:
+        raise PackageError(
+            f"{d / MANIFEST}: runtime {manifest.get('runtime')!r} is not one of {RUNTIMES}"
+        )
+    file = d / manifest["file"]
+    if not file.is_file():
+        raise PackageError(f"{d}: {manifest['file']} is missing")
+    digest, size = sha256_of(file)
+    if size != manifest["bytes"]:
+        raise PackageError(
+            f"{file}: {size} bytes, the manifest says {manifest['bytes']}: truncated"
+        )
+    if digest != manifest["sha256"]:
+        raise PackageError(f"{file}: sha256 does not match {MANIFEST}: the file is corrupt")
+    return ModelPackage(d, manifest)
+
+
+def write_package(
+    out: str | Path, runtime: str, write_model, manifest: dict, overwrite: bool
+) -> Path:
+    """Create package ``out``: ``write_model(path)`` writes the network file, then the manifest
+    (``manifest`` plus file, checksum and format fields) goes in and the directory is renamed
+    into place. An existing ``out`` is refused unless ``overwrite``."""
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise PackageError(f"{out} exists; pass --overwrite to replace it, or choose another --out")
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    try:
+        write_model(tmp / FILES[runtime])
+        digest, size = sha256_of(tmp / FILES[runtime])
+        full = {
+            "kind": KIND,
+            "format": PACKAGE_FORMAT,
+            "runtime": runtime,
+            "file": FILES[runtime],
+            "sha256": digest,
+            "bytes": size,
+            **manifest,
+        }
+        (tmp / MANIFEST).write_text(json.dumps(full, indent=1) + "\n")
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out

@@ -1,0 +1,187 @@
+"""Frame sources for ``deploy infer``: a KITTI sequence folder, an MCAP log or a store sequence.
+
+Each source is opened once (validated, indexed: per-frame numbers, stamps and ground truth, a
+few bytes per frame) and then streams its frames in order, decoding one at a time, so memory
+stays flat for any log length. A frame whose image cannot be read or decoded comes out with
+``rgb=None`` and ``error`` naming file / topic and log time; the caller reports and skips it.
+
+Ground truth (``gt``: camera-to-world 4x4, KITTI camera axes, metres) comes from the KITTI
+``poses/NN.txt`` two levels above the sequence folder, the MCAP's pose topic (interpolated to
+each frame stamp, as ``ingest mcap`` does) or the store's pose column; NaN where unknown.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from core.errors import PoseConvGRUError
+
+
+class SourceError(PoseConvGRUError):
+    """The source cannot be opened as a KITTI sequence, an MCAP log or a store sequence."""
+
+
+@dataclass
+class Frame:
+    """One frame of a source, in order. ``pos``: its position (0..N-1, the row of
+    ``Source.gt``); ``index``: its number in the source (differs after a salvaged MCAP gap)."""
+
+    pos: int
+    index: int
+    stamp_ns: int
+    rgb: np.ndarray | None
+    error: str | None = None
+    message: bytes | None = None
+    """MCAP sources: the camera message's bytes as logged (copied to ``--mcap-out``)."""
+
+
+@dataclass
+class Source:
+    """An opened source. ``gt``: (N, 4, 4) per frame (NaN rows where unknown)."""
+
+    kind: str
+    path: str
+    name: str
+    num_frames: int
+    gt: np.ndarray
+    camera_topic: str | None = None
+    camera_schema: object | None = None
+    """MCAP: (mcap Schema, message encoding) of the camera channel, to copy it through."""
+    notes: list[str] = field(default_factory=list)
+    _frames: object = None
+
+    @property
+    def has_gt(self) -> bool:
+        return bool(np.isfinite(self.gt).all(axis=(1, 2)).sum() >= 2)
+
+    def frames(self) -> Iterator[Frame]:
+        return self._frames()
+
+
+def open_source(
+    path: str | Path,
+    *,
+    sequence: str | None = None,
+    camera_topic: str | None = None,
+    pose_topic: str | None = None,
+    camera: str = "image_2",
+) -> Source:
+    """Open ``path`` by what it is: ``*.mcap`` -> MCAP log; a directory with ``manifest.json`` ->
+    store (``sequence`` names the sequence, required when it holds several); a directory with
+    ``image_2/`` (or ``camera``) -> KITTI sequence folder; a KITTI root -> its ``sequence``."""
+    p = Path(path)
+    if p.suffix == ".mcap":
+        return _mcap(p, camera_topic, pose_topic)
+    if "://" in str(path) or (p / "manifest.json").is_file():
+        return _store(str(path), sequence)
+    if (p / camera).is_dir():
+        return _kitti(p.parent.parent, p.name, camera)
+    if (p / "sequences").is_dir():
+        if not sequence:
+            raise SourceError(f"{p}: a KITTI root; name the sequence with --sequence NN")
+        return _kitti(p, sequence, camera)
+    if not p.exists():
+        raise SourceError(f"{p}: no such file or directory")
+    raise SourceError(
+        f"{p}: not an MCAP log (*.mcap), a clip store (manifest.json) or a KITTI sequence folder "
+        f"({camera}/*.png)"
+    )
+
+
+def _kitti(root: Path, name: str, camera: str) -> Source:
+    from ingest.errors import IngestError
+    from ingest.kitti import open_sequence, read_frame
+
+    try:
+        seq = open_sequence(root, name, camera)
+    except IngestError as exc:
+        raise SourceError(str(exc)) from None
+    gt = seq.poses if seq.poses is not None else np.full((len(seq), 4, 4), np.nan)
+    stamps = np.round(seq.times_s * 1e9).astype(np.int64)
+
+    def frames() -> Iterator[Frame]:
+        for i, path in enumerate(seq.image_paths):
+            try:
+                _, rgb = read_frame(path)
+            except IngestError as exc:
+                yield Frame(i, i, int(stamps[i]), None, str(exc))
+                continue
+            yield Frame(i, i, int(stamps[i]), rgb)
+
+    return Source("kitti", str(root / "sequences" / name), name, len(seq), gt, _frames=frames)
+
+
+def _mcap(path: Path, camera_topic: str | None, pose_topic: str | None) -> Source:
+    from ingest.errors import IngestError
+    from ingest.mcap.poses import associate_poses
+    from ingest.mcap.reader import read_frames, scan_camera_log
+
+    if not path.is_file():
+        raise SourceError(f"{path}: no such file")
+    try:
+        log = scan_camera_log(path, camera_topic=camera_topic, pose_topic=pose_topic, salvage=True)
+    except IngestError as exc:
+        raise SourceError(str(exc)) from None
+    n = len(log)
+    if n == 0:
+        raise SourceError(f"{path}: camera topic {log.camera_topic} has no messages")
+    if log.pose_topic is not None and len(log.pose_times_ns):
+        gt, _ = associate_poses(log.stamps_ns, log.pose_times_ns, log.poses, int(0.25e9))
+    else:
+        gt = np.full((n, 4, 4), np.nan)
+    # (Schema, message encoding) of the camera channel, to copy it into --mcap-out unchanged
+    camera_schema = next(iter(log.camera_channels.values()), None)
+
+    def frames() -> Iterator[Frame]:
+        for fp in read_frames(log, 0, n - 1, salvage=True):
+            k = fp.index
+            yield Frame(k, int(log.frame_ids[k]), fp.stamp_ns, fp.rgb, fp.error, fp.message)
+
+    from ingest.from_mcap import sequence_name_for
+
+    return Source(
+        "mcap",
+        str(path),
+        sequence_name_for(path),
+        n,
+        gt,
+        camera_topic=log.camera_topic,
+        camera_schema=camera_schema,
+        notes=list(log.damage),
+        _frames=frames,
+    )
+
+
+def _store(uri: str, sequence: str | None) -> Source:
+    from core.errors import StoreError
+    from core.store import ClipStore
+
+    try:
+        store = ClipStore.open(uri)
+    except StoreError as exc:
+        raise SourceError(str(exc)) from None
+    names = store.sequences
+    if sequence is None:
+        if len(names) != 1:
+            raise SourceError(f"{uri}: a store of sequences {names}; name one with --sequence")
+        sequence = names[0]
+    if sequence not in names:
+        raise SourceError(f"{uri}: no sequence {sequence!r}; it has {names}")
+    ids = store.frame_ids(sequence)
+    stamps = store.timestamps_ns(sequence)
+
+    def frames() -> Iterator[Frame]:
+        for pos in range(len(ids)):
+            try:
+                rgb = store.image(sequence, pos)
+            except StoreError as exc:
+                yield Frame(pos, int(ids[pos]), int(stamps[pos]), None, str(exc))
+                continue
+            yield Frame(pos, int(ids[pos]), int(stamps[pos]), rgb)
+
+    gt = store.poses(sequence)
+    return Source("store", uri, sequence, len(ids), gt, _frames=frames)
