@@ -31,6 +31,7 @@ format: venv
 bench: venv  ## benchmarks (by hand; they print ratios against a baseline run alongside)
 	$(BIN)/python bench/store.py
 	$(BIN)/python bench/ingest.py
+	$(BIN)/python bench/infer.py
 
 clean:
 	rm -rf demo-out bench-out .pytest_cache .ruff_cache

@@ -29,7 +29,8 @@ Forward API (both variants)::
 OnlyCNN); pass it back with the next chunk of frames, whose first frame is the previous chunk's
 last frame, to continue a sequence (streaming inference).
 
-Weights are Xavier-uniform initialised and biases zero (paper, training details).
+Weights are Xavier-uniform initialised and biases zero (paper, training details), with the ReLU
+gain sqrt(2) on the layers followed by a ReLU (see :data:`RELU_GAIN` for why).
 """
 
 from __future__ import annotations
@@ -227,11 +228,20 @@ class ModelConfig:
         return cls(**d)
 
 
-def init_weights(module: nn.Module) -> None:
-    """Xavier-uniform init of every Conv2d / Linear weight in ``module``, zero biases."""
+RELU_GAIN = math.sqrt(2.0)
+"""Xavier gain of layers followed by a ReLU (``nn.init.calculate_gain("relu")``). With gain 1,
+each conv + ReLU halves the activations' variance: measured on synthetic frames at width 0.25,
+the encoder's output at init was 1e-3 of its input's scale and the poses 1e-5, so the network
+started blind to its input, fitted the mean pose through its biases and lost most ReLUs of
+conv2 and conv6_1 for good (3-6 % active after a few epochs). The gain keeps the scale."""
+
+
+def init_weights(module: nn.Module, gain: float = 1.0) -> None:
+    """Xavier-uniform init of every Conv2d / Linear weight in ``module`` (``gain``: 1 for linear,
+    sigmoid and tanh outputs, :data:`RELU_GAIN` before a ReLU), zero biases."""
     for m in module.modules():
         if isinstance(m, (nn.Conv2d, nn.Linear)):
-            nn.init.xavier_uniform_(m.weight)
+            nn.init.xavier_uniform_(m.weight, gain=gain)
             if m.bias is not None:
                 nn.init.zeros_(m.bias)
 
@@ -253,7 +263,7 @@ class Encoder(nn.Module):
             setattr(self, name, conv)
         self.out_channels = scale_channels(ENCODER_LAYERS[-1][4], width)
         self.pool = nn.MaxPool2d(POOL_KERNEL, POOL_STRIDE)
-        init_weights(self)
+        init_weights(self, RELU_GAIN)  # every conv is followed by a ReLU
 
     def forward(self, x: Tensor) -> Tensor:
         for name in self.layer_names:
@@ -353,7 +363,8 @@ class PoseHead(nn.Module):
         self.fc1 = nn.Linear(in_features, hidden)
         self.dropout = nn.Dropout(dropout)
         self.fc2 = nn.Linear(hidden, POSE_DIM)
-        init_weights(self)
+        init_weights(self.fc1, RELU_GAIN)
+        init_weights(self.fc2)
 
     def forward(self, x: Tensor) -> Tensor:
         """``x`` ``[N, ...]`` -> poses ``[N, 6]``."""

@@ -18,6 +18,7 @@ EPILOG = """\
 examples:
   ingest synth --out demo-out/kitti --sequences 3 --frames 300 --size 320x96
   ingest synth --out synth/ --follow ../shared/data/kitti_poses/04.txt --size 640x192
+  ingest synth --out logs/ --format mcap --sequences 2 --first-name 5 --workers 2   # logs/05.mcap 06.mcap
   ingest kitti /data/kitti/odometry --out shards/ --sequences 00 01 02 08 09 --resize 640x192
   ingest kitti /data/kitti/odometry --out shards/ --encoding jpeg --workers 8
   ingest kitti /data/kitti/odometry --out shards/ --ray auto      # chunks as Ray tasks
@@ -240,15 +241,31 @@ def _add_synth(sub) -> None:
     p.add_argument("--start", type=int, default=0, help="first pose of --follow files to use")
     p.add_argument("--stride", type=int, default=1, help="take every STRIDE-th pose of --follow")
     p.add_argument("--first-name", type=int, default=0, help="number of the first sequence")
+    p.add_argument(
+        "--format",
+        choices=["kitti", "mcap"],
+        default="kitti",
+        help="kitti: OUT/sequences/NN + OUT/poses/NN.txt (default); mcap: OUT/NN.mcap with "
+        "JPEG frames, a ground-truth pose topic and the calibration (foxglove schemas)",
+    )
+    p.add_argument("--workers", type=int, default=1, help="sequences rendered in parallel")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_run_synth)
 
 
+def _synth_one(fmt: str, out: Path, name: str, kwargs: dict, bar) -> Path:
+    from ingest.synth import generate_log, generate_sequence
+
+    write = generate_log if fmt == "mcap" else generate_sequence
+    return write(out, name, progress=bar, **kwargs)
+
+
 def _run_synth(args) -> None:
+    from concurrent.futures import ProcessPoolExecutor
+
     from tqdm import tqdm
 
     from ingest.from_kitti import parse_size
-    from ingest.synth import generate_sequence
 
     width, height = parse_size(args.size)
     jobs = (
@@ -256,21 +273,40 @@ def _run_synth(args) -> None:
         if args.follow
         else [(f"{args.first_name + i:02d}", None) for i in range(args.sequences)]
     )
-    for i, (name, pose_file) in enumerate(jobs):
-        with tqdm(desc=f"render {name}", unit="frame", disable=True if args.quiet else None) as bar:
-            path = generate_sequence(
-                args.out,
-                name,
-                num_frames=args.frames,
-                width=width,
-                height=height,
-                seed=args.seed + i,
-                pose_file=pose_file,
-                start=args.start,
-                stride=args.stride,
-                progress=bar,
-            )
-        print(f"wrote {path}")
+    kw = [
+        dict(
+            num_frames=args.frames,
+            width=width,
+            height=height,
+            seed=args.seed + i,
+            pose_file=pose_file,
+            start=args.start,
+            stride=args.stride,
+        )
+        for i, (_, pose_file) in enumerate(jobs)
+    ]
+    if args.workers <= 1:
+        for (name, _), k in zip(jobs, kw, strict=True):
+            with tqdm(
+                desc=f"render {name}", unit="frame", disable=True if args.quiet else None
+            ) as bar:
+                print(f"wrote {_synth_one(args.format, args.out, name, k, bar)}")
+        return
+    # whole sequences per process: rendering is pure CPU, one world per sequence
+    with (
+        ProcessPoolExecutor(args.workers) as pool,
+        tqdm(
+            total=len(jobs), desc="render", unit="seq", disable=True if args.quiet else None
+        ) as bar,
+    ):
+        futures = [
+            pool.submit(_synth_one, args.format, args.out, name, k, None)
+            for (name, _), k in zip(jobs, kw, strict=True)
+        ]
+        for f in futures:
+            path = f.result()
+            bar.update(1)
+            tqdm.write(f"wrote {path}")
 
 
 def _split(values: list[str] | None) -> list[str] | None:

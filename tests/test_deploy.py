@@ -41,8 +41,8 @@ def tiny_checkpoint(root, variant="PoseConvGRU", store="", seed=0):
     )
     torch.manual_seed(seed)
     model = build_model(cfg.model)
-    with torch.no_grad():  # Xavier init gives poses of ~1e-4: scale them to metres / 0.1 rad
-        model.head.fc2.weight.mul_(3000.0)
+    with torch.no_grad():  # random init gives poses of ~1e-3: scale them to ~0.1-1 (m, rad)
+        model.head.fc2.weight.mul_(100.0)
     state = {"model": model.state_dict(), "epoch": 3, "step": 30, "config": config_to_dict(cfg)}
     return ckpt.save(root / "run" / ckpt.dir_name(3), state)
 

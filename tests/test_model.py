@@ -129,17 +129,29 @@ def test_init_zero_bias_and_xavier_std(encoder_w1):
     for name, p in model.named_parameters():
         if name.endswith("bias"):
             assert torch.count_nonzero(p) == 0, name
-    # One large layer: conv6_1 at width 1, 1024 -> 1024, 3x3.
+    # One large layer: conv6_1 at width 1, 1024 -> 1024, 3x3, followed by a ReLU: gain sqrt(2).
     w = encoder_w1.conv6_1.weight
     fan_in = fan_out = 1024 * 9
-    expected_std = math.sqrt(2.0 / (fan_in + fan_out))
+    expected_std = math.sqrt(2.0) * math.sqrt(2.0 / (fan_in + fan_out))
     assert w.std().item() == pytest.approx(expected_std, rel=0.02)
-    bound = math.sqrt(6.0 / (fan_in + fan_out))
+    bound = math.sqrt(2.0) * math.sqrt(6.0 / (fan_in + fan_out))
     assert w.abs().max().item() <= bound + 1e-7
-    # A linear layer: the head's first FC.
-    fc = model.head.fc1.weight
-    expected_fc = math.sqrt(2.0 / (fc.shape[0] + fc.shape[1]))
-    assert fc.std().item() == pytest.approx(expected_fc, rel=0.1)
+    # The head: fc1 feeds a ReLU (gain sqrt(2)), fc2 gives the poses (gain 1).
+    for fc, gain in ((model.head.fc1.weight, math.sqrt(2.0)), (model.head.fc2.weight, 1.0)):
+        expected_fc = gain * math.sqrt(2.0 / (fc.shape[0] + fc.shape[1]))
+        assert fc.std().item() == pytest.approx(expected_fc, rel=0.15)
+    # a GRU gate (sigmoid / tanh): plain Xavier
+    g = model.gru.cells[0].conv_xz.weight
+    fan = (g.shape[0] + g.shape[1]) * 9
+    assert g.std().item() == pytest.approx(math.sqrt(2.0 / fan), rel=0.1)
+
+
+def test_activations_keep_their_scale_through_the_encoder():
+    # the reason for the ReLU gain: with gain 1 the output was ~1e-3 of the input's scale
+    torch.manual_seed(0)
+    enc = build_model(small_cfg("onlyCNN")).encoder
+    x = torch.rand(2, 6, 96, 320) - 0.5
+    assert enc(x).std().item() > 0.02 * x.std().item()
 
 
 def test_init_weights_resets_module():

@@ -8,6 +8,12 @@ Layout of ``RUN_DIR/epoch_NNNN/`` (Ray Train persists the directory under that n
 ``meta.json`` is written last, so a directory without it (a crash mid-write) is incomplete.
 Loading checks the size and sha256 of ``state.pt`` first, then ``torch.load(weights_only=True)``:
 a checkpoint from elsewhere can hold tensors and plain containers only, never code.
+
+Where a checkpoint (or a run directory) is given, a *location* is accepted: a local path, a
+``pyarrow.fs`` URI (``s3://bucket/runs/gru/epoch_0003``, ``file:///…``, as the clip store
+takes), or a ``(pyarrow FileSystem, path)`` pair (what Ray Train's ``Checkpoint`` holds). Local
+paths are read in place; from anywhere else ``save`` uploads state.pt first and meta.json last,
+and ``load`` downloads state.pt to a temporary file, verifies it, loads it and deletes it.
 """
 
 from __future__ import annotations
@@ -16,9 +22,13 @@ import hashlib
 import json
 import os
 import re
+import shutil
+import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeAlias
+from urllib.parse import quote, unquote, urlsplit, urlunsplit
 
+import pyarrow.fs as pafs
 import torch
 
 from core.errors import PoseConvGRUError
@@ -28,6 +38,8 @@ STATE = "state.pt"
 META = "meta.json"
 NAME = re.compile(r"^epoch_(\d{4,})$")
 
+Location: TypeAlias = "str | Path | tuple[pafs.FileSystem, str]"
+
 
 class CheckpointError(PoseConvGRUError):
     """A checkpoint is missing, truncated, corrupt or not one of ours."""
@@ -35,6 +47,129 @@ class CheckpointError(PoseConvGRUError):
 
 def dir_name(epoch: int) -> str:
     return f"epoch_{epoch:04d}"
+
+
+# ------------------------------------------------------------------------------------------
+# Locations: local paths, pyarrow.fs URIs, (filesystem, path) pairs
+
+
+def is_uri(location: Location) -> bool:
+    """True for a ``scheme://`` URI (``file://`` included): a location pyarrow resolves."""
+    return isinstance(location, str) and "://" in location
+
+
+def resolve(location: Location) -> tuple[pafs.FileSystem, str]:
+    """``(filesystem, path)`` of a location, as the clip store reader resolves its URIs; a
+    local path stays on ``LocalFileSystem`` (made absolute)."""
+    if isinstance(location, tuple):
+        fs, path = location
+        return fs, path.rstrip("/")
+    if is_uri(location):
+        fs, path = pafs.FileSystem.from_uri(location)
+        return fs, path.rstrip("/")
+    return pafs.LocalFileSystem(), str(Path(location).resolve())
+
+
+def join(location: Location, *parts: str) -> Location:
+    """``location / parts`` of the same kind; a URI keeps its query (``?region=…``)."""
+    if isinstance(location, tuple):
+        fs, path = location
+        return fs, "/".join([path.rstrip("/"), *parts])
+    if is_uri(location):
+        u = urlsplit(location)
+        path = "/".join([u.path.rstrip("/"), *(quote(p, safe="") for p in parts)])
+        return urlunsplit(u._replace(path=path))
+    return Path(location).joinpath(*parts)
+
+
+def parent(location: Location) -> Location:
+    """The location one level up (a URI keeps its scheme, bucket and query)."""
+    if isinstance(location, tuple):
+        fs, path = location
+        return fs, path.rstrip("/").rpartition("/")[0]
+    if is_uri(location):
+        u = urlsplit(location)
+        return urlunsplit(u._replace(path=u.path.rstrip("/").rpartition("/")[0]))
+    return Path(location).parent
+
+
+def name(location: Location) -> str:
+    """The last component: ``epoch_0003`` of ``s3://bucket/runs/gru/epoch_0003``."""
+    if isinstance(location, tuple):
+        return location[1].rstrip("/").rpartition("/")[2]
+    if is_uri(location):  # decoded, as pyarrow decodes the path ("my%20run": "my run")
+        return unquote(urlsplit(location).path.rstrip("/").rpartition("/")[2])
+    return Path(location).name
+
+
+def describe(location: Location) -> str:
+    """The location as messages name it (a pair as ``type://path``: ``s3://bucket/…``)."""
+    if isinstance(location, tuple):
+        fs, path = location
+        return f"{fs.type_name}://{path}"
+    return str(location)
+
+
+def exists(location: Location) -> bool:
+    fs, path = resolve(location)
+    return fs.get_file_info(path).type != pafs.FileType.NotFound
+
+
+def write_text(location: Location, text: str) -> None:
+    """Write one small file (config.toml, a marker), creating its directory."""
+    fs, path = resolve(location)
+    fs.create_dir(path.rpartition("/")[0], recursive=True)
+    with fs.open_output_stream(path) as f:
+        f.write(text.encode("utf-8"))
+
+
+def download(location: Location, local: str | Path) -> bool:
+    """Copy the file at ``location`` to the local path ``local``; False when there is none."""
+    fs, path = resolve(location)
+    if fs.get_file_info(path).type != pafs.FileType.File:
+        return False
+    Path(local).parent.mkdir(parents=True, exist_ok=True)
+    pafs.copy_files(
+        path, str(local), source_filesystem=fs, destination_filesystem=pafs.LocalFileSystem()
+    )
+    return True
+
+
+def publish(local_dir: str | Path, destination: Location, names: list[str]) -> None:
+    """Copy the files or folders ``names`` of ``local_dir`` to ``destination`` (replacing
+    them), in that order; names not in ``local_dir`` are left out."""
+    fs, root = resolve(destination)
+    local_dir = Path(local_dir)
+    for n in names:
+        src = local_dir / n
+        # File by file: copy_files of a folder does not create the folders it writes into on
+        # every filesystem (LocalFileSystem, file:// included).
+        for f in sorted(src.rglob("*")) if src.is_dir() else [src] if src.exists() else []:
+            if f.is_file():
+                rel = f.relative_to(local_dir).as_posix()
+                fs.create_dir(f"{root}/{rel}".rpartition("/")[0], recursive=True)
+                pafs.copy_files(
+                    str(f),
+                    f"{root}/{rel}",
+                    source_filesystem=pafs.LocalFileSystem(),
+                    destination_filesystem=fs,
+                )
+
+
+def work_dir(run_dir: Location) -> Path:
+    """The local folder for a run's files written as they grow (metrics.jsonl, tensorboard/,
+    eval trajectories): the run directory itself when it is a path, else (a URI)
+    ``$TMPDIR/poseconvgru-runs/NAME-HASH`` (HASH: of the URI, so two runs of one name never
+    share it), copied to the run directory after every epoch. A ``file://`` URI is staged
+    like ``s3://``: one code path, the one the tests exercise."""
+    if not is_uri(run_dir) and not isinstance(run_dir, tuple):
+        return Path(run_dir)
+    tag = hashlib.sha1(describe(run_dir).encode()).hexdigest()[:8]
+    return Path(tempfile.gettempdir()) / "poseconvgru-runs" / f"{name(run_dir)}-{tag}"
+
+
+# ------------------------------------------------------------------------------------------
+# Checkpoints
 
 
 def _sha256(path: Path) -> tuple[str, int]:
@@ -46,9 +181,7 @@ def _sha256(path: Path) -> tuple[str, int]:
     return h.hexdigest(), n
 
 
-def save(directory: str | Path, state: dict[str, Any], metrics: dict | None = None) -> Path:
-    """Write ``state`` (must hold ``epoch`` and ``step``) into ``directory``; meta.json last."""
-    d = Path(directory)
+def _save_local(d: Path, state: dict[str, Any], metrics: dict | None) -> Path:
     d.mkdir(parents=True, exist_ok=True)
     tmp = d / (STATE + ".tmp")
     torch.save(state, tmp)
@@ -67,64 +200,132 @@ def save(directory: str | Path, state: dict[str, Any], metrics: dict | None = No
     return d
 
 
-def read_meta(directory: str | Path) -> dict:
-    d = Path(directory)
+def save(directory: Location, state: dict[str, Any], metrics: dict | None = None) -> Location:
+    """Write ``state`` (must hold ``epoch`` and ``step``) into ``directory``; meta.json last.
+    A URI is written locally first, then uploaded (:func:`upload`)."""
+    if not is_uri(directory) and not isinstance(directory, tuple):
+        return _save_local(Path(directory), state, metrics)
+    with tempfile.TemporaryDirectory(prefix="ckpt-") as tmp:
+        _save_local(Path(tmp), state, metrics)
+        upload(tmp, directory)
+    return directory
+
+
+def upload(local_dir: str | Path, directory: Location) -> None:
+    """Copy the checkpoint in ``local_dir`` to ``directory``: an old meta.json there is deleted
+    first, state.pt goes up next and meta.json last, so an upload cut short never looks whole."""
+    fs, root = resolve(directory)
+    fs.create_dir(root, recursive=True)
+    if fs.get_file_info(f"{root}/{META}").type != pafs.FileType.NotFound:
+        fs.delete_file(f"{root}/{META}")
+    for n in (STATE, META):
+        pafs.copy_files(
+            str(Path(local_dir) / n),
+            f"{root}/{n}",
+            source_filesystem=pafs.LocalFileSystem(),
+            destination_filesystem=fs,
+        )
+
+
+def read_meta(directory: Location) -> dict:
+    fs, root = resolve(directory)
+    where = describe(directory)
     try:
-        meta = json.loads((d / META).read_text())
+        with fs.open_input_stream(f"{root}/{META}") as f:
+            meta = json.loads(f.read())
     except FileNotFoundError:
         raise CheckpointError(
-            f"{d}: no {META}: the checkpoint is incomplete (written by a run that crashed?)"
+            f"{where}: no {META}: the checkpoint is incomplete (written by a run that crashed?)"
         ) from None
     except (OSError, ValueError) as exc:
-        raise CheckpointError(f"{d / META}: unreadable ({exc})") from None
-    if meta.get("format") != FORMAT:
-        raise CheckpointError(f"{d}: checkpoint format {meta.get('format')!r}, expected {FORMAT}")
+        # Object stores may report a missing key as a plain OSError.
+        if fs.get_file_info(f"{root}/{META}").type == pafs.FileType.NotFound:
+            raise CheckpointError(
+                f"{where}: no {META}: the checkpoint is incomplete (written by a run that crashed?)"
+            ) from None
+        raise CheckpointError(f"{describe(join(directory, META))}: unreadable ({exc})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        got = meta.get("format") if isinstance(meta, dict) else None
+        raise CheckpointError(f"{where}: checkpoint format {got!r}, expected {FORMAT}")
     return meta
 
 
-def load(directory: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+def load(directory: Location, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """The verified state of a checkpoint directory, or :class:`CheckpointError` saying why not."""
-    d = Path(directory)
-    meta = read_meta(d)
-    path = d / STATE
-    if not path.is_file():
-        raise CheckpointError(f"{d}: {STATE} is missing")
+    meta = read_meta(directory)
+    fs, root = resolve(directory)
+    where = describe(join(directory, STATE))
+    info = fs.get_file_info(f"{root}/{STATE}")
+    if info.type != pafs.FileType.File:
+        raise CheckpointError(f"{describe(directory)}: {STATE} is missing")
+    if info.size != meta["bytes"]:  # before any download: a truncated upload costs one stat
+        raise CheckpointError(
+            f"{where}: {info.size} bytes, but the checkpoint was written with {meta['bytes']}: "
+            "truncated"
+        )
+    if isinstance(fs, pafs.LocalFileSystem):
+        return _verified_load(Path(root) / STATE, where, meta, map_location)
+    tmp = Path(tempfile.mkdtemp(prefix="ckpt-load-"))
+    try:
+        local = tmp / STATE
+        try:
+            pafs.copy_files(
+                f"{root}/{STATE}",
+                str(local),
+                source_filesystem=fs,
+                destination_filesystem=pafs.LocalFileSystem(),
+            )
+        except OSError as exc:
+            raise CheckpointError(f"{where}: download failed ({exc})") from None
+        return _verified_load(local, where, meta, map_location)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _verified_load(path: Path, where: str, meta: dict, map_location) -> dict[str, Any]:
     digest, size = _sha256(path)
     if size != meta["bytes"]:
         raise CheckpointError(
-            f"{path}: {size} bytes, but the checkpoint was written with {meta['bytes']}: truncated"
+            f"{where}: {size} bytes, but the checkpoint was written with {meta['bytes']}: truncated"
         )
     if digest != meta["sha256"]:
-        raise CheckpointError(f"{path}: sha256 does not match {META}: the file is corrupt")
+        raise CheckpointError(f"{where}: sha256 does not match {META}: the file is corrupt")
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # pickle/zip errors, or an object weights_only refuses
         raise CheckpointError(
-            f"{path}: torch.load(weights_only=True) refused it ({type(exc).__name__}: {exc})"
+            f"{where}: torch.load(weights_only=True) refused it ({type(exc).__name__}: {exc})"
         ) from None
 
 
-def listed(run_dir: str | Path) -> list[Path]:
-    """Checkpoint directories of a run, newest epoch first (complete or not)."""
-    root = Path(run_dir)
-    if not root.is_dir():
+def listed(run_dir: Location) -> list[Location]:
+    """Checkpoint directories of a run, newest epoch first (complete or not), as locations of
+    ``run_dir``'s kind: paths of a local path, URIs of a URI."""
+    fs, root = resolve(run_dir)
+    try:
+        infos = fs.get_file_info(pafs.FileSelector(root, allow_not_found=True))
+    except NotADirectoryError:
         return []
-    found = [(int(m.group(1)), p) for p in root.iterdir() if (m := NAME.match(p.name))]
-    return [p for _, p in sorted(found, reverse=True)]
+    found = [
+        (int(m.group(1)), i.base_name)
+        for i in infos
+        if i.type == pafs.FileType.Directory and (m := NAME.match(i.base_name))
+    ]
+    return [join(run_dir, n) for _, n in sorted(found, reverse=True)]
 
 
-def newest_valid(run_dir: str | Path, log=print) -> tuple[Path, dict] | None:
+def newest_valid(run_dir: Location, log=print) -> tuple[Location, dict] | None:
     """(directory, state) of the newest checkpoint that loads; broken ones are named and
     skipped (a resume falls back to the one before)."""
     for d in listed(run_dir):
         try:
             return d, load(d)
         except CheckpointError as exc:
-            log(f"trainer: skipping checkpoint {d.name}: {exc}")
+            log(f"trainer: skipping checkpoint {name(d)}: {exc}")
     return None
 
 
-def encoder_weights(model: torch.nn.Module, directory: str | Path) -> list[str]:
+def encoder_weights(model: torch.nn.Module, directory: Location) -> list[str]:
     """Load the encoder weights of checkpoint ``directory`` whose names and shapes match
     ``model``'s (the paper's onlyCNN -> PoseConvGRU initialisation); the names loaded."""
     state = load(directory)["model"]
@@ -136,7 +337,8 @@ def encoder_weights(model: torch.nn.Module, directory: str | Path) -> list[str]:
     }
     if not take:
         raise CheckpointError(
-            f"{directory}: no encoder weight matches this model (other width or architecture?)"
+            f"{describe(directory)}: no encoder weight matches this model (other width or "
+            "architecture?)"
         )
     model.load_state_dict(take, strict=False)
     return sorted(take)

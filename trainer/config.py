@@ -131,11 +131,12 @@ class TrainConfig:
     seed: int = 0
     """Seeds the weights, the clip order and every augmentation draw."""
     run_dir: str = "runs/poseconvgru"
-    """Where checkpoints, metrics and the resolved config go (absolute under ``ray job
-    submit``: the job runs from an unpacked copy of the working directory)."""
+    """Where checkpoints, metrics and the resolved config go: a path (absolute under ``ray job
+    submit``: the job runs from an unpacked copy of the working directory) or a
+    ``pyarrow.fs`` URI (``s3://bucket/runs/gru``; see docs/training.md)."""
     init_from: str = ""
-    """A checkpoint (directory) whose matching encoder weights initialise a fresh run: the
-    paper's second stage, PoseConvGRU from a trained onlyCNN."""
+    """A checkpoint (directory or URI) whose matching encoder weights initialise a fresh run:
+    the paper's second stage, PoseConvGRU from a trained onlyCNN."""
     scaling: ScalingConfig = field(default_factory=ScalingConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     runtime: RuntimeConfig = field(default_factory=RuntimeConfig)

@@ -4,8 +4,10 @@ Locally, ``ray.init()`` starts a private Ray instance; under ``ray job submit`` 
 set) it joins the cluster. ``ScalingConfig`` comes from the config's ``[scaling]`` table (gloo
 on CPU workers, NCCL with ``use_gpu``), ``FailureConfig(max_failures)`` and
 ``CheckpointConfig(num_to_keep)`` from ``[checkpoint]``. Ray persists each epoch's checkpoint at
-``RUN_DIR/epoch_NNNN`` (``RunConfig(storage_path=RUN_DIR's parent, name=RUN_DIR's name)``).
-While ``fit()`` runs, a thread follows RUN_DIR/metrics.jsonl for the progress bar.
+``RUN_DIR/epoch_NNNN`` (``RunConfig(storage_path=RUN_DIR's parent, name=RUN_DIR's name)``);
+RUN_DIR may be a ``pyarrow.fs`` URI (``s3://bucket/runs/gru``), which Ray's storage takes as is.
+While ``fit()`` runs, a thread follows RUN_DIR/metrics.jsonl for the progress bar (rank 0
+uploads it after every epoch where RUN_DIR is a URI, so the bar moves per epoch there).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import os
 import threading
 from pathlib import Path
 
+import tomli_w
 from tqdm import tqdm
 
 from trainer.config import TrainConfig, config_to_dict, save_config
@@ -38,15 +41,16 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
     from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
 
+    from trainer import checkpoint as ckpt
     from trainer.loop import train_loop_per_worker
 
-    run_dir = Path(cfg.run_dir).resolve()
-    cfg.run_dir = str(run_dir)
+    # A URI is left as it is (Path() would fold its "//"): pyarrow and Ray resolve it.
+    cfg.run_dir = _absolute(cfg.run_dir)
+    run_dir = cfg.run_dir if ckpt.is_uri(cfg.run_dir) else Path(cfg.run_dir)
     cfg.data.store = _absolute(cfg.data.store)
     if cfg.init_from:
         cfg.init_from = _absolute(cfg.init_from)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    save_config(cfg, run_dir / "config.toml")
+    write_run_config(cfg)
     if not ray.is_initialized():
         ray.init(
             address=os.environ.get("RAY_ADDRESS"),
@@ -89,8 +93,8 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
             resources_per_worker={"CPU": s.cpus_per_worker, **({"GPU": 1} if s.use_gpu else {})},
         ),
         run_config=RunConfig(
-            name=run_dir.name,
-            storage_path=str(run_dir.parent),
+            name=ckpt.name(run_dir),
+            storage_path=str(ckpt.parent(run_dir)),
             failure_config=FailureConfig(max_failures=cfg.checkpoint.max_failures),
             checkpoint_config=CheckpointConfig(num_to_keep=cfg.checkpoint.keep or None),
         ),
@@ -110,26 +114,56 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
         bar.join(timeout=2)
 
 
+def write_run_config(cfg: TrainConfig) -> None:
+    """``RUN_DIR/config.toml``, the resolved config (uploaded where RUN_DIR is a URI)."""
+    from trainer import checkpoint as ckpt
+
+    if ckpt.is_uri(cfg.run_dir):
+        ckpt.write_text(ckpt.join(cfg.run_dir, "config.toml"), tomli_w.dumps(config_to_dict(cfg)))
+        return
+    Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
+    save_config(cfg, Path(cfg.run_dir) / "config.toml")
+
+
 def _absolute(path: str) -> str:
     if "://" in path or not path:
         return path
     return str(Path(path).resolve())
 
 
-def _follow(run_dir: Path, stop: threading.Event, enabled: bool) -> None:
-    """Progress bar of training steps from the records rank 0 appends to metrics.jsonl."""
-    path = run_dir / "metrics.jsonl"
-    offset = path.stat().st_size if path.exists() else 0
+def _follow(run_dir, stop: threading.Event, enabled: bool) -> None:
+    """Progress bar of training steps from the records rank 0 appends to metrics.jsonl
+    (``run_dir``: a path or URI; object storage is polled every 5 s, not every 0.5 s)."""
+    import pyarrow.fs as pafs
+
+    from trainer import checkpoint as ckpt
+
+    fs, root = ckpt.resolve(run_dir)
+    path = f"{root}/metrics.jsonl"
+    every = 0.5 if isinstance(fs, pafs.LocalFileSystem) else 5.0
+
+    def size() -> int | None:
+        try:
+            info = fs.get_file_info(path)
+        except OSError:  # a transient storage error: try again next time
+            return None
+        return info.size if info.type == pafs.FileType.File else None
+
+    offset = size() or 0
     bar = None
-    while not stop.wait(0.5):
-        if not path.exists():
+    while not stop.wait(every):
+        n = size()
+        if n is None or n <= offset:
             continue
-        with open(path, encoding="utf-8") as f:
-            f.seek(offset)
-            chunk = f.read()
-        complete = chunk[: chunk.rfind("\n") + 1]
-        offset += len(complete.encode())
-        for line in complete.splitlines():
+        try:
+            with fs.open_input_file(path) as f:
+                f.seek(offset)
+                chunk = f.read()
+        except OSError:
+            continue
+        complete = chunk[: chunk.rfind(b"\n") + 1]
+        offset += len(complete)
+        for line in complete.decode("utf-8").splitlines():
             rec = json.loads(line)
             if rec["kind"] == "start":
                 total = rec["epochs"] * rec["steps_per_epoch"]

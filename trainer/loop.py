@@ -16,6 +16,11 @@ Resuming: the checkpoint Ray hands back after a failure, else the newest valid o
 run directory; broken ones are skipped with a message (see ``trainer.checkpoint``). The
 state holds model, optimizer, scheduler, epoch, step and every rank's torch RNG state, so a
 resumed deterministic run ends with the weights of an uninterrupted one.
+
+The run directory may be a ``pyarrow.fs`` URI (``s3://bucket/runs/gru``): checkpoints go there
+(uploaded), while rank 0 appends metrics.jsonl and TensorBoard files in a local working folder
+(:func:`trainer.checkpoint.work_dir`) and copies them to the run directory after every epoch;
+a (re)start first takes the run directory's metrics.jsonl, so its history carries on.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import pyarrow.fs as pafs
 import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader
@@ -51,25 +57,30 @@ that step, once per run directory."""
 
 
 class LocalContext:
-    """World size 1 in this process: checkpoints go straight into the run directory."""
+    """World size 1 in this process: checkpoints go straight into the run directory (moved
+    there, or uploaded state.pt first, meta.json last where it is a URI)."""
 
     rank = local_rank = 0
     world_size = 1
 
-    def __init__(self, run_dir: Path):
-        self.run_dir = run_dir
+    def __init__(self, run_dir: str | Path):
+        self.run_dir = run_dir if ckpt.is_uri(run_dir) else Path(run_dir)
 
-    def resume_candidate(self) -> Path | None:
+    def resume_candidate(self) -> ckpt.Location | None:
         return None
 
     def report(
         self, metrics: dict, directory: Path | None, name: str, validate: bool = False
     ) -> None:
-        if directory is not None:
-            final = self.run_dir / name
-            if final.exists():
-                shutil.rmtree(final)
-            shutil.move(str(directory), final)
+        if directory is None:
+            return
+        if isinstance(self.run_dir, str):
+            ckpt.upload(directory, ckpt.join(self.run_dir, name))
+            return
+        final = self.run_dir / name
+        if final.exists():
+            shutil.rmtree(final)
+        shutil.move(str(directory), final)
 
 
 class RayContext:
@@ -84,9 +95,15 @@ class RayContext:
         self.rank, self.world_size = c.get_world_rank(), c.get_world_size()
         self.local_rank = c.get_local_rank()
 
-    def resume_candidate(self) -> Path | None:
+    def resume_candidate(self) -> ckpt.Location | None:
         c = self.train.get_checkpoint()
-        return Path(c.path) if c is not None else None
+        if c is None:
+            return None
+        if isinstance(c.filesystem, pafs.LocalFileSystem):
+            return Path(c.path)
+        # On object storage: Ray's own filesystem (its credentials, endpoint); ckpt.load
+        # fetches state.pt alone, verifies it and deletes the download.
+        return c.filesystem, c.path
 
     def report(
         self, metrics: dict, directory: Path | None, name: str, validate: bool = False
@@ -200,7 +217,10 @@ def _autocast(cfg: TrainConfig, device):
 
 class RunLog:
     """metrics.jsonl (one JSON object per line: "start", "step", "epoch" records) and
-    TensorBoard event files under RUN_DIR/tensorboard."""
+    TensorBoard event files under RUN_DIR/tensorboard (``run_dir``: the local working folder
+    when the run directory is a URI; ``ckpt.publish`` copies :attr:`FILES` there)."""
+
+    FILES = ["metrics.jsonl", "tensorboard"]
 
     def __init__(self, run_dir: Path, enabled: bool):
         self.enabled = enabled
@@ -227,6 +247,20 @@ class RunLog:
         if self.tb is not None:
             self.tb.close()
 
+    @staticmethod
+    def pull(run_dir: str, work: Path) -> None:
+        """Start ``work`` from the run directory's metrics.jsonl (a resume elsewhere keeps the
+        history); local files of an earlier run there are dropped, the run directory's copy
+        being the one that counts."""
+        work.mkdir(parents=True, exist_ok=True)
+        for n in RunLog.FILES:
+            p = work / n
+            if p.is_dir():
+                shutil.rmtree(p)
+            elif p.exists():
+                p.unlink()
+        ckpt.download(ckpt.join(run_dir, "metrics.jsonl"), work / "metrics.jsonl")
+
 
 # ------------------------------------------------------------------------------------------
 # The rank's job
@@ -239,7 +273,7 @@ def _device(cfg: TrainConfig, ctx) -> torch.device:
     return torch.device("cpu")
 
 
-def _resume_state(ctx, run_dir: Path, log) -> tuple[Path, dict] | None:
+def _resume_state(ctx, run_dir: ckpt.Location, log) -> tuple[ckpt.Location, dict] | None:
     """The checkpoint to continue from: Ray's (after a worker failure), else the newest valid
     one in the run directory; a broken one is named and the one before it used."""
     cand = ctx.resume_candidate()
@@ -251,15 +285,15 @@ def _resume_state(ctx, run_dir: Path, log) -> tuple[Path, dict] | None:
     return ckpt.newest_valid(run_dir, log=log)
 
 
-def _maybe_fault(run_dir: Path, rank: int, epoch: int, step: int) -> None:
+def _maybe_fault(run_dir: ckpt.Location, rank: int, epoch: int, step: int) -> None:
     spec = os.environ.get(FAULT_ENV)
     if not spec:
         return
     want = dict(kv.split("=") for kv in spec.split(","))
-    marker = run_dir / ".fault-injected"
     if (int(want["rank"]), int(want["epoch"]), int(want["step"])) == (rank, epoch, step):
-        if not marker.exists():
-            marker.write_text(spec)
+        marker = ckpt.join(run_dir, ".fault-injected")
+        if not ckpt.exists(marker):
+            ckpt.write_text(marker, spec)
             os.kill(os.getpid(), 9)
 
 
@@ -267,8 +301,14 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
     """Train ``cfg.epochs`` epochs as rank ``ctx.rank`` of ``ctx.world_size``; returns the
     (unwrapped) model. Rank 0 writes metrics.jsonl, TensorBoard files and checkpoints."""
     rank, world = ctx.rank, ctx.world_size
-    run_dir = Path(cfg.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    remote = ckpt.is_uri(cfg.run_dir)
+    run_dir: ckpt.Location = cfg.run_dir if remote else Path(cfg.run_dir)
+    # Rank 0's growing files (metrics, TensorBoard, checkpoints being written) live here.
+    work = ckpt.work_dir(run_dir)
+    if not remote:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    elif rank == 0:
+        RunLog.pull(cfg.run_dir, work)
     say = log if rank == 0 else (lambda s: None)
     device = _device(cfg, ctx)
     torch.manual_seed(cfg.seed)  # same initial weights on every rank (DDP broadcasts anyway)
@@ -298,7 +338,7 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
         start_epoch, step = int(state["epoch"]) + 1, int(state["step"])
         rng = state["rng"]
         torch.set_rng_state(rng[rank] if rank < len(rng) else rng[0])
-        say(f"trainer: resuming after epoch {state['epoch']} from {where}")
+        say(f"trainer: resuming after epoch {state['epoch']} from {ckpt.describe(where)}")
     elif cfg.init_from:
         names = ckpt.encoder_weights(model, cfg.init_from)
         layers = sorted({n.rsplit(".", 1)[0] for n in names})
@@ -319,7 +359,7 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
     loader = _loader(train_ds, sampler, cfg.optim.batch_size, cfg.data.num_workers)
     steps_per_epoch = -(-len(range(0, len(train_ds), world)) // cfg.optim.batch_size)
     pairs_per_clip = (cfg.data.clip_length - 1) * (2 if cfg.model.consistency else 1)
-    runlog = RunLog(run_dir, rank == 0)
+    runlog = RunLog(work, rank == 0)
     runlog.write(
         {
             "kind": "start",
@@ -419,7 +459,7 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
         tmp = None
         if rank == 0:
             runlog.write(record, step)
-            tmp = Path(tempfile.mkdtemp(prefix="ckpt-", dir=run_dir))
+            tmp = Path(tempfile.mkdtemp(prefix="ckpt-", dir=work))
             state = {
                 "model": model.state_dict(),
                 "optimizer": opt.state_dict(),
@@ -438,6 +478,8 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
         )
         if tmp is not None and tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)  # Ray copied it into place
+        if remote and rank == 0:
+            ckpt.publish(work, run_dir, RunLog.FILES)  # small files, whole each time
         val = (
             f"  val {record['val_loss']:.4f} (zero motion {record['val_zero_motion_loss']:.4f})"
             if "val_loss" in record
@@ -449,4 +491,6 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
             f"  {elapsed:.1f} s"
         )
     runlog.close()
+    if remote and rank == 0:
+        ckpt.publish(work, run_dir, RunLog.FILES)  # a run of 0 epochs still leaves its start
     return model

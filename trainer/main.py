@@ -20,6 +20,8 @@ examples:
   python -m trainer.main --config configs/cpu-demo.toml --store demo-out/store --run-dir demo-out/run
   python -m trainer.main --config configs/paper.toml --set model.variant=onlyCNN --run-dir /runs/cnn
   python -m trainer.main --config configs/paper.toml --init-from /runs/cnn/epoch_0089 --run-dir /runs/gru
+  python -m trainer.main --config configs/paper.toml --store s3://bucket/kitti-store \\
+      --run-dir s3://bucket/runs/gru      # checkpoints and metrics on object storage
   ray job submit --working-dir . -- python -m trainer.main --config configs/paper.toml \\
       --store /data/kitti-store --run-dir /shared/runs/paper --workers 8
 
@@ -44,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a config value, e.g. optim.lr=1e-4",
     )
     p.add_argument("--store", help="clip store path or URI (data.store)")
-    p.add_argument("--run-dir", help="where checkpoints and metrics go (run_dir)")
+    p.add_argument("--run-dir", help="where checkpoints and metrics go: a path or URI (run_dir)")
     p.add_argument("--epochs", type=int, help="number of epochs (epochs)")
     p.add_argument(
         "--workers", type=int, help="data-parallel Ray Train workers (scaling.num_workers)"
@@ -92,15 +94,13 @@ def train(cfg, local: bool = False, progress: bool = True) -> int:
 
     ClipStore.open(cfg.data.store)  # a wrong store path fails here, in one line, not in Ray
     if local:
-        from pathlib import Path
-
-        from trainer.config import save_config
+        from trainer.launch import write_run_config
         from trainer.loop import LocalContext, run
 
-        Path(cfg.run_dir).mkdir(parents=True, exist_ok=True)
-        save_config(cfg, Path(cfg.run_dir) / "config.toml")
-        run(cfg, LocalContext(Path(cfg.run_dir)))
+        write_run_config(cfg)
+        run(cfg, LocalContext(cfg.run_dir))
         return 0
+    from trainer import checkpoint as ckpt
     from trainer.launch import fit
 
     result = fit(cfg, progress=progress)
@@ -108,7 +108,9 @@ def train(cfg, local: bool = False, progress: bool = True) -> int:
         print(f"trainer: error: the run failed: {result.error}", file=sys.stderr)
         return 1
     best = result.checkpoint
-    print(f"trainer: done; last checkpoint {best.path if best else 'none'}")
+    # Named in RUN_DIR's own terms (Ray's path has no scheme when RUN_DIR is a URI).
+    where = ckpt.join(cfg.run_dir, ckpt.name(best.path)) if best else "none"
+    print(f"trainer: done; last checkpoint {where}")
     return 0
 
 

@@ -45,8 +45,8 @@ class CheckpointScore:
         return {**base, **(self.result.as_dict() if self.result else {})}
 
 
-def load_model(directory: str | Path) -> tuple[torch.nn.Module, TrainConfig]:
-    """The model of a checkpoint directory (verified, weights only), in eval mode."""
+def load_model(directory: ckpt.Location) -> tuple[torch.nn.Module, TrainConfig]:
+    """The model of a checkpoint directory or URI (verified, weights only), in eval mode."""
     state = ckpt.load(directory)
     cfg = config_from_dict(state["config"])
     model = build_model(cfg.model)
@@ -78,7 +78,7 @@ def predict_sequence(
 
 
 def evaluate_checkpoint(
-    directory: str | Path,
+    directory: ckpt.Location,
     store_uri: str | None,
     sequences: list[str] | None,
     out_dir: str | Path,

@@ -21,6 +21,7 @@ examples:
   evaluate poses --gt gt.tum --est est.tum --json
   evaluate checkpoint runs/gru/epoch_0089 --store shards/ --sequences 03 04 05 --out eval/
   evaluate serve runs/gru --db eval.sqlite          # score each new epoch's checkpoint, once
+  evaluate serve s3://bucket/runs/gru --db eval.sqlite     # a run directory on object storage
   evaluate nightly --config deploy/nightly/nightly.toml   # exit 3 on a regression
   evaluate report runs/gru --db eval.sqlite               # runs/gru/report/report.html
 
@@ -74,7 +75,8 @@ def _add_checkpoint(sub) -> None:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("checkpoint", type=Path, help="checkpoint directory (RUN_DIR/epoch_NNNN)")
+    # str, not Path: Path() would fold a URI's "//"
+    p.add_argument("checkpoint", help="checkpoint directory or URI (RUN_DIR/epoch_NNNN)")
     p.add_argument("--store", required=True, help="clip store path or URI")
     p.add_argument("--sequences", nargs="+", help="default: the run's validation sequences")
     p.add_argument("--out", type=Path, required=True, help="folder for the NN.txt trajectories")
@@ -114,7 +116,7 @@ def _add_serve(sub) -> None:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("run_dir", type=Path, help="the run directory (holds epoch_NNNN/)")
+    p.add_argument("run_dir", help="the run directory, a path or URI (holds epoch_NNNN/)")
     p.add_argument("--db", type=Path, required=True, help="SQLite database file (created)")
     p.add_argument("--store", help="store to score on (default: the run's)")
     p.add_argument("--sequences", nargs="+", help="default: the run's validation sequences")
@@ -171,7 +173,7 @@ def _add_report(sub) -> None:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("run_dir", type=Path)
+    p.add_argument("run_dir", help="the run directory (path or pyarrow.fs URI)")
     p.add_argument("--db", type=Path, required=True, help="the eval database")
     p.add_argument("--store", help="default: the run's")
     p.add_argument("--sequences", nargs="+", help="default: the scored ones")

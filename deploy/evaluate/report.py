@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import html
 import json
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -46,11 +48,16 @@ def write_report(
     sequences: list[str] | None = None,
     out: str | Path | None = None,
 ) -> Path:
-    """Write OUT/report.html (default RUN_DIR/report/) and its PNGs; returns the HTML path."""
-    run_dir = Path(run_dir)
-    out = Path(out or run_dir / "report")
+    """Write OUT/report.html (default RUN_DIR/report/) and its PNGs; returns the HTML path.
+
+    ``run_dir`` may be a ``pyarrow.fs`` URI: the files the report reads (metrics.jsonl, the
+    best epoch's trajectories) are fetched into a temporary folder, and ``out`` defaults to
+    ``./report-RUN`` (a local folder: the report is for a browser)."""
+    remote = ckpt.is_uri(run_dir)
+    local = Path(tempfile.mkdtemp(prefix="report-")) if remote else Path(run_dir)
+    out = Path(out or (Path(f"report-{ckpt.name(run_dir)}") if remote else local / "report"))
     out.mkdir(parents=True, exist_ok=True)
-    run = run_dir.name
+    run = ckpt.name(run_dir)
     db = EvalDB(db_path)
     rows = db.scores(run)
     best = db.best_epoch(run)
@@ -70,7 +77,11 @@ def write_report(
             continue
         trajs = {"ground truth": gt}
         if best is not None:
-            p = run_dir / "eval" / ckpt.dir_name(best[0]) / f"{name}.txt"
+            rel = ("eval", ckpt.dir_name(best[0]), f"{name}.txt")
+            p = local.joinpath(*rel)
+            if remote:
+                p.parent.mkdir(parents=True, exist_ok=True)
+                ckpt.download(ckpt.join(run_dir, *rel), p)
             if p.is_file():
                 trajs["model"] = read_kitti_poses(p)
         results = {}
@@ -84,10 +95,14 @@ def write_report(
             _trajectory_png(out / f"trajectory_{name}.png", name, trajs),
             _errors_png(out / f"errors_{name}.png", name, results),
         ]
-    curves = _loss_png(out / "loss.png", run_dir / "metrics.jsonl")
+    if remote:
+        ckpt.download(ckpt.join(run_dir, "metrics.jsonl"), local / "metrics.jsonl")
+    curves = _loss_png(out / "loss.png", local / "metrics.jsonl")
     page = _html(run, rows, best, baseline_rows, figures, curves)
     path = out / "report.html"
     path.write_text(page, encoding="utf-8")
+    if remote:
+        shutil.rmtree(local, ignore_errors=True)
     return path
 
 

@@ -1,12 +1,18 @@
 """``evaluate serve RUN_DIR``: score every checkpoint a run writes, exactly once.
 
 Watches ``RUN_DIR/epoch_*/meta.json`` (meta.json is written last, so a checkpoint being written
-is not picked up half-done). For each checkpoint not yet in the database it claims it
-(:meth:`EvalDB.claim`), runs :func:`evaluate_checkpoint` on the held-out sequences (default: the
-run's validation sequences), and records the KITTI numbers per sequence; a checkpoint that does
-not load is recorded as ``failed`` with the reason and never retried. After each scored
-checkpoint the run's best epoch by mean t_rel is reported. Several services may watch the same
-run against one database: the claim makes each checkpoint scored once.
+is not picked up half-done); RUN_DIR is a path or a ``pyarrow.fs`` URI
+(``s3://bucket/runs/gru``), listed and read through ``trainer.checkpoint``. For each checkpoint
+not yet in the database it claims it (:meth:`EvalDB.claim`), runs :func:`evaluate_checkpoint`
+on the held-out sequences (default: the run's validation sequences), and records the KITTI
+numbers per sequence; a checkpoint that does not load is recorded as ``failed`` with the reason
+and never retried. After each scored checkpoint the run's best epoch by mean t_rel is reported.
+Several services may watch the same run against one database: the claim makes each checkpoint
+scored once. A checkpoint whose meta.json is there but not yet its state.pt (Ray copies the
+files in no set order) is left for the next pass.
+
+Trajectories go to ``RUN_DIR/eval/epoch_NNNN/`` (of a URI: written in the run's local working
+folder, :func:`trainer.checkpoint.work_dir`, then uploaded there).
 """
 
 from __future__ import annotations
@@ -30,29 +36,47 @@ class ServeReport:
 def score_checkpoint(
     db: EvalDB,
     run: str,
-    directory: Path,
-    listed_as: Path,
+    directory: ckpt.Location,
+    listed_as: ckpt.Location,
     store: str | None,
     sequences: list[str] | None,
     out: Path,
+    publish: ckpt.Location | None = None,
 ) -> tuple[int, str, list | str | None]:
     """Claim, score and record one complete checkpoint: ``(epoch, status, detail)`` with status
     ``"skipped"`` (another scorer has it), ``"failed"`` (detail: why it did not load) or
-    ``"done"`` (detail: the per-sequence scores). ``listed_as``: its path in the run directory,
-    as the database records it; ``store`` None uses the run's."""
+    ``"done"`` (detail: the per-sequence scores). ``listed_as``: its path or URI in the run
+    directory, as the database records it; ``store`` None uses the run's. ``publish``: where
+    the trajectories written under ``out`` are uploaded (and recorded) to, if anywhere."""
     from deploy.evaluate.checkpoint import evaluate_checkpoint
 
     meta = ckpt.read_meta(directory)
     epoch, sha = int(meta["epoch"]), str(meta["sha256"])
-    if not db.claim(run, epoch, sha, str(listed_as)):
+    if not db.claim(run, epoch, sha, ckpt.describe(listed_as)):
         return epoch, "skipped", None
     try:
         scores = evaluate_checkpoint(directory, store, sequences, out)
     except ckpt.CheckpointError as exc:
         db.fail(run, epoch, sha, str(exc))
         return epoch, "failed", str(exc)
+    if publish is not None:
+        files = [Path(s.path).name for s in scores]
+        ckpt.publish(out, publish, files)
+        for s, f in zip(scores, files, strict=True):
+            s.path = ckpt.describe(ckpt.join(publish, f))
     db.record(run, epoch, sha, [s.as_dict() for s in scores])
     return epoch, "done", scores
+
+
+def _run_dir(run_dir: str | Path) -> ckpt.Location:
+    return run_dir if ckpt.is_uri(run_dir) else Path(run_dir)
+
+
+def _eval_out(run_dir: ckpt.Location, name: str) -> tuple[Path, ckpt.Location | None]:
+    """(local folder to write checkpoint ``name``'s trajectories in, where to upload them):
+    RUN_DIR/eval/NAME itself for a local run, else the working folder's, then RUN_DIR's."""
+    local = ckpt.work_dir(run_dir) / "eval" / name
+    return local, (ckpt.join(run_dir, "eval", name) if ckpt.is_uri(run_dir) else None)
 
 
 def score_once(
@@ -63,17 +87,23 @@ def score_once(
     out_root: str | Path | None = None,
     log=print,
 ) -> ServeReport:
-    """One pass over the run's complete checkpoints."""
-    run_dir = Path(run_dir)
-    run = run_dir.name
+    """One pass over the run's complete checkpoints (``run_dir``: a path or URI)."""
+    run_dir = _run_dir(run_dir)
+    run = ckpt.name(run_dir)
     report = ServeReport()
     for d in reversed(ckpt.listed(run_dir)):  # oldest first
         try:
             ckpt.read_meta(d)
         except ckpt.CheckpointError:
             continue  # still being written (no meta.json yet) or not ours
-        out = Path(out_root or run_dir / "eval") / d.name
-        epoch, status, detail = score_checkpoint(db, run, d, d, store, sequences, out)
+        if not ckpt.exists(ckpt.join(d, ckpt.STATE)):
+            # Ray Train copies a checkpoint's files in no set order: on object storage
+            # meta.json can land first. Not yet whole: the next pass takes it.
+            continue
+        out, publish = _eval_out(run_dir, ckpt.name(d))
+        if out_root:
+            out, publish = Path(out_root) / ckpt.name(d), None
+        epoch, status, detail = score_checkpoint(db, run, d, d, store, sequences, out, publish)
         if status == "skipped":
             report.skipped += 1
         elif status == "failed":
@@ -98,14 +128,25 @@ def validate_checkpoint(
 ) -> dict:
     """Ray Train ``ValidationConfig`` function: score one reported checkpoint into the eval
     database (claimed like :func:`score_once` does, so a service watching the same run does not
-    score it again) and return its mean KITTI numbers for the run's metrics."""
-    run_dir = Path(run_dir)
+    score it again) and return its mean KITTI numbers for the run's metrics. ``run_dir``: a
+    path or URI."""
+    run_dir = _run_dir(run_dir)
+    # Named from Ray's path: as_directory() of a checkpoint on object storage is a download
+    # into a temporary folder of another name.
+    name = ckpt.name(checkpoint.path)
+    out, publish = _eval_out(run_dir, name)
     with checkpoint.as_directory() as d:
-        d = Path(d)
         edb = EvalDB(db)
         try:
             _, status, scores = score_checkpoint(
-                edb, run_dir.name, d, run_dir / d.name, store, sequences, run_dir / "eval" / d.name
+                edb,
+                ckpt.name(run_dir),
+                Path(d),
+                ckpt.join(run_dir, name),
+                store,
+                sequences,
+                out,
+                publish,
             )
         finally:
             edb.close()

@@ -8,12 +8,13 @@ infinity, and buildings, trees, poles, signs, fences, hedges and parked cars at 
     renderer = Renderer(World.build(poses, seed=1), 640, 192)
     rgb = renderer.render(poses[0])                 # (192, 640, 3) uint8
     generate_sequence("out", "00", num_frames=200)  # out/sequences/00/image_2/*.png, poses
+    generate_log("logs", "05", num_frames=200)      # logs/05.mcap: JPEG frames + pose topic
 
 Frames: KITTI camera convention throughout (x right, y down, z forward, metres; poses are
 camera-to-world, the first one the identity), 10 Hz.
 """
 
-from ingest.synth.generate import generate_sequence
+from ingest.synth.generate import generate_log, generate_sequence
 from ingest.synth.motion import generate_motion, load_pose_file, rebase
 from ingest.synth.render import Renderer, kitti_intrinsics
 from ingest.synth.world import World
@@ -21,6 +22,7 @@ from ingest.synth.world import World
 __all__ = [
     "Renderer",
     "World",
+    "generate_log",
     "generate_motion",
     "generate_sequence",
     "kitti_intrinsics",

@@ -1,0 +1,228 @@
+"""Benchmark ``deploy infer``: frames/s per runtime against the bare network, and memory.
+
+For each size (the demo's quarter-width 320x96 model, the paper's full 1280x384 one) a model of
+random weights (speed does not depend on the weights) is exported as TorchScript and ONNX, then
+in alternating rounds, per runtime (eager PyTorch from the checkpoint, TorchScript, ONNX Runtime):
+
+* **bare**: the runner's step on pre-decoded, pre-resized uint8 frames in memory, state carried
+  and reset as infer does: the network alone;
+* **infer**: ``deploy.infer.infer`` over a synthetic MCAP log at that size (JPEG decode, resize,
+  step, composition, KITTI/TUM writing): frames estimated / seconds of the frame loop.
+
+The ratio infer / bare is the share of the network's speed the pipeline keeps (target >= 0.8).
+``--only rss``: peak resident memory of a ``deploy infer`` process (ONNX, demo size, with
+``--mcap-out``) over a 2100-frame and a 6300-frame log: bounded memory means the two match.
+With a CUDA GPU, ``--gpu`` adds the bare eager forward at 1280x384 in fp32, bf16 + channels-last
+and bf16 + channels-last + torch.compile.
+
+    python bench/infer.py                # both sizes, 3 rounds; prints tables (medians)
+    python bench/infer.py --only rss
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import threading
+import time
+
+import common  # noqa: F401  (puts the project on sys.path)
+import numpy as np
+import torch
+from common import OUT, median, synthetic_kitti, synthetic_mcap, table, tree_rss
+
+SIZES = {
+    # name: (width multiplier, W, H, frames in the log, rounds)
+    "demo 320x96 w0.25": (0.25, 320, 96, None, None),
+    "paper 1280x384 w1": (1.0, 1280, 384, 12, 1),
+}
+RUNTIMES = ("eager", "torchscript", "onnx")
+
+
+def _checkpoint(width: float, w: int, h: int):
+    from core.model import build_model
+    from trainer import checkpoint as ckpt
+    from trainer.config import config_to_dict, load_config
+
+    d = OUT / f"infer_model_w{width}_{w}x{h}" / "run" / "epoch_0000"
+    if not (d / "meta.json").is_file():
+        cfg = load_config(
+            None,
+            [f"model.width={width}", f"model.image_width={w}", f"model.image_height={h}"]
+            + ["model.dropout=0.0", "data.clip_length=5"],
+        )
+        torch.manual_seed(0)
+        model = build_model(cfg.model)
+        ckpt.save(
+            d, {"model": model.state_dict(), "epoch": 0, "step": 0, "config": config_to_dict(cfg)}
+        )
+    return d
+
+
+def _models(width, w, h) -> dict[str, object]:
+    from deploy.export import export_model
+
+    ck = _checkpoint(width, w, h)
+    models = {"eager": ck}
+    for rt in ("torchscript", "onnx"):
+        out = ck.parent.parent / rt
+        if not (out / "model.json").is_file():
+            t = time.perf_counter()
+            export_model(ck, rt, out, overwrite=True)
+            print(f"  exported {rt} in {time.perf_counter() - t:.1f} s")
+        models[rt] = out
+    return models
+
+
+def _log(w: int, h: int, frames: int | None):
+    if frames is None:  # the ingest benchmark's cached 3 x 100 frames, demo size
+        return synthetic_mcap(synthetic_kitti(100, 3, w, h))
+    return synthetic_mcap(synthetic_kitti(frames, 1, w, h))
+
+
+def _decoded(log, size) -> list[np.ndarray]:
+    from core.store.clips import resize_frame
+    from deploy.sources import open_source
+
+    return [resize_frame(f.rgb, size) for f in open_source(log).frames() if f.rgb is not None]
+
+
+def bare_fps(runner, frames: list[np.ndarray], reset_every: int) -> float:
+    runner.reset()
+    runner.step(frames[0], frames[1])  # warm-up (allocations, ORT's first-run planning)
+    runner.reset()
+    t = time.perf_counter()
+    pairs = 0
+    for a, b in zip(frames[:-1], frames[1:], strict=True):
+        if reset_every and pairs == reset_every:
+            runner.reset()
+            pairs = 0
+        runner.step(a, b)
+        pairs += 1
+    return (len(frames) - 1) / (time.perf_counter() - t)
+
+
+def bench_size(label: str, rounds: int) -> list[list[str]]:
+    from deploy.infer import infer
+    from deploy.runtime import open_model
+
+    width, w, h, frames, size_rounds = SIZES[label]
+    rounds = size_rounds or rounds
+    print(f"{label}: preparing")
+    models = _models(width, w, h)
+    log = _log(w, h, frames)
+    decoded = _decoded(log, (w, h))
+    opened = {rt: open_model(models[rt]) for rt in RUNTIMES}
+    bare: dict[str, list[float]] = {rt: [] for rt in RUNTIMES}
+    piped: dict[str, list[float]] = {rt: [] for rt in RUNTIMES}
+    for r in range(rounds):
+        for rt in RUNTIMES if r % 2 == 0 else RUNTIMES[::-1]:
+            o = opened[rt]
+            bare[rt].append(bare_fps(o.runner, decoded, o.reset_every))
+            res = infer(
+                models[rt], log, OUT / f"infer_out_{rt}", progress=False, log=lambda s: None
+            )
+            piped[rt].append(res.fps)
+        print(f"  round {r + 1}/{rounds} done")
+    rows = [["size", "runtime", "bare f/s", "infer f/s", "infer/bare", "vs eager bare"]]
+    eager_bare = median(bare["eager"])
+    for rt in RUNTIMES:
+        b, p = median(bare[rt]), median(piped[rt])
+        rows.append([label, rt, f"{b:.1f}", f"{p:.1f}", f"{p / b:.2f}", f"{p / eager_bare:.2f}"])
+    print(f"  ({len(decoded)} frames, {rounds} round(s), {torch.get_num_threads()} torch threads)")
+    return rows
+
+
+def bench_rss() -> list[list[str]]:
+    """Peak RSS of `deploy infer` (ONNX, demo size, --mcap-out) on a short and a 3x longer log."""
+    width, w, h, _, _ = SIZES["demo 320x96 w0.25"]
+    models = _models(width, w, h)
+    kitti = synthetic_kitti(700, 3, w, h)
+    rows = [["log", "frames", "peak RSS MiB", "seconds"]]
+    for repeats in (1, 3):
+        log = synthetic_mcap(kitti, repeats)
+        out = OUT / f"infer_rss_{repeats}"
+        cmd = [sys.executable, "-m", "deploy.cli", "infer", str(models["onnx"]), str(log)]
+        cmd += ["--out", str(out), "--mcap-out", "-q"]
+        t = time.perf_counter()
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, cwd=common.ROOT)
+        peak = 0
+        stop = threading.Event()
+
+        def sample(pid=proc.pid, stop=stop):
+            nonlocal peak
+            while not stop.is_set():
+                peak = max(peak, tree_rss(pid))
+                time.sleep(0.02)
+
+        th = threading.Thread(target=sample, daemon=True)
+        th.start()
+        rc = proc.wait()
+        stop.set()
+        th.join()
+        if rc != 0:
+            raise SystemExit(f"deploy infer failed ({rc}): {' '.join(cmd)}")
+        n = 2100 * repeats
+        rows.append([log.name, str(n), f"{peak / 2**20:.0f}", f"{time.perf_counter() - t:.1f}"])
+    return rows
+
+
+def bench_gpu(frames: int = 50) -> list[list[str]]:
+    """Bare eager step at 1280x384 on the GPU: fp32, bf16 + channels-last, + torch.compile."""
+    from core.model import ModelConfig, build_model
+    from deploy.streaming import StepModule
+
+    dev = torch.device("cuda")
+    rows = [["GPU 1280x384 w1", "pairs/s"]]
+    for label, bf16, cl, comp in (
+        ("fp32", False, False, False),
+        ("bf16 + channels-last", True, True, False),
+        ("bf16 + channels-last + compile", True, True, True),
+    ):
+        model = build_model(ModelConfig(dropout=0.0)).eval()
+        step = StepModule(model).to(dev)
+        if cl:
+            step = step.to(memory_format=torch.channels_last)
+        fn = torch.compile(step) if comp else step
+        prev = torch.randint(0, 256, (1, 384, 1280, 3), dtype=torch.uint8, device=dev)
+        state = [torch.zeros(s, device=dev) for s in step.state_shapes]
+        with torch.inference_mode(), torch.autocast("cuda", torch.bfloat16, enabled=bf16):
+            for _ in range(5):
+                out = fn(prev, prev, *state)
+            torch.cuda.synchronize()
+            t = time.perf_counter()
+            for _ in range(frames):
+                out = fn(prev, prev, *state)
+                state = list(out[1:])
+            torch.cuda.synchronize()
+        rows.append([label, f"{frames / (time.perf_counter() - t):.1f}"])
+    return rows
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--only", choices=["demo", "paper", "rss", "gpu"])
+    p.add_argument("--gpu", action="store_true", help="also the GPU figures (needs CUDA)")
+    args = p.parse_args()
+    OUT.mkdir(exist_ok=True)
+    if args.only in (None, "demo", "paper"):
+        rows = []
+        for label in SIZES:
+            if args.only is None or label.startswith(args.only):
+                part = bench_size(label, args.rounds)
+                rows += part if not rows else part[1:]
+        print(table(rows))
+    if args.only in (None, "rss"):
+        print(table(bench_rss()))
+    if args.only == "gpu" or args.gpu:
+        if not torch.cuda.is_available():
+            raise SystemExit("no CUDA GPU here")
+        print(table(bench_gpu()))
+
+
+if __name__ == "__main__":
+    main()
