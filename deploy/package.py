@@ -19,7 +19,6 @@ named like the package is whole; :func:`read_package` checks the checksum before
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -27,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from core.errors import PoseConvGRUError
+from trainer.checkpoint import sha256_of  # one hashing helper for checkpoints and packages
 
 PACKAGE_FORMAT = 1
 MANIFEST = "model.json"
@@ -37,16 +37,6 @@ RUNTIMES = tuple(FILES)
 
 class PackageError(PoseConvGRUError):
     """A model package is missing, incomplete, corrupt or not one of ours."""
-
-
-def sha256_of(path: str | Path) -> tuple[str, int]:
-    """(hex sha256, size in bytes) of a file, read in 4 MiB blocks."""
-    h, n = hashlib.sha256(), 0
-    with open(path, "rb") as f:
-        while block := f.read(1 << 22):
-            h.update(block)
-            n += len(block)
-    return h.hexdigest(), n
 
 
 @dataclass

@@ -9,18 +9,22 @@
 #      writing KITTI / TUM / Foxglove MCAP outputs, then the model against the baselines
 set -euo pipefail
 OUT=${DEMO_OUT:-demo-out}
-SEQS=${DEMO_SEQUENCES:-24}       # KITTI-layout training sequences (plus one for validation)
-FRAMES=${DEMO_FRAMES:-160}       # frames per rendered sequence (10 Hz)
-EPOCHS=${DEMO_EPOCHS:-4}
+SEQS=${DEMO_SEQUENCES:-24}       # short KITTI-layout training sequences: many worlds, not long ones
+FRAMES=${DEMO_FRAMES:-160}       # frames per training sequence (10 Hz)
+LONG=${DEMO_LONG_FRAMES:-400}    # frames of the validation sequence (>= 100 m for the KITTI metric)
+LOGS=${DEMO_LOG_FRAMES:-800}     # frames of each MCAP log: the held-out one spans several 100 m
+EPOCHS=${DEMO_EPOCHS:-7}
 rm -rf "$OUT"
 mkdir -p "$OUT"
 start=$(date +%s)
 last=$((SEQS - 1))
 train=$(python -c "import json; print(json.dumps([f'{i:02d}' for i in range($SEQS)] + ['50']))")
 
-echo "== 1/6 render the synthetic world: $((SEQS + 1)) KITTI-layout sequences and 2 MCAP logs ($FRAMES frames each, 320x96)"
-ingest synth --out "$OUT/kitti" --sequences $((SEQS + 1)) --frames "$FRAMES" --size 320x96 --seed 0 --workers 2
-ingest synth --out "$OUT/logs" --format mcap --sequences 2 --frames "$FRAMES" --size 320x96 \
+echo "== 1/6 render the synthetic world: $SEQS + 1 KITTI-layout sequences, 2 MCAP logs (320x96)"
+ingest synth --out "$OUT/kitti" --sequences "$SEQS" --frames "$FRAMES" --size 320x96 --seed 0 --workers 2
+ingest synth --out "$OUT/kitti" --sequences 1 --frames "$LONG" --size 320x96 --seed "$SEQS" \
+  --first-name "$SEQS" -q
+ingest synth --out "$OUT/logs" --format mcap --sequences 2 --frames "$LOGS" --size 320x96 \
   --seed 50 --first-name 50 --workers 2
 
 echo "== 2/6 ingest kitti + ingest mcap -> one store (validation: $SEQS; 51.mcap is held out)"
@@ -44,11 +48,14 @@ print(f"\ntrain loss {first['train_loss']:.4f} -> {last['train_loss']:.4f}; "
 from deploy.evaluate.db import EvalDB
 db = EvalDB(f"{out}/eval.sqlite")
 print("\nKITTI metric per epoch on the validation sequence (scored while training ran):", file=sys.stderr)
+fmt = lambda v: "n/a" if v is None else f"{v:.2f}"
 for r in db.scores("run"):
-    print(f"  epoch {r['epoch']}  {r['sequence']}: t_rel {r['t_rel']:.2f} %  "
-          f"r_rel {r['r_rel']:.2f} deg/100m  ATE {r['ate']:.2f} m", file=sys.stderr)
+    print(f"  epoch {r['epoch']}  {r['sequence']}: t_rel {fmt(r['t_rel'])} %  "
+          f"r_rel {fmt(r['r_rel'])} deg/100m  ATE {fmt(r['ate'])} m", file=sys.stderr)
 best = db.best_epoch("run")
-print(f"  best epoch: {best[0]} (t_rel {best[1]:.2f} %)", file=sys.stderr)
+if best is None:  # no t_rel (a validation path shorter than 100 m): the last epoch
+    best = (last["epoch"], None)
+print(f"  best epoch: {best[0]} (t_rel {fmt(best[1])} %)", file=sys.stderr)
 print(f"epoch_{best[0]:04d}")
 PY
 )

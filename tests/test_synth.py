@@ -233,3 +233,30 @@ def test_sequence_rejects_a_short_pose_file(tmp_path):
         generate_sequence(tmp_path, "04", num_frames=n, start=5, pose_file=KITTI_04)
     with pytest.raises(IngestError, match="04.txt"):
         generate_sequence(tmp_path, "04", num_frames=10, stride=0, pose_file=KITTI_04)
+
+
+def test_mcap_log_matches_the_kitti_sequence(tmp_path):
+    # The same seed gives the same world and path in either layout; the MCAP's frames are
+    # JPEG (lossy), its poses and calibration exact.
+    from ingest.cli import main as ingest_main
+    from ingest.mcap.reader import read_frames, scan_camera_log
+    from ingest.synth import generate_log
+
+    seq = generate_sequence(tmp_path / "kitti", "07", num_frames=6, width=96, height=80, seed=3)
+    log_path = generate_log(tmp_path / "logs", "07", num_frames=6, width=96, height=80, seed=3)
+    assert log_path == tmp_path / "logs" / "07.mcap" and not list(log_path.parent.glob("*.tmp"))
+    log = scan_camera_log(log_path)
+    kitti = open_sequence(tmp_path / "kitti", "07")
+    assert len(log) == 6 and log.pose_topic == "/camera/pose"
+    np.testing.assert_allclose(log.poses, kitti.poses, atol=1e-9)
+    np.testing.assert_allclose(log.intrinsics, kitti.intrinsics(), atol=1e-9)
+    assert np.diff(log.log_times_ns).tolist() == [100_000_000] * 5
+    for payload, path in zip(
+        read_frames(log, 0, 5), sorted((seq / "image_2").glob("*.png")), strict=True
+    ):
+        diff = np.abs(payload.rgb.astype(int) - read_image(path).astype(int))
+        assert diff.mean() < 4.0  # JPEG quality 90
+    # the CLI renders both formats, several sequences in parallel
+    argv = ["synth", "--out", str(tmp_path / "cli"), "--format", "mcap", "--sequences", "2"]
+    assert ingest_main([*argv, "--frames", "3", "--size", "96x80", "--workers", "2", "-q"]) == 0
+    assert sorted(p.name for p in (tmp_path / "cli").iterdir()) == ["00.mcap", "01.mcap"]

@@ -120,7 +120,7 @@ def test_corrupt_checkpoint_is_refused_and_resume_falls_back(tmp_path):
     ckpt.save(evil, {"epoch": 0, "step": 0, "model": {"x": torch.zeros(1)}})
     torch.save({"epoch": 0, "step": 0, "payload": shutil.rmtree}, evil / "state.pt")
     meta = json.loads((evil / "meta.json").read_text())
-    meta["sha256"], meta["bytes"] = ckpt._sha256(evil / "state.pt")
+    meta["sha256"], meta["bytes"] = ckpt.sha256_of(evil / "state.pt")
     (evil / "meta.json").write_text(json.dumps(meta))
     with pytest.raises(ckpt.CheckpointError, match="weights_only"):
         ckpt.load(evil)

@@ -172,7 +172,8 @@ def work_dir(run_dir: Location) -> Path:
 # Checkpoints
 
 
-def _sha256(path: Path) -> tuple[str, int]:
+def sha256_of(path: str | Path) -> tuple[str, int]:
+    """(hex sha256, size in bytes) of a local file, read in 4 MiB blocks."""
     h, n = hashlib.sha256(), 0
     with open(path, "rb") as f:
         while block := f.read(1 << 22):
@@ -186,7 +187,7 @@ def _save_local(d: Path, state: dict[str, Any], metrics: dict | None) -> Path:
     tmp = d / (STATE + ".tmp")
     torch.save(state, tmp)
     os.replace(tmp, d / STATE)
-    digest, size = _sha256(d / STATE)
+    digest, size = sha256_of(d / STATE)
     meta = {
         "format": FORMAT,
         "epoch": int(state["epoch"]),
@@ -283,7 +284,7 @@ def load(directory: Location, map_location: str | torch.device = "cpu") -> dict[
 
 
 def _verified_load(path: Path, where: str, meta: dict, map_location) -> dict[str, Any]:
-    digest, size = _sha256(path)
+    digest, size = sha256_of(path)
     if size != meta["bytes"]:
         raise CheckpointError(
             f"{where}: {size} bytes, but the checkpoint was written with {meta['bytes']}: truncated"
