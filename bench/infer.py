@@ -1,6 +1,6 @@
 """Benchmark ``deploy infer``: frames/s per runtime against the bare network, and memory.
 
-For each size (the demo's quarter-width 320x96 model, the paper's full 1280x384 one) a model of
+For each size (the demo's eighth-width 320x96 model, the paper's full 1280x384 one) a model of
 random weights (speed does not depend on the weights) is exported as TorchScript and ONNX, then
 in alternating rounds, per runtime (eager PyTorch from the checkpoint, TorchScript, ONNX Runtime):
 
@@ -34,7 +34,7 @@ from common import OUT, median, synthetic_kitti, synthetic_mcap, table, tree_rss
 
 SIZES = {
     # name: (width multiplier, W, H, frames in the log, rounds)
-    "demo 320x96 w0.25": (0.25, 320, 96, None, None),
+    "demo 320x96 w0.125": (0.125, 320, 96, None, None),
     "paper 1280x384 w1": (1.0, 1280, 384, 12, 1),
 }
 RUNTIMES = ("eager", "torchscript", "onnx")
@@ -76,8 +76,8 @@ def _models(width, w, h) -> dict[str, object]:
 
 
 def _log(w: int, h: int, frames: int | None):
-    if frames is None:  # the ingest benchmark's cached 3 x 100 frames, demo size
-        return synthetic_mcap(synthetic_kitti(100, 3, w, h))
+    if frames is None:  # the ingest benchmark's cached 3 x 700 frames back to back, demo size
+        return synthetic_mcap(synthetic_kitti(700, 3, w, h))
     return synthetic_mcap(synthetic_kitti(frames, 1, w, h))
 
 
@@ -136,7 +136,7 @@ def bench_size(label: str, rounds: int) -> list[list[str]]:
 
 def bench_rss() -> list[list[str]]:
     """Peak RSS of `deploy infer` (ONNX, demo size, --mcap-out) on a short and a 3x longer log."""
-    width, w, h, _, _ = SIZES["demo 320x96 w0.25"]
+    width, w, h, _, _ = SIZES["demo 320x96 w0.125"]
     models = _models(width, w, h)
     kitti = synthetic_kitti(700, 3, w, h)
     rows = [["log", "frames", "peak RSS MiB", "seconds"]]

@@ -207,8 +207,13 @@ def pose6_to_matrix(v) -> np.ndarray:
     lead = v.shape[:-1]
     flat = v.reshape(-1, 6)
     T = np.zeros((flat.shape[0], 4, 4))
-    if flat.shape[0]:
-        T[:, :3, :3] = Rotation.from_euler("xyz", flat[:, 3:]).as_matrix()
+    # R = Rz(rz) Ry(ry) Rx(rx), scipy's from_euler("xyz") written out: the same numbers, without
+    # scipy's per-call overhead (~0.15 ms), which streaming inference pays once per frame
+    cx, cy, cz = np.cos(flat[:, 3]), np.cos(flat[:, 4]), np.cos(flat[:, 5])
+    sx, sy, sz = np.sin(flat[:, 3]), np.sin(flat[:, 4]), np.sin(flat[:, 5])
+    T[:, 0, 0], T[:, 0, 1], T[:, 0, 2] = cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx
+    T[:, 1, 0], T[:, 1, 1], T[:, 1, 2] = sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx
+    T[:, 2, 0], T[:, 2, 1], T[:, 2, 2] = -sy, cy * sx, cy * cx
     T[:, :3, 3] = flat[:, :3]
     T[:, 3, 3] = 1.0
     return T.reshape(*lead, 4, 4)

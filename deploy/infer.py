@@ -3,7 +3,8 @@
 The source (``deploy.sources``: KITTI sequence folder, MCAP log, store sequence) streams one
 decoded frame at a time; each frame is resized to the model's input (``resize_frame``, the rule
 training used) and stepped against the previous one (``deploy.runtime``), so memory is flat in
-the log length apart from the trajectory itself (16 doubles per frame).
+the log length apart from the trajectory itself (16 doubles per frame). Decoding and resizing
+run one thread ahead of the network (:data:`PREFETCH` frames at most).
 
 Recurrent state: the ConvGRU state is carried from pair to pair and reset to zeros every
 ``reset_every`` pairs. The default is the training clip's pair count (``data.clip_length - 1``,
@@ -28,7 +29,10 @@ Outputs in ``out_dir`` (named after the sequence, e.g. ``05``)::
 from __future__ import annotations
 
 import json
+import queue
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -55,6 +59,49 @@ class InferResult:
     @property
     def fps(self) -> float:
         return self.estimated / self.seconds if self.seconds > 0 else float("nan")
+
+
+PREFETCH = 4
+"""Frames decoded and resized ahead of the network, on a thread: image decoding and resizing
+release the GIL, as ONNX Runtime and torch do, so they overlap the step (at most this many
+frames in memory)."""
+
+
+def _prefetched(frames: Iterator, size: tuple[int, int], depth: int = PREFETCH) -> Iterator:
+    """(frame, frame resized to ``size`` or None) from ``frames``, produced on a thread."""
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    end = object()
+
+    def put(item) -> bool:
+        while not stop.is_set():
+            try:
+                q.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def work() -> None:
+        try:
+            for f in frames:
+                img = resize_frame(f.rgb, size) if f.rgb is not None else None
+                if not put((f, img)):
+                    return
+        except BaseException as exc:  # re-raised in the consumer, with its traceback
+            put(exc)
+        put(end)
+
+    t = threading.Thread(target=work, name="infer-decode", daemon=True)
+    t.start()
+    try:
+        while (item := q.get()) is not end:
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()  # the consumer stopped early (an error, Ctrl-C): let the thread end
+        t.join(timeout=5)
 
 
 def _write_kitti(path: Path, est: np.ndarray, have: np.ndarray) -> None:
@@ -115,14 +162,13 @@ def infer(
     start = time.perf_counter()
     try:
         bar = tqdm(total=n, desc=f"infer {name}", unit="frame", disable=not progress)
-        for f in src.frames():
+        for f, img in _prefetched(src.frames(), opened.input_size):
             bar.update(1)
             if writer is not None:
                 writer.image(f.stamp_ns, f.rgb, f.message)
-            if f.rgb is None:
+            if img is None:
                 skipped.append((f.pos, f.error or "no image"))
                 continue
-            img = resize_frame(f.rgb, opened.input_size)
             if prev is None:
                 start_pose = src.gt[f.pos]
                 pose = start_pose.copy() if np.isfinite(start_pose).all() else np.eye(4)
