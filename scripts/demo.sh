@@ -13,7 +13,7 @@ SEQS=${DEMO_SEQUENCES:-24}       # short KITTI-layout training sequences: many w
 FRAMES=${DEMO_FRAMES:-160}       # frames per training sequence (10 Hz)
 LONG=${DEMO_LONG_FRAMES:-400}    # frames of the validation sequence (>= 100 m for the KITTI metric)
 LOGS=${DEMO_LOG_FRAMES:-800}     # frames of each MCAP log: the held-out one spans several 100 m
-EPOCHS=${DEMO_EPOCHS:-7}
+EPOCHS=${DEMO_EPOCHS:-6}
 rm -rf "$OUT"
 mkdir -p "$OUT"
 start=$(date +%s)

@@ -272,3 +272,37 @@ def test_export_cli_prints_the_package(tmp_path, capsys):
     ck = tiny_checkpoint(tmp_path)
     assert main(["export", str(ck), "--format", "torchscript", "--out", str(tmp_path / "ts")]) == 0
     assert "wrote" in capsys.readouterr().out and (tmp_path / "ts" / "model.ts").is_file()
+
+
+def test_a_package_runs_with_onnxruntime_alone_as_docs_deploy_md_shows(exported, tmp_path):
+    # docs/deploy.md's loop (ONNX Runtime + model.json, nothing of this project) against
+    # evaluate checkpoint's trajectory of the same frames.
+    import onnxruntime as ort
+
+    _, ck, packages = exported
+    m = json.loads((packages["onnx"] / "model.json").read_text())
+    sess = ort.InferenceSession(str(packages["onnx"] / "model.onnx"))
+    size = (m["input"]["width"], m["input"]["height"])
+    frames = list(synthetic_frames(tmp_path, n=9))
+    names = [s["name"] for s in m["state"]]
+    state = [np.zeros(s["shape"], np.float32) for s in m["state"]]
+    prev, pairs, poses = None, 0, []
+    for rgb in frames:
+        cur = cv2.resize(rgb, size, interpolation=cv2.INTER_AREA)[None]
+        if prev is not None:
+            if pairs == m["reset_every"]:
+                state, pairs = [np.zeros_like(s) for s in state], 0
+            pose, *state = sess.run(
+                None, {"prev": prev, "cur": cur, **dict(zip(names, state, strict=True))}
+            )
+            pairs += 1
+            poses.append(pose[0])
+        prev = cur
+    model, cfg = load_model(ck)
+    T = cfg.data.clip_length
+    ref = []
+    with torch.no_grad():  # windows of T frames sharing one, each from the zero state
+        for start in range(0, len(frames) - 1, T - 1):
+            clip = torch.from_numpy(np.stack(frames[start : start + T]))[None]
+            ref.append(model(normalise_frames(clip))[0][0].numpy())
+    np.testing.assert_allclose(np.stack(poses), np.concatenate(ref), atol=1e-4)
