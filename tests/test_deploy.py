@@ -156,7 +156,7 @@ def test_infer_kitti_folder_skips_an_undecodable_frame(tmp_path, exported, capsy
     (root / "sequences" / "00" / "image_2" / "000005.png").write_bytes(b"\x89PNG broken")
     out = tmp_path / "vo"
     seq = root / "sequences" / "00"
-    assert main(["infer", str(packages["torchscript"]), str(seq), "--out", str(out), "-q"]) == 0
+    assert main(["infer", str(packages["torchscript"]), str(seq), "--out", str(out), "--mcap-out", "-q"]) == 0  # fmt: skip
     text = capsys.readouterr().out
     assert "skipped frame 5: " in text and "000005.png: not a decodable image" in text
     assert "11 of 12 frames estimated (1 skipped)" in text and "too short for KITTI's" in text
@@ -165,6 +165,25 @@ def test_infer_kitti_folder_skips_an_undecodable_frame(tmp_path, exported, capsy
     np.testing.assert_allclose(P[0], read_kitti_poses(root / "poses" / "00.txt")[0], atol=1e-9)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["skipped"][0]["frame"] == 5 and summary["estimated"] == 11
+    # a source without camera messages to copy: its frames go into the MCAP as JPEG
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    with open(out / "00.mcap", "rb") as f:
+        got = {}
+        for schema, channel, _, msg in make_reader(
+            f, decoder_factories=[DecoderFactory()]
+        ).iter_decoded_messages():
+            got.setdefault(channel.topic, []).append((schema.name, msg))
+    assert {t: len(v) for t, v in got.items()} == {
+        "/camera/image": 11,
+        "/vo/pose": 11,
+        "/tf": 11,
+        "/vo/path": 2,
+    }
+    name, img = got["/camera/image"][0]
+    assert name == "foxglove.CompressedImage" and img.format == "jpeg"
+    assert cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_COLOR).shape == (H, W, 3)
 
 
 def _mcap_log(path, n, bad=()):
