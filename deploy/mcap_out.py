@@ -45,10 +45,11 @@ def _stamp(msg, t_ns: int) -> None:
     )
 
 
-def _fill_pose(pose, T: np.ndarray) -> None:
+def _fill(position, orientation, T: np.ndarray) -> None:
+    """A foxglove Vector3 + Quaternion pair (a Pose's, a FrameTransform's) from a 4x4 pose."""
     x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
-    pose.position.x, pose.position.y, pose.position.z = map(float, T[:3, 3])
-    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (
+    position.x, position.y, position.z = map(float, T[:3, 3])
+    orientation.x, orientation.y, orientation.z, orientation.w = (
         float(x),
         float(y),
         float(z),
@@ -118,20 +119,14 @@ class TrajectoryMcapWriter:
         ``path_every`` poses) /vo/path."""
         pim = PoseInFrame(frame_id=WORLD)
         _stamp(pim, t_ns)
-        _fill_pose(pim.pose, T)
+        _fill(pim.pose.position, pim.pose.orientation, T)
         self._add(self.pose_channel, t_ns, pim.SerializeToString())
         tf = FrameTransform(parent_frame_id=WORLD, child_frame_id=self.frame_id)
         _stamp(tf, t_ns)
-        x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
-        tf.translation.x, tf.translation.y, tf.translation.z = map(float, T[:3, 3])
-        tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = (
-            float(x),
-            float(y),
-            float(z),
-            float(w),
-        )
+        _fill(tf.translation, tf.rotation, T)
         self._add(self.tf_channel, t_ns, tf.SerializeToString())
-        _fill_pose(self.path_msg.poses.add(), T)
+        pose = self.path_msg.poses.add()
+        _fill(pose.position, pose.orientation, T)
         self.count += 1
         self.last_t = t_ns
         if self.count % self.path_every == 0:
