@@ -99,13 +99,24 @@ def _read_kitti(source: PathOrFile, indexed: bool) -> tuple[np.ndarray, np.ndarr
     return idx, np.stack(rows)
 
 
-def write_kitti_poses(dest: PathOrFile, poses: np.ndarray) -> None:
-    """Write (N, 4, 4) or (N, 3, 4) camera-to-world poses as a KITTI pose file."""
+def write_kitti_poses(dest: PathOrFile, poses: np.ndarray, frames=None) -> None:
+    """Write (N, 4, 4) or (N, 3, 4) camera-to-world poses as a KITTI pose file; with ``frames``
+    (N,) increasing frame indices, 13 columns per row (the index first: the form
+    :func:`read_kitti_poses_indexed` reads, for trajectories that skip frames)."""
     poses = np.asarray(poses, dtype=np.float64)
     if poses.ndim != 3 or poses.shape[1:] not in ((4, 4), (3, 4)):
         raise PoseFileError(f"poses must have shape (N, 4, 4) or (N, 3, 4), got {poses.shape}")
+    table = poses[:, :3, :].reshape(-1, 12)
     buf = io.StringIO()
-    np.savetxt(buf, poses[:, :3, :].reshape(-1, 12), fmt="%.9e")
+    if frames is None:
+        np.savetxt(buf, table, fmt="%.9e")
+    else:
+        frames = np.asarray(frames, dtype=np.int64)
+        if frames.shape != (len(poses),) or np.any(np.diff(frames) <= 0) or np.any(frames < 0):
+            raise PoseFileError(
+                f"frames must be {len(poses)} increasing indices >= 0, got shape {frames.shape}"
+            )
+        np.savetxt(buf, np.column_stack([frames, table]), fmt=["%d"] + ["%.9e"] * 12)
     with _open(dest, "w") as (f, _):
         f.write(buf.getvalue())
 

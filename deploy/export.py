@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from deploy.package import RUNTIMES, PackageError, write_package
+from deploy.package import RUNTIMES, PackageError, model_version, software_version, write_package
 from deploy.streaming import StepModule
 from trainer import checkpoint as ckpt
-from trainer.config import config_from_dict, config_to_dict
+from trainer.config import config_to_dict
 
 ONNX_OPSET = 18
 TOLERANCE = 1e-4
@@ -67,14 +67,10 @@ def export_model(
     """Write the package of ``checkpoint`` (an ``epoch_NNNN`` directory) for ``runtime`` to ``out``."""
     if runtime not in RUNTIMES:
         raise PackageError(f"--format {runtime!r}: expected one of {RUNTIMES}")
-    from core.model import build_model
+    from deploy.evaluate.checkpoint import load_model
 
-    state = ckpt.load(checkpoint)
+    model, cfg = load_model(checkpoint)
     meta = ckpt.read_meta(checkpoint)
-    cfg = config_from_dict(state["config"])
-    model = build_model(cfg.model)
-    model.load_state_dict(state["model"])
-    model.eval()
     step = StepModule(model).eval()
     h, w = cfg.model.image_height, cfg.model.image_width
     example = _example(step, h, w)
@@ -86,13 +82,11 @@ def export_model(
         check_export(step, runtime, path, example)
 
     ins, outs = _names(len(step.state_shapes))
-    import core
-
     manifest = {
-        "model_version": f"{Path(checkpoint).resolve().parent.name}-epoch{meta['epoch']:04d}-{meta['sha256'][:8]}",
+        "model_version": model_version(checkpoint, meta),
         "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         "software": {
-            "poseconvgru": getattr(core, "__version__", "0.1.0"),
+            "poseconvgru": software_version(),
             "torch": torch.__version__,
             **({"onnx_opset": ONNX_OPSET} if runtime == "onnx" else {}),
         },

@@ -40,7 +40,7 @@ import numpy as np
 
 from core import geometry, metrics
 from core.store.clips import resize_frame
-from core.trajectory_io import write_tum
+from core.trajectory_io import write_kitti_poses, write_tum
 from deploy.runtime import open_model
 from deploy.sources import open_source
 
@@ -104,17 +104,6 @@ def _prefetched(frames: Iterator, size: tuple[int, int], depth: int = PREFETCH) 
         t.join(timeout=5)
 
 
-def _write_kitti(path: Path, est: np.ndarray, have: np.ndarray) -> None:
-    rows = est[have][:, :3, :].reshape(-1, 12)
-    with open(path, "w") as f:
-        if have.all():
-            for r in rows:
-                f.write(" ".join(f"{v:.9e}" for v in r) + "\n")
-        else:
-            for i, r in zip(np.flatnonzero(have), rows, strict=True):
-                f.write(f"{i} " + " ".join(f"{v:.9e}" for v in r) + "\n")
-
-
 def infer(
     model: str | Path,
     source: str | Path,
@@ -156,9 +145,7 @@ def infer(
             path_every=path_every,
         )
     runner.reset()
-    prev = None
-    pose = None
-    pairs = 0
+    prev, pairs = None, 0
     start = time.perf_counter()
     try:
         bar = tqdm(total=n, desc=f"infer {name}", unit="frame", disable=not progress)
@@ -195,7 +182,7 @@ def infer(
     for pos, why in skipped:
         log(f"skipped frame {pos}: {why}")
     kitti_path, tum_path = out / f"{name}.txt", out / f"{name}.tum"
-    _write_kitti(kitti_path, est, have)
+    write_kitti_poses(kitti_path, est[have], None if have.all() else np.flatnonzero(have))
     write_tum(tum_path, stamps[have] / 1e9, est[have])
     outputs = {"kitti": str(kitti_path), "tum": str(tum_path), **outputs}
     result = InferResult(name, n, int(have.sum()), skipped, outputs, seconds, notes=src.notes)

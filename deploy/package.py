@@ -69,6 +69,22 @@ class ModelPackage:
         return int(self.manifest["reset_every"])
 
 
+def model_version(checkpoint: str | Path, meta: dict) -> str:
+    """``RUN-epochNNNN-<first 8 hex of the checkpoint's sha256>``: names a model the same way
+    whether it runs from its package or straight from the checkpoint."""
+    return f"{Path(checkpoint).resolve().parent.name}-epoch{meta['epoch']:04d}-{meta['sha256'][:8]}"
+
+
+def software_version() -> str:
+    """The installed poseconvgru distribution's version ("unknown" when run from a bare tree)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("poseconvgru")
+    except PackageNotFoundError:
+        return "unknown"
+
+
 def read_package(path: str | Path) -> ModelPackage:
     """The package at ``path`` after checking its manifest and checksum, or :class:`PackageError`."""
     d = Path(path)

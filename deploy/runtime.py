@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from deploy.package import PackageError, read_package
+from deploy.package import PackageError, model_version, read_package
 
 
 class Runner:
@@ -143,7 +143,7 @@ def open_model(path: str | Path, threads: int | None = None) -> OpenedModel:
             (cfg.model.image_width, cfg.model.image_height),
             cfg.data.clip_length - 1,
             str(d),
-            f"{d.resolve().parent.name}-epoch{meta['epoch']:04d}-{meta['sha256'][:8]}",
+            model_version(d, meta),
             {"config": cfg},
         )
     raise PackageError(

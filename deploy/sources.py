@@ -117,6 +117,7 @@ def _kitti(root: Path, name: str, camera: str) -> Source:
 
 def _mcap(path: Path, camera_topic: str | None, pose_topic: str | None) -> Source:
     from ingest.errors import IngestError
+    from ingest.from_mcap import McapOptions, sequence_name_for
     from ingest.mcap.poses import associate_poses
     from ingest.mcap.reader import read_frames, scan_camera_log
 
@@ -130,7 +131,8 @@ def _mcap(path: Path, camera_topic: str | None, pose_topic: str | None) -> Sourc
     if n == 0:
         raise SourceError(f"{path}: camera topic {log.camera_topic} has no messages")
     if log.pose_topic is not None and len(log.pose_times_ns):
-        gt, _ = associate_poses(log.stamps_ns, log.pose_times_ns, log.poses, int(0.25e9))
+        gap_ns = int(McapOptions.max_pose_gap_s * 1e9)  # as `ingest mcap` interpolates them
+        gt, _ = associate_poses(log.stamps_ns, log.pose_times_ns, log.poses, gap_ns)
     else:
         gt = np.full((n, 4, 4), np.nan)
     # (Schema, message encoding) of the camera channel, to copy it into --mcap-out unchanged
@@ -140,8 +142,6 @@ def _mcap(path: Path, camera_topic: str | None, pose_topic: str | None) -> Sourc
         for fp in read_frames(log, 0, n - 1, salvage=True):
             k = fp.index
             yield Frame(k, int(log.frame_ids[k]), fp.stamp_ns, fp.rgb, fp.error, fp.message)
-
-    from ingest.from_mcap import sequence_name_for
 
     return Source(
         "mcap",

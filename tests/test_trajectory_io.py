@@ -20,6 +20,20 @@ def test_kitti_round_trip(tmp_path):
     np.testing.assert_allclose(read_kitti_poses(buf), poses, atol=1e-8)
 
 
+def test_kitti_indexed_round_trip_for_trajectories_that_skip_frames(tmp_path):
+    from core.trajectory_io import read_kitti_poses_indexed
+
+    poses, frames = make_poses(6), np.array([0, 1, 3, 4, 7, 9])
+    write_kitti_poses(tmp_path / "p.txt", poses, frames)
+    first = (tmp_path / "p.txt").read_text().splitlines()[2].split()
+    assert len(first) == 13 and first[0] == "3"
+    idx, got = read_kitti_poses_indexed(tmp_path / "p.txt")
+    assert idx.tolist() == frames.tolist()
+    np.testing.assert_allclose(got, poses, atol=1e-8)
+    with pytest.raises(PoseFileError, match="increasing indices"):
+        write_kitti_poses(tmp_path / "q.txt", poses, frames[::-1])
+
+
 def test_tum_round_trip(tmp_path):
     poses, stamps = make_poses(15), np.arange(15) * 0.1 + 1e9
     write_tum(tmp_path / "t.txt", stamps, poses)
