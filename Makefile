@@ -3,7 +3,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export PYTHONUNBUFFERED := 1
 
-.PHONY: demo test test-fast lint format bench clean venv
+.PHONY: demo seeds test test-fast lint format bench clean venv
 
 venv: $(VENV)/.installed
 
@@ -13,6 +13,9 @@ $(VENV)/.installed: pyproject.toml scripts/bootstrap.sh
 
 demo: venv  ## render a synthetic world, ingest it, train on it; everything lands in demo-out/
 	PATH=$(abspath $(BIN)):$$PATH bash scripts/demo.sh
+
+seeds: venv  ## the demo under SEEDS="0 1 2" (one rendered world), one row per seed; exit 1 if any fails
+	PATH=$(abspath $(BIN)):$$PATH bash scripts/seeds.sh
 
 test: venv  ## the whole suite, slow end-to-end tests included (what CI runs)
 	$(BIN)/python -m pytest -q
@@ -34,4 +37,4 @@ bench: venv  ## benchmarks (by hand; they print ratios against a baseline run al
 	$(BIN)/python bench/infer.py
 
 clean:
-	rm -rf demo-out bench-out .pytest_cache .ruff_cache
+	rm -rf demo-out seeds-out bench-out .pytest_cache .ruff_cache

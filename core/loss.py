@@ -4,6 +4,11 @@ For predictions and targets ``[B, N, 6]`` laid out (tx, ty, tz, rx, ry, rz), in 
 radians, the loss is ``mean_pairs(|t - t_hat|^2) + beta * mean_pairs(|phi - phi_hat|^2)``:
 squared norms summed over the three components and averaged over the B*N frame pairs, which is
 the paper's ``1/(MN) sum ||P - P_hat||^2 + beta ||Phi - Phi_hat||^2``.
+
+With target normalisation (``scale``: the per-component standard deviation of the training
+targets) every component's error is first divided by its spread, so each of the six counts by
+how well it is predicted relative to how much it varies, instead of by a hand-set beta (a
+per-pair rotation of ~0.01 rad against ~1 m of translation made beta = 0.9 ignore rotation).
 """
 
 from __future__ import annotations
@@ -12,20 +17,26 @@ import torch
 from torch import Tensor
 
 
-def pose_loss(pred: Tensor, target: Tensor, beta: float) -> tuple[Tensor, Tensor, Tensor]:
-    """(total, translation part, rotation part before beta); all scalar tensors."""
+def pose_loss(
+    pred: Tensor, target: Tensor, beta: float, scale: Tensor | None = None
+) -> tuple[Tensor, Tensor, Tensor]:
+    """(total, translation part, rotation part before beta); all scalar tensors. ``scale``
+    [6]: divide each component's error by it (target normalisation), else metres and radians."""
     if pred.shape != target.shape or pred.shape[-1] != 6:
         raise ValueError(
             f"pose_loss needs matching [..., 6] tensors, got {pred.shape} and {target.shape}"
         )
-    diff = (pred - target.to(pred.dtype)) ** 2
+    diff = pred - target.to(pred.dtype)
+    if scale is not None:
+        diff = diff / scale.to(diff)
+    diff = diff**2
     trans = diff[..., :3].sum(-1).mean()
     rot = diff[..., 3:].sum(-1).mean()
     return trans + beta * rot, trans, rot
 
 
 def consistency_loss(
-    model, frames: Tensor, target: Tensor, beta1: float, beta2: float
+    model, frames: Tensor, target: Tensor, beta1: float, beta2: float, scale: Tensor | None = None
 ) -> tuple[Tensor, Tensor, Tensor]:
     """The "-cons" loss of the paper (its eq. for PoseConvGRU-cons): the clip forward with
     ``beta1``, plus the same clip reversed in time with ``beta2``, whose targets are the pose of
@@ -40,8 +51,8 @@ def consistency_loss(
     pred_f, _ = model(frames)
     pred_b, _ = model(frames.flip(1))
     target_b = reverse_relative_pose6_torch(target.to(pred_f.dtype))
-    fwd, t_f, r_f = pose_loss(pred_f, target, beta1)
-    bwd, t_b, r_b = pose_loss(pred_b, target_b, beta2)
+    fwd, t_f, r_f = pose_loss(pred_f, target, beta1, scale)
+    bwd, t_b, r_b = pose_loss(pred_b, target_b, beta2, scale)
     return fwd + bwd, (t_f + t_b) / 2, (r_f + r_b) / 2
 
 

@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -142,11 +142,24 @@ class ModelConfig:
     dropout: float = 0.5
     """Dropout probability in the pose head, between its two FC layers; in [0, 1)."""
 
+    pose_mean: list[float] = field(default_factory=lambda: [0.0] * POSE_DIM)
+    """Target normalisation, mean of (tx, ty, tz, rx, ry, rz) (metres, radians): the head's last
+    layer predicts ``(pose - pose_mean) / pose_std`` and the model returns ``pose`` (so callers,
+    exported packages included, always see metres and radians). The trainer fills both from the
+    training set's pairs when ``optim.normalise_targets`` is on; the defaults are the identity."""
+
+    pose_std: list[float] = field(default_factory=lambda: [1.0] * POSE_DIM)
+    """Target normalisation, per-component standard deviation (metres, radians; > 0)."""
+
     def __post_init__(self) -> None:
         for name in ("width", "dropout"):  # accept ints (TOML may write 1.0 as 1), store floats
             value = getattr(self, name)
             if isinstance(value, int) and not isinstance(value, bool):
                 setattr(self, name, float(value))
+        for name in ("pose_mean", "pose_std"):
+            value = getattr(self, name)
+            if isinstance(value, (list, tuple)):
+                setattr(self, name, [float(v) for v in value])
         self.validate()
 
     def validate(self) -> None:
@@ -176,6 +189,21 @@ class ModelConfig:
         if not 0.0 <= self.dropout < 1.0:
             raise ModelConfigError(
                 f"model config field 'dropout' must be in [0, 1), got {self.dropout!r}"
+            )
+        for name in ("pose_mean", "pose_std"):
+            value = getattr(self, name)
+            if (
+                not isinstance(value, list)
+                or len(value) != POSE_DIM
+                or not all(math.isfinite(v) for v in value)
+            ):
+                raise ModelConfigError(
+                    f"model config field {name!r} must be {POSE_DIM} finite numbers "
+                    f"(tx, ty, tz, rx, ry, rz), got {value!r}"
+                )
+        if min(self.pose_std) <= 0:
+            raise ModelConfigError(
+                f"model config field 'pose_std' must be > 0, got {self.pose_std}"
             )
         minimum = min_input_size()
         for name in ("image_height", "image_width"):
@@ -356,20 +384,34 @@ class StackedConvGRU(nn.Module):
 
 
 class PoseHead(nn.Module):
-    """flatten -> Linear(in_features, hidden) -> ReLU -> Dropout -> Linear(hidden, 6)."""
+    """flatten -> Linear(in_features, hidden) -> ReLU -> Dropout -> Linear(hidden, 6), then
+    ``* pose_std + pose_mean`` (the target normalisation, see :class:`ModelConfig`): fc2 works in
+    units of the training set's spread, and with its zero bias the model starts at the mean
+    motion. The two vectors are buffers rebuilt from the config (not in the state_dict)."""
 
-    def __init__(self, in_features: int, hidden: int = 256, dropout: float = 0.5) -> None:
+    def __init__(
+        self,
+        in_features: int,
+        hidden: int = 256,
+        dropout: float = 0.5,
+        mean: list[float] | None = None,
+        std: list[float] | None = None,
+    ) -> None:
         super().__init__()
         self.fc1 = nn.Linear(in_features, hidden)
         self.dropout = nn.Dropout(dropout)
         self.fc2 = nn.Linear(hidden, POSE_DIM)
         init_weights(self.fc1, RELU_GAIN)
         init_weights(self.fc2)
+        mean = torch.tensor(mean if mean is not None else [0.0] * POSE_DIM, dtype=torch.float32)
+        std = torch.tensor(std if std is not None else [1.0] * POSE_DIM, dtype=torch.float32)
+        self.register_buffer("pose_mean", mean, persistent=False)
+        self.register_buffer("pose_std", std, persistent=False)
 
     def forward(self, x: Tensor) -> Tensor:
-        """``x`` ``[N, ...]`` -> poses ``[N, 6]``."""
+        """``x`` ``[N, ...]`` -> poses ``[N, 6]`` (metres, radians)."""
         x = torch.flatten(x, start_dim=1)
-        return self.fc2(self.dropout(F.relu(self.fc1(x))))
+        return self.fc2(self.dropout(F.relu(self.fc1(x)))) * self.pose_std + self.pose_mean
 
 
 def _frame_pairs(cfg: ModelConfig, frames: Tensor) -> Tensor:
@@ -406,7 +448,9 @@ class PoseConvGRU(nn.Module):
         fh, fw = cfg.feature_size
         self.encoder = Encoder(cfg.width)
         self.gru = StackedConvGRU(cfg.encoder_channels, cfg.hidden_channels, cfg.gru_layers)
-        self.head = PoseHead(cfg.hidden_channels * fh * fw, cfg.head_units, cfg.dropout)
+        self.head = PoseHead(
+            cfg.hidden_channels * fh * fw, cfg.head_units, cfg.dropout, cfg.pose_mean, cfg.pose_std
+        )
 
     def forward(
         self, frames: Tensor, state: list[Tensor] | None = None
@@ -432,7 +476,9 @@ class OnlyCNN(nn.Module):
         self.config = cfg
         fh, fw = cfg.feature_size
         self.encoder = Encoder(cfg.width)
-        self.head = PoseHead(cfg.encoder_channels * fh * fw, cfg.head_units, cfg.dropout)
+        self.head = PoseHead(
+            cfg.encoder_channels * fh * fw, cfg.head_units, cfg.dropout, cfg.pose_mean, cfg.pose_std
+        )
 
     def forward(
         self, frames: Tensor, state: list[Tensor] | None = None

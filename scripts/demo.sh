@@ -4,37 +4,55 @@
 #   2. ingest them into one clip store (`ingest kitti` and `ingest mcap`)
 #   3. train PoseConvGRU with 2 Ray Train DDP workers; the eval service scores every epoch
 #   4. the run's report (metrics per epoch, baselines, trajectories, errors, loss curves)
-#   5. export the best epoch as an ONNX package
+#   5. export the best epoch (chosen on validation only) as an ONNX package
 #   6. `deploy infer` on a held-out MCAP log (never seen in training or model selection),
-#      writing KITTI / TUM / Foxglove MCAP outputs, then the model against the baselines
+#      writing KITTI / TUM / Foxglove MCAP outputs, then the model against the baselines; the
+#      gate (exit 1): t_rel at most half of constant velocity's, r_rel below both baselines
+# Knobs (environment): DEMO_SEED (training seed, 0), DEMO_THREADS (torch threads per worker:
+# another count shifts the float results), DEMO_DATA (a folder holding rendered + ingested
+# data from an earlier demo: reused, as scripts/seeds.sh does), DEMO_EPOCHS, DEMO_OUT.
 set -euo pipefail
 OUT=${DEMO_OUT:-demo-out}
+DATA=${DEMO_DATA:-$OUT}          # kitti/, logs/, store/ (rendered and ingested here if missing)
+SEED=${DEMO_SEED:-0}
+THREADS=${DEMO_THREADS:-0}
 SEQS=${DEMO_SEQUENCES:-24}       # short KITTI-layout training sequences: many worlds, not long ones
 FRAMES=${DEMO_FRAMES:-160}       # frames per training sequence (10 Hz)
 LONG=${DEMO_LONG_FRAMES:-400}    # frames of the validation sequence (>= 100 m for the KITTI metric)
 LOGS=${DEMO_LOG_FRAMES:-800}     # frames of each MCAP log: the held-out one spans several 100 m
 EPOCHS=${DEMO_EPOCHS:-6}
 rm -rf "$OUT"
-mkdir -p "$OUT"
+mkdir -p "$OUT" "$DATA"
 start=$(date +%s)
 last=$((SEQS - 1))
 train=$(python -c "import json; print(json.dumps([f'{i:02d}' for i in range($SEQS)] + ['50']))")
 
-echo "== 1/6 render the synthetic world: $SEQS + 1 KITTI-layout sequences, 2 MCAP logs (320x96)"
-ingest synth --out "$OUT/kitti" --sequences "$SEQS" --frames "$FRAMES" --size 320x96 --seed 0 --workers 2
-ingest synth --out "$OUT/kitti" --sequences 1 --frames "$LONG" --size 320x96 --seed "$SEQS" \
-  --first-name "$SEQS" -q
-ingest synth --out "$OUT/logs" --format mcap --sequences 2 --frames "$LOGS" --size 320x96 \
-  --seed 50 --first-name 50 --workers 2
+if [ -f "$DATA/store/manifest.json" ] && [ -f "$DATA/store/.demo-complete" ]; then
+  echo "== 1-2/6 reusing the rendered and ingested world in $DATA"
+else
+  rm -rf "$DATA/kitti" "$DATA/logs" "$DATA/store"
+  echo "== 1/6 render the synthetic world: $SEQS + 1 KITTI-layout sequences, 2 MCAP logs (320x96)"
+  ingest synth --out "$DATA/kitti" --sequences "$SEQS" --frames "$FRAMES" --size 320x96 --seed 0 --workers 2
+  ingest synth --out "$DATA/kitti" --sequences 1 --frames "$LONG" --size 320x96 --seed "$SEQS" \
+    --first-name "$SEQS" -q
+  ingest synth --out "$DATA/logs" --format mcap --sequences 2 --frames "$LOGS" --size 320x96 \
+    --seed 50 --first-name 50 --workers 2
 
-echo "== 2/6 ingest kitti + ingest mcap -> one store (validation: $SEQS; 51.mcap is held out)"
-ingest kitti "$OUT/kitti" --out "$OUT/store"
-ingest mcap "$OUT/logs/50.mcap" --out "$OUT/store"
+  echo "== 2/6 ingest kitti + ingest mcap -> one store (train 00-$last + 50, validation $SEQS, test 51)"
+  ingest kitti "$DATA/kitti" --out "$DATA/store"
+  ingest mcap "$DATA/logs/50.mcap" --out "$DATA/store"
+  # The held-out log goes in too, as the run's *test* sequence: in no training or validation
+  # list, scored only after training (report, baselines incl. classical VO on its frames).
+  ingest mcap "$DATA/logs/51.mcap" --out "$DATA/store" -q
+  touch "$DATA/store/.demo-complete"
+fi
 
-echo "== 3/6 train (configs/cpu-demo.toml, $EPOCHS epochs, 2 Ray Train workers, eval service on)"
-python -m trainer.main --config configs/cpu-demo.toml --store "$OUT/store" --run-dir "$OUT/run" \
-  --epochs "$EPOCHS" --workers 2 --set "eval.db=\"$OUT/eval.sqlite\"" \
+echo "== 3/6 train (configs/cpu-demo.toml, $EPOCHS epochs, seed $SEED, 2 Ray Train workers, eval service on)"
+python -m trainer.main --config configs/cpu-demo.toml --store "$DATA/store" --run-dir "$OUT/run" \
+  --epochs "$EPOCHS" --workers 2 --set "eval.db=\"$OUT/eval.sqlite\"" --set "seed=$SEED" \
+  --set "runtime.threads=$THREADS" \
   --set "data.train_sequences=$train" --set "data.val_sequences=[\"$(printf %02d "$SEQS")\"]" \
+  --set 'data.test_sequences=["51"]' \
   2>&1 | tee "$OUT/train.log"
 
 best=$(python - "$OUT" <<'PY'
@@ -49,13 +67,16 @@ from deploy.evaluate.db import EvalDB
 db = EvalDB(f"{out}/eval.sqlite")
 print("\nKITTI metric per epoch on the validation sequence (scored while training ran):", file=sys.stderr)
 fmt = lambda v: "n/a" if v is None else f"{v:.2f}"
+curve = []
 for r in db.scores("run"):
     print(f"  epoch {r['epoch']}  {r['sequence']}: t_rel {fmt(r['t_rel'])} %  "
           f"r_rel {fmt(r['r_rel'])} deg/100m  ATE {fmt(r['ate'])} m", file=sys.stderr)
+    curve.append({k: r[k] for k in ("epoch", "sequence", "t_rel", "r_rel", "ate")})
 best = db.best_epoch("run")
 if best is None:  # no t_rel (a validation path shorter than 100 m): the last epoch
     best = (last["epoch"], None)
-print(f"  best epoch: {best[0]} (t_rel {fmt(best[1])} %)", file=sys.stderr)
+print(f"  best epoch (validation): {best[0]} (t_rel {fmt(best[1])} %)", file=sys.stderr)
+json.dump({"curve": curve, "best_epoch": best[0]}, open(f"{out}/validation.json", "w"), indent=1)
 print(f"epoch_{best[0]:04d}")
 PY
 )
@@ -67,16 +88,17 @@ echo "== 5/6 export the best epoch ($best) as ONNX"
 deploy export "$OUT/run/$best" --format onnx --out "$OUT/model"
 
 echo "== 6/6 deploy infer on the held-out MCAP log 51.mcap"
-deploy infer "$OUT/model" "$OUT/logs/51.mcap" --out "$OUT/infer" --mcap-out
-python scripts/demo_compare.py "$OUT/store" "$OUT/logs/51.mcap" "$OUT/infer/51.txt" "$train"
+deploy infer "$OUT/model" "$DATA/logs/51.mcap" --out "$OUT/infer" --mcap-out
+python scripts/demo_compare.py "$DATA/store" 51 "$OUT/infer/51.txt" "$train" \
+  --json "$OUT/heldout.json"
 
 cat <<EOF
 
-demo outputs (all under $OUT/), $(( $(date +%s) - start )) s:
-  $OUT/kitti/             synthetic sequences 00..$(printf %02d "$SEQS") in the KITTI odometry layout
-  $OUT/logs/50.mcap       a synthetic MCAP camera log (JPEG + pose topic + calibration), ingested
-  $OUT/logs/51.mcap       the held-out MCAP log deploy infer ran on
-  $OUT/store/             the clip store (manifest.json + shards/*/*.arrow)
+demo outputs (under $OUT/; the world under $DATA/), $(( $(date +%s) - start )) s:
+  $DATA/kitti/            synthetic sequences 00..$(printf %02d "$SEQS") in the KITTI odometry layout
+  $DATA/logs/50.mcap      a synthetic MCAP camera log (JPEG + pose topic + calibration), trained on
+  $DATA/logs/51.mcap      the held-out MCAP log deploy infer ran on (the store's test sequence 51)
+  $DATA/store/            the clip store (manifest.json + shards/*/*.arrow)
   $OUT/run/config.toml    the resolved training config
   $OUT/run/metrics.jsonl  per-step and per-epoch losses, throughput, data wait (JSON lines)
   $OUT/run/tensorboard/   the same as TensorBoard event files (tensorboard --logdir $OUT/run)
@@ -88,4 +110,6 @@ demo outputs (all under $OUT/), $(( $(date +%s) - start )) s:
   $OUT/infer/51.mcap      camera + /vo/pose, /tf, /vo/path: open it in Foxglove
   $OUT/infer/summary.json frames, skipped frames, frames/s, KITTI metrics
   $OUT/train.log          the training log
+  $OUT/validation.json    the validation curve (t_rel, r_rel per epoch) and the chosen epoch
+  $OUT/heldout.json       the held-out scores of the model and the baselines, and the gate
 EOF

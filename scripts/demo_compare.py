@@ -1,15 +1,22 @@
 """The demo's last step: the trained model against the baselines on the held-out log.
 
-    python scripts/demo_compare.py STORE LOG.mcap EST.txt TRAIN_SEQUENCES_JSON
+    python scripts/demo_compare.py STORE SEQUENCE EST.txt TRAIN_SEQUENCES_JSON [--json OUT]
 
-Ground truth comes from the log's pose topic; zero motion predicts no motion, constant velocity
-repeats the mean step of the training sequences (deploy.evaluate.baselines). All three
-trajectories start at the first ground-truth pose and are scored without alignment (KITTI
-metric). Exit 0 when the model beats both baselines in t_rel and r_rel, else 1.
+STORE holds the held-out log as test sequence SEQUENCE (ingested for scoring only: it is in no
+training or validation list); EST.txt is what `deploy infer` wrote for the log. Zero motion
+predicts no motion, constant velocity repeats the mean step of the training sequences, classical
+VO is two-frame geometry (KLT + essential matrix, ground-truth scale per pair) on the same frames
+(deploy.evaluate.baselines). Every trajectory starts at the first ground-truth pose and is scored
+without alignment (KITTI metric).
+
+The gate (exit 0, else 1): the model's t_rel at most half of constant velocity's, and its r_rel
+below both zero motion's and constant velocity's. Classical VO is printed to show where a learned
+model stands against geometry; it is not gated on.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
 
@@ -18,45 +25,70 @@ import numpy as np
 from core import geometry, metrics
 from core.store import ClipStore
 from core.trajectory_io import read_kitti_poses_indexed
-from deploy.evaluate.baselines import constant_velocity, mean_step, zero_motion
-from deploy.sources import open_source
+from deploy.evaluate.baselines import baseline_trajectory
+
+T_REL_FRACTION = 0.5
+"""The model's t_rel must be at most this fraction of constant velocity's."""
 
 
-def main(store_path: str, log: str, est_path: str, train: str) -> int:
-    gt = open_source(log).gt
-    idx, P = read_kitti_poses_indexed(est_path)
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("store")
+    p.add_argument("sequence")
+    p.add_argument("est")
+    p.add_argument("train", help="JSON list of the training sequences (constant velocity)")
+    p.add_argument("--json", help="write the figures and the verdict here")
+    a = p.parse_args(argv)
+    store = ClipStore.open(a.store)
+    gt = store.poses(a.sequence)
+    idx, P = read_kitti_poses_indexed(a.est)
     est = np.full_like(gt, np.nan)
     est[idx] = P
-    store = ClipStore.open(store_path)
-    n = len(gt)
-    trajs = {
-        "PoseConvGRU (deploy infer)": est,
-        "zero motion": geometry.compose(zero_motion(n), gt[0]),
-        "constant velocity": geometry.compose(
-            constant_velocity(n, mean_step(store, json.loads(train))), gt[0]
-        ),
-    }
+    train = json.loads(a.train)
+    trajs = {"PoseConvGRU (deploy infer)": est}
+    for kind in ("zero_motion", "constant_velocity", "classical_vo"):
+        trajs[kind.replace("_", " ")] = baseline_trajectory(kind, store, a.sequence, train)
     scores = {k: metrics.kitti_metrics(gt, v) for k, v in trajs.items()}
-    print(f"\nheld-out log {log} ({n} frames, never trained or validated on):")
+    n = len(gt)
+    print(f"\nheld-out log {a.sequence} ({n} frames, never trained or validated on):")
     print(f"  {'':28s} {'t_rel %':>9s} {'r_rel deg/100m':>15s} {'ATE m':>8s}")
     for k, r in scores.items():
         print(f"  {k:28s} {r.t_rel:9.2f} {r.r_rel:15.2f} {r.ate:8.2f}")
     model = scores["PoseConvGRU (deploy infer)"]
-    beaten = [
-        k
-        for k in ("zero motion", "constant velocity")
-        if model.t_rel < scores[k].t_rel and model.r_rel < scores[k].r_rel
-    ]
-    if len(beaten) == 2:
-        print("  -> the trained model beats zero motion and constant velocity in t_rel and r_rel")
-        return 0
+    zero, cv = scores["zero motion"], scores["constant velocity"]
+    checks = {
+        f"t_rel <= {T_REL_FRACTION:g} x constant velocity's ({T_REL_FRACTION * cv.t_rel:.2f})": (
+            model.t_rel <= T_REL_FRACTION * cv.t_rel
+        ),
+        f"r_rel below zero motion's ({zero.r_rel:.2f})": model.r_rel < zero.r_rel,
+        f"r_rel below constant velocity's ({cv.r_rel:.2f})": model.r_rel < cv.r_rel,
+    }
+    ok = all(checks.values())
+    for what, passed in checks.items():
+        print(f"  {'pass' if passed else 'FAIL'}: {what}")
     print(
-        "  -> the trained model does NOT beat "
-        + " and ".join(k for k in ("zero motion", "constant velocity") if k not in beaten)
-        + " in both t_rel and r_rel"
+        "  -> the trained model clears the held-out gate"
+        if ok
+        else "  -> the trained model does NOT clear the held-out gate"
     )
-    return 1
+    if a.json:
+        with open(a.json, "w", encoding="utf-8") as f:
+            json.dump(
+                {
+                    "sequence": a.sequence,
+                    "frames": n,
+                    "scores": {
+                        k: {"t_rel": r.t_rel, "r_rel": r.r_rel, "ate": r.ate}
+                        for k, r in scores.items()
+                    },  # fmt: skip
+                    "checks": checks,
+                    "pass": ok,
+                },
+                f,
+                indent=2,
+            )
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":
-    sys.exit(main(*sys.argv[1:]))
+    sys.exit(main())

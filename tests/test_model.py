@@ -307,6 +307,8 @@ def test_config_defaults_and_roundtrip():
         "gru_hidden": 1024,
         "head_hidden": 256,
         "dropout": 0.5,
+        "pose_mean": [0.0] * 6,
+        "pose_std": [1.0] * 6,
     }
     other = ModelConfig(variant="onlyCNN", width=0.25, image_height=128, dropout=0.0)
     assert ModelConfig.from_dict(other.to_dict()) == other

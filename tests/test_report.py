@@ -18,10 +18,11 @@ PNG = b"\x89PNG\r\n\x1a\n"
 def report(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("report")
     store = make_store(
-        tmp / "store", {"a": 40, "b": 40, "v": 130}, width=72, height=72, moving=True
+        tmp / "store", {"a": 40, "b": 40, "v": 130, "t": 130}, width=72, height=72, moving=True
     )
     rundir = tmp / "run"
-    run(tiny_config(store, rundir, "epochs=2"), LocalContext(rundir), log=lambda s: None)
+    cfg = tiny_config(store, rundir, "epochs=2", 'data.test_sequences=["t"]')
+    run(cfg, LocalContext(rundir), log=lambda s: None)
     serve(rundir, tmp / "eval.sqlite", once=True, log=lambda s: None)
     assert main(["report", str(rundir), "--db", str(tmp / "eval.sqlite")]) == 0
     return rundir / "report"
@@ -29,10 +30,17 @@ def report(tmp_path_factory):
 
 def test_page_holds_metrics_baselines_and_figures(report):
     page = (report / "report.html").read_text()
-    assert "KITTI metrics per epoch" in page and "class='best'" in page
+    assert "Validation: KITTI metrics per epoch" in page and "class='best'" in page
+    assert "selection uses validation only" in page
     for kind in ("zero motion", "constant velocity", "classical vo"):
         assert kind in page
-    for png in ("trajectory_v.png", "errors_v.png", "loss.png"):
+    # The test split: the selected epoch scored on "t", apart from validation, labelled so.
+    test = page[page.index("<h2>Test (the selected epoch; never used for selection)</h2>") :]
+    assert "<td>PoseConvGRU</td><td>t</td>" in test and "<td>v</td>" not in test
+    assert "<td>t</td>" not in page[: page.index("<h2>Test")]
+    assert (report / "test" / "t.txt").is_file()
+    for png in ("trajectory_validation_v.png", "errors_validation_v.png",
+                "trajectory_test_t.png", "errors_test_t.png", "loss.png"):  # fmt: skip
         assert f"src='{png}'" in page
         assert (report / png).read_bytes()[:8] == PNG
 

@@ -343,3 +343,68 @@ def encoder_weights(model: torch.nn.Module, directory: Location) -> list[str]:
         )
     model.load_state_dict(take, strict=False)
     return sorted(take)
+
+
+# ------------------------------------------------------------------------------------------
+# Retention: the newest N, and never the best
+
+
+def retained(
+    epochs: dict[int, float | None],
+    keep: int,
+    scores: dict[int, float] | None = None,
+    pending: set[int] = frozenset(),
+) -> set[int]:
+    """The epochs to keep of a run whose complete checkpoints are ``epochs`` (epoch ->
+    validation loss, None if it has none): the newest ``keep`` (0: all), the best by the eval
+    service's score (``scores``: epoch -> mean t_rel, lower is better), the best by validation
+    loss, and every epoch the eval service has not finished scoring (``pending``: a score that
+    may still come must find its checkpoint). Ties go to the earlier epoch, as the eval
+    database's best epoch does."""
+    if keep <= 0:
+        return set(epochs)
+    keep_set = set(sorted(epochs, reverse=True)[:keep]) | (pending & set(epochs))
+    scored = {e: s for e, s in (scores or {}).items() if e in epochs and s is not None}
+    if scored:
+        keep_set.add(min(scored, key=lambda e: (scored[e], e)))
+    losses = {e: v for e, v in epochs.items() if v is not None and v == v}
+    if losses:
+        keep_set.add(min(losses, key=lambda e: (losses[e], e)))
+    return keep_set
+
+
+def prune(
+    run_dir: Location,
+    keep: int,
+    scores: dict[int, float] | None = None,
+    settled: set[int] | None = None,
+    log=print,
+) -> list[int]:
+    """Delete the run's complete checkpoints that :func:`retained` does not keep; the epochs
+    deleted. ``scores`` and ``settled`` come from the eval service (mean t_rel per scored
+    epoch; the epochs it has finished with, scored or failed); with an eval service, every
+    epoch not settled yet is pending and kept. ``settled`` None: no eval service. meta.json goes first, so a deletion cut short leaves an incomplete checkpoint
+    (skipped by every reader), never one that looks whole. Incomplete ones (no meta.json: being
+    written now) are left alone."""
+    if keep <= 0:
+        return []
+    found: dict[int, tuple[Location, float | None]] = {}
+    for d in listed(run_dir):
+        try:
+            meta = read_meta(d)
+        except CheckpointError:
+            continue
+        found[int(meta["epoch"])] = (d, (meta.get("metrics") or {}).get("val_loss"))
+    pending = set(found) - settled if settled is not None else set()
+    keep_set = retained({e: v for e, (_, v) in found.items()}, keep, scores, pending)
+    gone = []
+    for epoch in sorted(set(found) - keep_set):
+        fs, root = resolve(found[epoch][0])
+        try:
+            fs.delete_file(f"{root}/{META}")
+            fs.delete_dir(root)
+        except OSError as exc:  # another pruner got there first, or storage hiccup: next time
+            log(f"trainer: could not delete checkpoint {dir_name(epoch)}: {exc}")
+            continue
+        gone.append(epoch)
+    return gone

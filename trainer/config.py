@@ -17,11 +17,17 @@ from typing import Any
 
 import tomli_w
 
-from core.errors import PoseConvGRUError
+from core.errors import PoseConvGRUError, StoreError
 from core.model import ModelConfig
+from core.store.slices import overlapping
 
 PAPER_TRAIN = ["00", "01", "02", "08", "09"]
 PAPER_TEST = ["03", "04", "05", "06", "07", "10"]
+PAPER_VAL = ["08[3430:4071]"]
+"""The paper draws 640 validation pairs from its training sequences; we take them as one
+contiguous slice, the last 641 frames of 08 (about 500 m: long enough for the KITTI metric's
+100-400 m segments), and train on 08 up to frame 3429."""
+PAPER_TRAIN_FIT = ["00", "01", "02", "08[0:3430]", "09"]
 
 
 class ConfigError(PoseConvGRUError):
@@ -32,10 +38,18 @@ class ConfigError(PoseConvGRUError):
 class DataConfig:
     store: str = ""
     """Path or pyarrow.fs URI of the clip store."""
-    train_sequences: list[str] = field(default_factory=lambda: list(PAPER_TRAIN))
-    """Sequences to train on (paper: 00 01 02 08 09)."""
-    val_sequences: list[str] = field(default_factory=lambda: list(PAPER_TEST))
-    """Held-out sequences for the validation loss (paper's test split: 03-07, 10)."""
+    train_sequences: list[str] = field(default_factory=lambda: list(PAPER_TRAIN_FIT))
+    """Sequences (or slices, ``NAME[START:STOP]``: see ``core.store.slices``) to train on
+    (paper: 00 01 02 08 09, less the validation slice of 08)."""
+    val_sequences: list[str] = field(default_factory=lambda: list(PAPER_VAL))
+    """Validation: the validation loss, the eval service's per-epoch score and so model
+    selection (the best epoch, checkpoint retention) use these only. Drawn from the training
+    sequences' worlds but sharing no frame with ``train_sequences`` (checked)."""
+    test_sequences: list[str] = field(default_factory=list)
+    """Test: scored for the selected epoch in reports, labelled as test, and never used to
+    choose anything. The paper's (03-07, 10, ``PAPER_TEST``) is set in configs/paper*.toml; the
+    default is none, so a checkpoint of a run made before the split was explicit (its config
+    has no test list) loads whatever it trained on."""
     clip_length: int = 11
     """T, frames per clip (the paper's example: T = 11, 10 pairs)."""
     clip_stride: int = 10
@@ -69,6 +83,22 @@ class OptimConfig:
     0.999)."""
     grad_clip: float = 0.0
     """Clip the global gradient norm to this (0: off; the paper does not clip)."""
+    schedule: str = "step"
+    """Learning-rate schedule after the warm-up: ``"step"`` (times ``lr_decay_gamma`` every
+    ``lr_decay_every`` epochs; the paper's "appropriately reduced") or ``"cosine"`` (from ``lr``
+    down to ``lr * min_lr_ratio`` at the last epoch)."""
+    min_lr_ratio: float = 0.0
+    """Floor of the cosine schedule, as a fraction of ``lr``."""
+    warmup_steps: int = 0
+    """Linear learning-rate warm-up over this many optimizer steps (0: none; the paper: none)."""
+    ema_decay: float = 0.0
+    """Exponential moving average of the weights (0: off). When on, the averaged weights are the
+    ones validated, saved as the checkpoint's ``model`` and so evaluated and exported; the raw
+    weights are kept beside them (``train_model``) for resuming."""
+    normalise_targets: bool = False
+    """Target normalisation: fill ``model.pose_mean`` / ``model.pose_std`` from the training
+    set's frame pairs (with the skip and flip augmentations) and weigh each component's error by
+    1 / its spread, so beta only balances already comparable rotation and translation terms."""
 
 
 @dataclass
@@ -86,7 +116,9 @@ class ScalingConfig:
 @dataclass
 class CheckpointConfig:
     keep: int = 5
-    """Checkpoints kept (the newest); 0 keeps every epoch's."""
+    """The newest checkpoints kept; the best by the eval service's score and the best by
+    validation loss are kept besides, and so is any the eval service has yet to score
+    (``trainer.loop.apply_retention``). 0 keeps every epoch's."""
     max_failures: int = 2
     """Worker-group failures survived (``FailureConfig``): a dead worker is replaced and the
     group restarts from the last checkpoint."""
@@ -119,6 +151,10 @@ class RuntimeConfig:
     """``torch.compile`` the model."""
     log_every: int = 10
     """Steps between per-step records in metrics.jsonl and TensorBoard."""
+    threads: int = 0
+    """``torch.set_num_threads`` in each rank (0: as the process has it; Ray gives 1-CPU workers
+    one thread). Another thread count changes the float results' summation order: the way to
+    check that a result does not rest on one machine's rounding."""
 
 
 @dataclass
@@ -181,8 +217,39 @@ def _build(cls, values: dict, prefix: str = ""):
     return cls(**kwargs)
 
 
+SCHEDULES = ("step", "cosine")
+
+
 def config_from_dict(values: dict) -> TrainConfig:
-    return _build(TrainConfig, values)
+    cfg = _build(TrainConfig, values)
+    o = cfg.optim
+    if o.schedule not in SCHEDULES:
+        raise ConfigError(
+            f"config field optim.schedule is {o.schedule!r}; expected one of {SCHEDULES}"
+        )
+    if not 0.0 <= o.ema_decay < 1.0:
+        raise ConfigError(f"config field optim.ema_decay must be in [0, 1), got {o.ema_decay}")
+    d = cfg.data
+    try:
+        for a, b, what in (
+            (d.train_sequences, d.val_sequences, "validation"),
+            (d.train_sequences, d.test_sequences, "test"),
+            (d.val_sequences, d.test_sequences, "test"),
+        ):
+            clash = overlapping(a, b)
+            if clash:
+                x, y = clash[0]
+                raise ConfigError(
+                    f"config: {what} sequence {y} shares frames with {x}; give the split "
+                    "disjoint slices, e.g. train 08[0:3430] and validation 08[3430:4071]"
+                )
+    except StoreError as exc:
+        raise ConfigError(f"config field data.*_sequences: {exc}") from None
+    if o.warmup_steps < 0 or not 0.0 <= o.min_lr_ratio <= 1.0:
+        raise ConfigError(
+            "config fields optim.warmup_steps must be >= 0, optim.min_lr_ratio in [0, 1]"
+        )
+    return cfg
 
 
 def config_to_dict(cfg: TrainConfig) -> dict:

@@ -42,7 +42,7 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
     from ray.train.torch import TorchTrainer
 
     from trainer import checkpoint as ckpt
-    from trainer.loop import train_loop_per_worker
+    from trainer.loop import apply_retention, train_loop_per_worker
 
     # A URI is left as it is (Path() would fold its "//"): pyarrow and Ray resolve it.
     cfg.run_dir = _absolute(cfg.run_dir)
@@ -96,7 +96,8 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
             name=ckpt.name(run_dir),
             storage_path=str(ckpt.parent(run_dir)),
             failure_config=FailureConfig(max_failures=cfg.checkpoint.max_failures),
-            checkpoint_config=CheckpointConfig(num_to_keep=cfg.checkpoint.keep or None),
+            # Retention is ours (trainer.loop.apply_retention): newest N *and* the best.
+            checkpoint_config=CheckpointConfig(num_to_keep=None),
         ),
         validation_config=validation,
     )
@@ -108,10 +109,13 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
     bar = threading.Thread(target=_follow, args=(run_dir, stop, progress), daemon=True)
     bar.start()
     try:
-        return trainer.fit()
+        result = trainer.fit()
     finally:
         stop.set()
         bar.join(timeout=2)
+    # Every scoring task has finished now: epochs kept only while pending can go.
+    apply_retention(cfg, log=log)
+    return result
 
 
 def write_run_config(cfg: TrainConfig) -> None:

@@ -26,8 +26,10 @@ a (re)start first takes the run directory's metrics.jsonl, so its history carrie
 from __future__ import annotations
 
 import contextlib
+import copy
 import json
 import logging
+import math
 import os
 import shutil
 import tempfile
@@ -43,7 +45,7 @@ from torch.utils.data import DataLoader
 from core.loss import consistency_loss, normalise_frames, pose_loss
 from core.model import build_model
 from core.store import ClipDataset, ClipSampler, ClipSpec, ClipStore
-from core.store.clips import collate_clips
+from core.store.clips import collate_clips, target_stats
 from trainer import checkpoint as ckpt
 from trainer.config import TrainConfig, config_from_dict, config_to_dict
 
@@ -160,10 +162,51 @@ def _loader(ds: ClipDataset, sampler, batch_size: int, workers: int) -> DataLoad
 
 
 def _loss(model, frames, poses, cfg: TrainConfig):
+    # With target normalisation each component's error counts in units of its spread.
+    scale = torch.tensor(cfg.model.pose_std) if cfg.optim.normalise_targets else None
     if cfg.model.consistency:
-        return consistency_loss(model, frames, poses, cfg.optim.beta, cfg.optim.beta_reverse)
+        return consistency_loss(model, frames, poses, cfg.optim.beta, cfg.optim.beta_reverse, scale)
     pred, _ = model(frames)
-    return pose_loss(pred, poses, cfg.optim.beta)
+    return pose_loss(pred, poses, cfg.optim.beta, scale)
+
+
+def lr_factor(cfg: TrainConfig, epoch: int, i: int, steps_per_epoch: int) -> float:
+    """The learning rate of step ``i`` of ``epoch``, as a fraction of ``optim.lr``: a pure
+    function of the position in the run, so every rank (and a resumed run) steps at the same
+    rate without a scheduler state to carry (the rank with one step fewer included)."""
+    o = cfg.optim
+    done = epoch * steps_per_epoch + i
+    warm = min(1.0, (done + 1) / o.warmup_steps) if o.warmup_steps > 0 else 1.0
+    if o.schedule == "cosine":  # over the steps after the warm-up
+        span = max(cfg.epochs * steps_per_epoch - 1 - o.warmup_steps, 1)
+        c = 0.5 * (1 + math.cos(math.pi * min(max(done - o.warmup_steps, 0) / span, 1.0)))
+        return warm * (o.min_lr_ratio + (1 - o.min_lr_ratio) * c)
+    return warm * o.lr_decay_gamma ** (epoch // max(o.lr_decay_every, 1))
+
+
+class WeightAverage:
+    """Exponential moving average of a model's parameters (``optim.ema_decay``), the weights
+    that are validated and saved for evaluation. The decay ramps up as ``(1 + n) / (10 + n)``
+    over the first updates, so the average does not start dominated by the random init."""
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        self.decay = decay
+        self.model = copy.deepcopy(model).eval().requires_grad_(False)
+        self.updates = 0
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        self.updates += 1
+        torch._foreach_lerp_(
+            list(self.model.parameters()), [p.detach() for p in model.parameters()], 1 - d
+        )
+
+    def state_dict(self) -> dict:
+        return {"updates": self.updates}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.updates = int(state["updates"])
 
 
 def _zero_motion(frames, state=None):
@@ -285,6 +328,28 @@ def _resume_state(ctx, run_dir: ckpt.Location, log) -> tuple[ckpt.Location, dict
     return ckpt.newest_valid(run_dir, log=log)
 
 
+def apply_retention(cfg: TrainConfig, log=print) -> list[int]:
+    """Prune the run's checkpoints to ``checkpoint.keep`` newest plus the best ones (see
+    ``trainer.checkpoint.retained``), asking the eval database (``eval.db``) for its scores and
+    what it has not scored yet. Rank 0 calls it after every epoch, the driver once more after
+    ``fit()`` (when every scoring task is done); Ray's own ``num_to_keep`` is off, as it knows
+    only the newest."""
+    run_dir: ckpt.Location = cfg.run_dir if ckpt.is_uri(cfg.run_dir) else Path(cfg.run_dir)
+    scores = settled = None
+    if cfg.eval.db:
+        from deploy.evaluate.db import EvalDB  # the eval service's verdicts, read only
+
+        db = EvalDB(cfg.eval.db)
+        try:
+            scores, settled = db.retention(ckpt.name(run_dir))
+        finally:
+            db.close()
+    gone = ckpt.prune(run_dir, cfg.checkpoint.keep, scores, settled, log)
+    if gone:
+        log(f"trainer: pruned checkpoints of epoch(s) {', '.join(map(str, gone))}")
+    return gone
+
+
 def _maybe_fault(run_dir: ckpt.Location, rank: int, epoch: int, step: int) -> None:
     spec = os.environ.get(FAULT_ENV)
     if not spec:
@@ -311,12 +376,23 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
         RunLog.pull(cfg.run_dir, work)
     say = log if rank == 0 else (lambda s: None)
     device = _device(cfg, ctx)
+    if cfg.runtime.threads > 0:
+        torch.set_num_threads(cfg.runtime.threads)
     torch.manual_seed(cfg.seed)  # same initial weights on every rank (DDP broadcasts anyway)
 
     store = ClipStore.open(cfg.data.store)
     train_ds, val_ds = make_datasets(cfg, store)
     if len(train_ds) < world:
         raise ValueError(f"{len(train_ds)} training clips cannot feed {world} workers")
+    if cfg.optim.normalise_targets:
+        # Exact moments of the training targets: the same on every rank, recomputed on resume.
+        cfg.model.pose_mean, cfg.model.pose_std = target_stats(train_ds)
+        say(
+            "trainer: target normalisation (tx ty tz m, rx ry rz rad): mean "
+            + " ".join(f"{v:.4g}" for v in cfg.model.pose_mean)
+            + ", std "
+            + " ".join(f"{v:.4g}" for v in cfg.model.pose_std)
+        )
     model = build_model(cfg.model).to(device)
     if cfg.runtime.channels_last:
         model = model.to(memory_format=torch.channels_last)
@@ -326,21 +402,27 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
         amsgrad=cfg.optim.amsgrad,
         weight_decay=cfg.optim.weight_decay,
     )
-    sched = torch.optim.lr_scheduler.StepLR(opt, cfg.optim.lr_decay_every, cfg.optim.lr_decay_gamma)
+    ema = WeightAverage(model, cfg.optim.ema_decay) if cfg.optim.ema_decay > 0 else None
 
     start_epoch, step = 0, 0
     resumed = _resume_state(ctx, run_dir, say)
     if resumed is not None:
         where, state = resumed
-        model.load_state_dict(state["model"])
+        # With weight averaging, "model" holds the average (what is evaluated and exported)
+        # and "train_model" the weights the optimizer was stepping.
+        model.load_state_dict(state.get("train_model", state["model"]))
+        if ema is not None:
+            ema.model.load_state_dict(state["model"])
+            ema.load_state_dict(state.get("ema", {"updates": 0}))
         opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
         start_epoch, step = int(state["epoch"]) + 1, int(state["step"])
         rng = state["rng"]
         torch.set_rng_state(rng[rank] if rank < len(rng) else rng[0])
         say(f"trainer: resuming after epoch {state['epoch']} from {ckpt.describe(where)}")
     elif cfg.init_from:
         names = ckpt.encoder_weights(model, cfg.init_from)
+        if ema is not None:
+            ema.model.load_state_dict(model.state_dict())
         layers = sorted({n.rsplit(".", 1)[0] for n in names})
         say(
             f"trainer: initialised {len(names)} encoder tensors from {cfg.init_from} "
@@ -357,6 +439,7 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
 
     sampler = ClipSampler(len(train_ds), rank, world, seed=cfg.seed)
     loader = _loader(train_ds, sampler, cfg.optim.batch_size, cfg.data.num_workers)
+    # Rank 0 has the largest share: its step count is every rank's schedule length.
     steps_per_epoch = -(-len(range(0, len(train_ds), world)) // cfg.optim.batch_size)
     pairs_per_clip = (cfg.data.clip_length - 1) * (2 if cfg.model.consistency else 1)
     runlog = RunLog(work, rank == 0)
@@ -404,6 +487,8 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
                 s0 = time.perf_counter()
                 frames = normalise_frames(batch["frames"].to(device, non_blocking=True))
                 poses = batch["poses"].to(device, non_blocking=True)
+                for g in opt.param_groups:
+                    g["lr"] = cfg.optim.lr * lr_factor(cfg, epoch, i, steps_per_epoch)
                 with _autocast(cfg, device):
                     total, trans, rot = _loss(net, frames, poses, cfg)
                 opt.zero_grad(set_to_none=True)
@@ -411,6 +496,8 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
                 if cfg.optim.grad_clip > 0:
                     torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip)
                 opt.step()
+                if ema is not None:
+                    ema.update(model)
                 k = len(batch["sequence"])
                 for j, v in enumerate((total, trans, rot)):
                     sums[j] += v.item() * k
@@ -432,7 +519,6 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
                         },
                         step,
                     )
-        sched.step()
         elapsed = time.perf_counter() - t0
         loss, trans, rot, clips, wait_all, time_all = _all_sum([*sums, wait, elapsed], device)
         record: dict[str, Any] = {
@@ -450,7 +536,8 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
             "seconds": elapsed,
         }
         if val_ds is not None and len(val_ds):
-            record.update(evaluate_loss(net, val_ds, cfg, rank, world, device))
+            scored = ema.model if ema is not None else net
+            record.update(evaluate_loss(scored, val_ds, cfg, rank, world, device))
         rng = [torch.get_rng_state()]
         if world > 1:
             gathered: list = [None] * world
@@ -461,14 +548,17 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
             runlog.write(record, step)
             tmp = Path(tempfile.mkdtemp(prefix="ckpt-", dir=work))
             state = {
-                "model": model.state_dict(),
+                "model": (ema.model if ema is not None else model).state_dict(),
                 "optimizer": opt.state_dict(),
-                "scheduler": sched.state_dict(),
+                "scheduler": {"kind": cfg.optim.schedule},  # lr = lr_factor(epoch, step)
                 "epoch": epoch,
                 "step": step,
                 "rng": rng,
                 "config": config_to_dict(cfg),
             }
+            if ema is not None:
+                state["train_model"] = model.state_dict()
+                state["ema"] = ema.state_dict()
             ckpt.save(tmp, state, {k: v for k, v in record.items() if k != "kind"})
         ctx.report(
             {k: v for k, v in record.items() if k != "kind"},
@@ -478,6 +568,8 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
         )
         if tmp is not None and tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)  # Ray copied it into place
+        if rank == 0:
+            apply_retention(cfg, log=lambda s: None)
         if remote and rank == 0:
             ckpt.publish(work, run_dir, RunLog.FILES)  # small files, whole each time
         val = (

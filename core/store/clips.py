@@ -228,3 +228,41 @@ def collate_clips(items: list[dict]) -> dict:
         "hflip": torch.tensor([it["hflip"] for it in items]),
         "tflip": torch.tensor([it["tflip"] for it in items]),
     }
+
+
+def target_stats(ds: ClipDataset) -> tuple[list[float], list[float]]:
+    """Per-component mean and standard deviation of the targets ``ds`` yields, (tx, ty, tz) in
+    metres and (rx, ry, rz) in radians: every pair of the dataset's clips at every skip factor
+    1..max_skip (equally likely, as drawn), mirrored with the horizontal-flip probability and
+    reversed with the temporal-flip probability. Exact weighted moments, no sampling, so the
+    same data gives the same normalisation on every rank and machine."""
+    spec = ds.spec
+    values, weights = [], []
+    for name in sorted({n for n, _ in ds._starts}):
+        poses = ds._poses[name]
+        starts = np.array([s for n, s in ds._starts if n == name])
+        span = spec.clip_length - 1
+        for k in range(1, spec.max_skip + 1):
+            # the pairs of every clip at skip k (first frames start + k*j, j < T-1)
+            firsts = (starts[:, None] + k * np.arange(span)[None]).ravel()
+            firsts = np.unique(firsts[firsts + k < len(poses)])
+            rel = np.linalg.inv(poses[firsts]) @ poses[firsts + k]
+            rel = rel[np.isfinite(rel).all(axis=(1, 2))]
+            if not len(rel):
+                continue
+            for flip, pf in ((False, 1 - spec.hflip_prob), (True, spec.hflip_prob)):
+                for rev, pr in ((False, 1 - spec.tflip_prob), (True, spec.tflip_prob)):
+                    if pf * pr == 0:
+                        continue
+                    r = np.linalg.inv(rel) if rev else rel
+                    r = geometry.mirror_x(r) if flip else r
+                    values.append(geometry.matrix_to_pose6(r))
+                    weights.append(np.full(len(r), pf * pr / spec.max_skip / len(r)))
+    if not values:
+        raise StoreError(f"{ds.store.uri}: no training pairs to compute target statistics from")
+    v, w = np.concatenate(values), np.concatenate(weights)
+    mean = np.average(v, axis=0, weights=w)
+    std = np.sqrt(np.average((v - mean) ** 2, axis=0, weights=w))
+    # a component that never varies (a flat world's ty) must not divide by ~0
+    std = np.maximum(std, 1e-3 * max(float(std.max()), 1e-6))
+    return mean.tolist(), std.tolist()

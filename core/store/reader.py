@@ -21,6 +21,7 @@ from core.errors import ChecksumError, ClipRangeError, FormatVersionError, Store
 from core.store.codec import decode_image
 from core.store.format import FORMAT_VERSION, MANIFEST_NAME, SCHEMA
 from core.store.manifest import Manifest, SequenceMeta, ShardInfo
+from core.store.slices import parse_sequence
 
 # Memory maps kept open per reader (per DataLoader worker): 16 shards of 64 frames map as many
 # bytes as 4 of 256 did; fewer made random clip order reopen shards (0.89x a bare loop, 0.98x).
@@ -146,12 +147,12 @@ class ClipStore:
         return sorted(self.manifest.sequences)
 
     def meta(self, sequence: str) -> SequenceMeta:
-        self._check_sequence(sequence)
-        return self.manifest.sequences[sequence]
+        """The sequence's manifest entry (a slice's: its parent's)."""
+        return self.manifest.sequences[self._span(sequence)[0]]
 
     def num_frames(self, sequence: str) -> int:
-        self._check_sequence(sequence)
-        return self._index[sequence].num_frames
+        _, start, stop = self._span(sequence)
+        return stop - start
 
     def frame_ids(self, sequence: str) -> np.ndarray:
         """(N,) int64 source frame index of each stored row."""
@@ -201,7 +202,12 @@ class ClipStore:
 
     def position_of(self, sequence: str, frame: int) -> int:
         """Position of source frame ``frame``: O(1) for dense shards (the usual case)."""
-        self._check_sequence(sequence)
+        name, start, stop = self._span(sequence)
+        if start or stop != self._index[name].num_frames:
+            pos = self.position_of(name, frame) - start
+            if not 0 <= pos < stop - start:
+                raise ClipRangeError(f"{self.uri}: sequence {sequence} has no frame {frame}")
+            return pos
         idx = self._index[sequence]
         k = int(np.searchsorted(idx.first_frames, frame, side="right")) - 1
         if k >= 0 and frame <= idx.shards[k].last_frame:
@@ -221,20 +227,36 @@ class ClipStore:
     # -- internals -----------------------------------------------------------------------------
 
     def _check_sequence(self, sequence: str) -> None:
-        if sequence not in self._index:
+        self._span(sequence)
+
+    def _span(self, sequence: str) -> tuple[str, int, int]:
+        """(stored sequence, first position, end position) of a sequence name or a slice
+        ``NAME[START:STOP]`` (``core.store.slices``)."""
+        if sequence in self._index:
+            return sequence, 0, self._index[sequence].num_frames
+        ref = parse_sequence(sequence)
+        if ref.name not in self._index:
             raise ClipRangeError(
-                f"{self.uri}: no sequence {sequence!r}; the store holds {self.sequences}"
+                f"{self.uri}: no sequence {ref.name!r}; the store holds {self.sequences}"
             )
+        n = self._index[ref.name].num_frames
+        stop = n if ref.stop is None else ref.stop
+        if stop > n or ref.start >= n:
+            raise ClipRangeError(
+                f"{self.uri}: slice {sequence} asks for positions {ref.start}..{stop - 1}, but "
+                f"sequence {ref.name} has {n} frames (0..{n - 1})"
+            )
+        return ref.name, ref.start, stop
 
     def _row(self, sequence: str, pos: int) -> tuple[pa.RecordBatch, int]:
-        self._check_sequence(sequence)
-        idx = self._index[sequence]
-        if not 0 <= pos < idx.num_frames:
+        name, start, stop = self._span(sequence)
+        idx = self._index[name]
+        if not 0 <= pos < stop - start:
             raise ClipRangeError(
-                f"{self.uri}: sequence {sequence} has {idx.num_frames} frames; "
+                f"{self.uri}: sequence {sequence} has {stop - start} frames; "
                 f"position {pos} is past its end"
             )
-        shard, row = idx.locate(pos)
+        shard, row = idx.locate(pos + start)
         return self._batch(shard), row
 
     def _batch(self, shard: ShardInfo) -> pa.RecordBatch:
@@ -270,7 +292,9 @@ class ClipStore:
         return batch
 
     def _small_column(self, sequence: str, name: str) -> np.ndarray:
-        self._check_sequence(sequence)
+        base, start, stop = self._span(sequence)
+        if base != sequence:
+            return self._small_column(base, name)[start:stop]
         cached = self._columns.setdefault(sequence, {})
         if name not in cached:
             parts = [self._batch(s).column(name) for s in self._index[sequence].shards]

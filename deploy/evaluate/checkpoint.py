@@ -26,6 +26,7 @@ from core.loss import normalise_frames
 from core.model import build_model
 from core.store import ClipStore
 from core.store.clips import resize_frame
+from core.store.slices import file_stem
 from core.trajectory_io import write_kitti_poses
 from trainer import checkpoint as ckpt
 from trainer.config import TrainConfig, config_from_dict
@@ -97,7 +98,7 @@ def evaluate_checkpoint(
         have_gt = bool(np.isfinite(gt).all())
         rel = predict_sequence(model, cfg, store, name, state)
         traj = geometry.compose(rel, gt[0] if have_gt else None)
-        path = out / f"{name}.txt"
+        path = out / f"{file_stem(name)}.txt"
         write_kitti_poses(path, traj)
         result = metrics.kitti_metrics(gt, traj, align) if have_gt else None
         scores.append(CheckpointScore(name, len(traj), str(path), result))

@@ -119,6 +119,26 @@ class EvalDB:
             for row in self.con.execute(q + " ORDER BY run, epoch, sequence", args)
         ]
 
+    def retention(self, run: str) -> tuple[dict[int, float], set[int]]:
+        """What checkpoint retention needs (``trainer.checkpoint.prune``): the mean t_rel of
+        every scored epoch, and the epochs this database is finished with (done or failed)."""
+        scores = {
+            int(e): float(t)
+            for e, t in self.con.execute(
+                "SELECT epoch, AVG(t_rel) FROM scores WHERE run = ? AND t_rel IS NOT NULL "
+                "GROUP BY epoch, sha256",
+                (run,),
+            )
+        }
+        settled = {
+            int(e)
+            for (e,) in self.con.execute(
+                "SELECT epoch FROM checkpoints WHERE run = ? AND status IN ('done', 'failed')",
+                (run,),
+            )
+        }
+        return scores, settled
+
     def best_epoch(self, run: str) -> tuple[int, float] | None:
         """(epoch, mean t_rel over its sequences) of the run's best scored checkpoint."""
         row = self.con.execute(

@@ -2,7 +2,10 @@
 
 ``OUT/report.html`` (no server needed; open the file) holds:
 
-* the KITTI metrics per epoch and sequence from the eval database, the best epoch marked;
+* validation: the KITTI metrics per epoch and sequence from the eval database, the best epoch
+  (selected on validation only) marked, and which epochs' checkpoints are still on disk;
+* test: the selected epoch scored here on the run's ``data.test_sequences`` (never used to
+  choose anything), labelled as test;
 * the same metrics for the baselines (zero motion, constant velocity, classical mono VO) on the
   same sequences, so a number means something;
 * per sequence: the trajectory in the x-z plane (ground truth, the best epoch, the baselines),
@@ -21,7 +24,9 @@ from pathlib import Path
 import numpy as np
 
 from core import metrics
+from core.errors import ClipRangeError, StoreError
 from core.store import ClipStore
+from core.store.slices import file_stem
 from core.trajectory_io import read_kitti_poses
 from deploy.evaluate.baselines import BASELINES, baseline_trajectory
 from deploy.evaluate.db import EvalDB
@@ -69,41 +74,80 @@ def write_report(
     store_uri = store or cfg.data.store
     seqs = sequences or sorted({r["sequence"] for r in rows}) or cfg.data.val_sequences
     st = ClipStore.open(store_uri)
+    on_disk = {int(ckpt.NAME.match(ckpt.name(d)).group(1)) for d in ckpt.listed(run_dir)}
+    if best is not None and best[0] not in on_disk:
+        best = None  # scored, then deleted by hand: name no checkpoint that is not there
     figures: dict[str, list[str]] = {}
     baseline_rows = []
     for name in seqs:
         gt = st.poses(name)
         if not np.isfinite(gt).all():
             continue
-        trajs = {"ground truth": gt}
+        model = None
         if best is not None:
-            rel = ("eval", ckpt.dir_name(best[0]), f"{name}.txt")
+            rel = ("eval", ckpt.dir_name(best[0]), f"{file_stem(name)}.txt")
             p = local.joinpath(*rel)
             if remote:
                 p.parent.mkdir(parents=True, exist_ok=True)
                 ckpt.download(ckpt.join(run_dir, *rel), p)
             if p.is_file():
-                trajs["model"] = read_kitti_poses(p)
-        results = {}
-        for kind in BASELINES:
-            trajs[kind] = baseline_trajectory(kind, st, name, cfg.data.train_sequences)
-            results[kind] = metrics.kitti_metrics(gt, trajs[kind])
-            baseline_rows.append((kind, name, results[kind]))
-        if "model" in trajs:
-            results["model"] = metrics.kitti_metrics(gt, trajs["model"])
-        figures[name] = [
-            _trajectory_png(out / f"trajectory_{name}.png", name, trajs),
-            _errors_png(out / f"errors_{name}.png", name, results),
-        ]
+                model = read_kitti_poses(p)
+        baseline_rows += _figures(out, "validation", name, st, gt, model, cfg, figures)
+    # Test: the epoch chosen on validation, scored on the test split here and now.
+    test_rows, test_missing = [], []
+    tests = [t for t in cfg.data.test_sequences if _in_store(st, t)]
+    test_missing = [t for t in cfg.data.test_sequences if t not in tests]
+    if best is not None and tests:
+        from deploy.evaluate.checkpoint import evaluate_checkpoint
+
+        scored = evaluate_checkpoint(
+            ckpt.join(run_dir, ckpt.dir_name(best[0])), store_uri, tests, out / "test"
+        )
+        for sc in scored:
+            if sc.result is None:
+                continue
+            test_rows.append(("PoseConvGRU", sc.sequence, sc.result))
+            model = read_kitti_poses(sc.path)
+            test_rows += _figures(
+                out, "test", sc.sequence, st, st.poses(sc.sequence), model, cfg, figures
+            )
     if remote:
         ckpt.download(ckpt.join(run_dir, "metrics.jsonl"), local / "metrics.jsonl")
     curves = _loss_png(out / "loss.png", local / "metrics.jsonl")
-    page = _html(run, rows, best, baseline_rows, figures, curves)
+    page = _html(run, rows, best, baseline_rows, figures, curves, on_disk, test_rows, test_missing)
     path = out / "report.html"
     path.write_text(page, encoding="utf-8")
     if remote:
         shutil.rmtree(local, ignore_errors=True)
     return path
+
+
+def _in_store(st: ClipStore, name: str) -> bool:
+    try:
+        return bool(np.isfinite(st.poses(name)).all())
+    except (ClipRangeError, StoreError):
+        return False
+
+
+def _figures(out: Path, split: str, name: str, st, gt, model, cfg, figures) -> list:
+    """The baselines' scores on one sequence, and its trajectory and error figures (the
+    model's, where ``model`` is a trajectory) in ``figures["split name"]``."""
+    trajs = {"ground truth": gt}
+    if model is not None:
+        trajs["model"] = model
+    results, rows = {}, []
+    for kind in BASELINES:
+        trajs[kind] = baseline_trajectory(kind, st, name, cfg.data.train_sequences)
+        results[kind] = metrics.kitti_metrics(gt, trajs[kind])
+        rows.append((kind, name, results[kind]))
+    if model is not None:
+        results["model"] = metrics.kitti_metrics(gt, model)
+    stem = f"{split}_{file_stem(name)}"
+    figures[f"{split} {name}"] = [
+        _trajectory_png(out / f"trajectory_{stem}.png", name, trajs),
+        _errors_png(out / f"errors_{stem}.png", name, results),
+    ]
+    return rows
 
 
 def _trajectory_png(path: Path, name: str, trajs: dict[str, np.ndarray]) -> str:
@@ -173,11 +217,22 @@ def _loss_png(path: Path, metrics_path: Path) -> str | None:
     return path.name
 
 
+def _table(rows, first: str) -> str:
+    e = html.escape
+    out = [f"<table><tr><th>{e(first)}</th><th>sequence</th><th>t_rel %</th><th>r_rel deg/100m</th><th>ATE m</th></tr>"]  # fmt: skip
+    for kind, name, r in rows:
+        out.append(
+            f"<tr><td>{e(kind.replace('_', ' '))}</td><td>{e(name)}</td><td>{_cell(r.t_rel)}</td>"
+            f"<td>{_cell(r.r_rel)}</td><td>{_cell(r.ate)}</td></tr>"
+        )
+    return "\n".join(out) + "</table>"
+
+
 def _cell(v) -> str:
     return "-" if v is None or v != v else f"{v:.3f}"
 
 
-def _html(run, rows, best, baseline_rows, figures, curves) -> str:
+def _html(run, rows, best, baseline_rows, figures, curves, on_disk, test_rows, test_missing) -> str:
     e = html.escape
     out = [
         "<!doctype html><html><head><meta charset='utf-8'>",
@@ -188,24 +243,30 @@ def _html(run, rows, best, baseline_rows, figures, curves) -> str:
         f"</head><body><h1>Run {e(run)}</h1>",
     ]
     out.append(
-        f"<p>Best epoch by mean t_rel: <b>{best[0]}</b> ({best[1]:.3f} %).</p>" if best else "<p>No scored epoch yet.</p>"
+        f"<p>Best epoch by mean validation t_rel (model selection uses validation only): <b>{best[0]}</b> ({best[1]:.3f} %), checkpoint {ckpt.dir_name(best[0])}.</p>" if best else "<p>No scored epoch yet.</p>"
     )  # fmt: skip
-    out.append("<h2>KITTI metrics per epoch</h2><table><tr><th>epoch</th><th>sequence</th>"
-               "<th>t_rel %</th><th>r_rel deg/100m</th><th>ATE m</th><th>segments</th></tr>")  # fmt: skip
+    out.append("<h2>Validation: KITTI metrics per epoch</h2><table><tr><th>epoch</th><th>sequence</th>"
+               "<th>t_rel %</th><th>r_rel deg/100m</th><th>ATE m</th><th>segments</th><th>checkpoint</th></tr>")  # fmt: skip
     for r in rows:
         cls = " class='best'" if best and r["epoch"] == best[0] else ""
+        kept = "kept" if r["epoch"] in on_disk else "pruned"
         out.append(
             f"<tr{cls}><td>{r['epoch']}</td><td>{e(r['sequence'])}</td><td>{_cell(r['t_rel'])}</td>"
-            f"<td>{_cell(r['r_rel'])}</td><td>{_cell(r['ate'])}</td><td>{r['segments']}</td></tr>"
+            f"<td>{_cell(r['r_rel'])}</td><td>{_cell(r['ate'])}</td><td>{r['segments']}</td><td>{kept}</td></tr>"
         )
-    out.append("</table><h2>Baselines (same metric, same sequences)</h2><table><tr><th>baseline"
-               "</th><th>sequence</th><th>t_rel %</th><th>r_rel deg/100m</th><th>ATE m</th></tr>")  # fmt: skip
-    for kind, name, r in baseline_rows:
+    out.append("</table><h2>Validation baselines (same metric, same sequences)</h2>")
+    out.append(_table(baseline_rows, "baseline"))
+    out.append("<h2>Test (the selected epoch; never used for selection)</h2>")
+    if test_rows:
+        out.append(_table(test_rows, "model / baseline"))
+    elif best is None:
+        out.append("<p>No selected epoch yet.</p>")
+    else:
+        out.append("<p>The run has no test sequences in this store.</p>")
+    if test_missing:
         out.append(
-            f"<tr><td>{e(kind.replace('_', ' '))}</td><td>{e(name)}</td><td>{_cell(r.t_rel)}</td>"
-            f"<td>{_cell(r.r_rel)}</td><td>{_cell(r.ate)}</td></tr>"
+            f"<p>Test sequences not in the store (not scored): {e(', '.join(test_missing))}.</p>"
         )
-    out.append("</table>")
     for name, pngs in figures.items():
         out.append(f"<h2>Sequence {e(name)}</h2>")
         out += [f"<img src='{e(p)}' alt='{e(p)}'>" for p in pngs]
