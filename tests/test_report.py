@@ -40,7 +40,7 @@ def test_page_holds_metrics_baselines_and_figures(report):
     assert "<td>t</td>" not in page[: page.index("<h2>Test")]
     assert (report / "test" / "t.txt").is_file()
     for png in ("trajectory_validation_v.png", "errors_validation_v.png",
-                "trajectory_test_t.png", "errors_test_t.png", "loss.png"):  # fmt: skip
+                "trajectory_test_t.png", "errors_test_t.png", "loss.png", "validation.png"):  # fmt: skip
         assert f"src='{png}'" in page
         assert (report / png).read_bytes()[:8] == PNG
 

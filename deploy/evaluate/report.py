@@ -114,7 +114,10 @@ def write_report(
     if remote:
         ckpt.download(ckpt.join(run_dir, "metrics.jsonl"), local / "metrics.jsonl")
     curves = _loss_png(out / "loss.png", local / "metrics.jsonl")
-    page = _html(run, rows, best, baseline_rows, figures, curves, on_disk, test_rows, test_missing)
+    val_curve = _validation_png(out / "validation.png", rows)
+    page = _html(
+        run, rows, best, baseline_rows, figures, curves, on_disk, test_rows, test_missing, val_curve
+    )
     path = out / "report.html"
     path.write_text(page, encoding="utf-8")
     if remote:
@@ -232,7 +235,32 @@ def _cell(v) -> str:
     return "-" if v is None or v != v else f"{v:.3f}"
 
 
-def _html(run, rows, best, baseline_rows, figures, curves, on_disk, test_rows, test_missing) -> str:
+def _validation_png(path: Path, rows: list[dict]) -> str | None:
+    """The validation curve: t_rel and r_rel per epoch and sequence (the eval service's)."""
+    seqs = sorted({r["sequence"] for r in rows if r["t_rel"] is not None})
+    if not seqs:
+        return None
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    for name in seqs:
+        pts = sorted((r["epoch"], r["t_rel"], r["r_rel"]) for r in rows if r["sequence"] == name and r["t_rel"] is not None)  # fmt: skip
+        axes[0].plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=name)
+        axes[1].plot([p[0] for p in pts], [p[2] for p in pts], "o-", label=name)
+    axes[0].set_ylabel("t_rel (%)")
+    axes[1].set_ylabel("r_rel (deg/100 m)")
+    for ax in axes:
+        ax.set_xlabel("epoch")
+        ax.set_ylim(bottom=0)
+    axes[0].legend(fontsize=8, title="validation")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path.name
+
+
+def _html(
+    run, rows, best, baseline_rows, figures, curves, on_disk, test_rows, test_missing, val_curve
+) -> str:
     e = html.escape
     out = [
         "<!doctype html><html><head><meta charset='utf-8'>",
@@ -254,7 +282,10 @@ def _html(run, rows, best, baseline_rows, figures, curves, on_disk, test_rows, t
             f"<tr{cls}><td>{r['epoch']}</td><td>{e(r['sequence'])}</td><td>{_cell(r['t_rel'])}</td>"
             f"<td>{_cell(r['r_rel'])}</td><td>{_cell(r['ate'])}</td><td>{r['segments']}</td><td>{kept}</td></tr>"
         )
-    out.append("</table><h2>Validation baselines (same metric, same sequences)</h2>")
+    out.append("</table>")
+    if val_curve:
+        out.append(f"<img src='{e(val_curve)}' alt='validation curve'>")
+    out.append("<h2>Validation baselines (same metric, same sequences)</h2>")
     out.append(_table(baseline_rows, "baseline"))
     out.append("<h2>Test (the selected epoch; never used for selection)</h2>")
     if test_rows:
