@@ -22,7 +22,7 @@ import sys
 
 import numpy as np
 
-from core import geometry, metrics
+from core import metrics
 from core.store import ClipStore
 from core.trajectory_io import read_kitti_poses_indexed
 from deploy.evaluate.baselines import baseline_trajectory
