@@ -5,12 +5,16 @@
 # Each seed is a whole `make demo` run (train with 2 Ray workers, eval service, report, ONNX
 # export, deploy infer on the held-out log, the gate) in seeds-out/seed-N/; the world is
 # rendered and ingested once, in seeds-out/data/. Exit 1 if any seed fails its gate.
+# Do not run the test suite beside it: its Ray tests call `ray stop`, which ends every Ray
+# instance on the machine, this one's too.
 set -uo pipefail
 OUT=${SEEDS_OUT:-seeds-out}
 SEEDS=${SEEDS:-0 1 2}
 mkdir -p "$OUT"
 status=0
-for s in $SEEDS; do
+# SEEDS_TABLE_ONLY=1: print the table of the runs already in $OUT, train nothing.
+[ "${SEEDS_TABLE_ONLY:-0}" = 1 ] && SEEDS_RUN="" || SEEDS_RUN=$SEEDS
+for s in $SEEDS_RUN; do
   t0=$(date +%s)
   DEMO_OUT="$OUT/seed-$s" DEMO_DATA="$OUT/data" DEMO_SEED=$s bash scripts/demo.sh \
     >"$OUT/seed-$s.log" 2>&1
