@@ -51,11 +51,18 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
     if cfg.init_from:
         cfg.init_from = _absolute(cfg.init_from)
     write_run_config(cfg)
+    env = dict(RAY_ENV)
+    if cfg.runtime.threads > cfg.scaling.cpus_per_worker:
+        # More torch threads than CPUs per worker: OpenMP's default spin-wait makes the
+        # oversubscribed threads burn each other's time (an epoch of the demo took > 5 min
+        # instead of 60 s with 2 threads in each of 2 workers on 2 vCPUs); passive waiting
+        # runs it at about the speed of one thread. Read at OpenMP start: set before workers.
+        env["OMP_WAIT_POLICY"] = "PASSIVE"
     if not ray.is_initialized():
         ray.init(
             address=os.environ.get("RAY_ADDRESS"),
             log_to_driver=True,
-            runtime_env={"env_vars": dict(RAY_ENV)},
+            runtime_env={"env_vars": env},
         )
     s = cfg.scaling
     validation = None
