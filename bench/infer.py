@@ -5,9 +5,10 @@ random weights (speed does not depend on the weights) is exported as TorchScript
 in alternating rounds, per runtime (eager PyTorch from the checkpoint, TorchScript, ONNX Runtime):
 
 * **bare**: the runner's step on pre-decoded, pre-resized uint8 frames in memory, state carried
-  and reset as infer does: the network alone;
-* **infer**: ``deploy.infer.infer`` over a synthetic MCAP log at that size (JPEG decode, resize,
-  step, composition, KITTI/TUM writing): frames estimated / seconds of the frame loop.
+  and reset as infer does: the network alone, in frame pairs per second;
+* **infer**: the whole ``deploy.infer.infer`` call over a synthetic MCAP log at that size (open,
+  JPEG decode, resize, step, composition, KITTI/TUM/summary writing, metrics), in frame pairs
+  estimated per second of wall time: the same unit as bare.
 
 The ratio infer / bare is the share of the network's speed the pipeline keeps (target >= 0.8).
 ``--only rss``: peak resident memory of a ``deploy infer`` process (ONNX, demo size, with
@@ -120,12 +121,15 @@ def bench_size(label: str, rounds: int) -> list[list[str]]:
         for rt in RUNTIMES if r % 2 == 0 else RUNTIMES[::-1]:
             o = opened[rt]
             bare[rt].append(bare_fps(o.runner, decoded, o.reset_every))
+            t = time.perf_counter()
             res = infer(
                 models[rt], log, OUT / f"infer_out_{rt}", progress=False, log=lambda s: None
             )
-            piped[rt].append(res.fps)
+            # the whole call (open, decode, step, compose, KITTI/TUM/summary writing, metrics),
+            # in frame pairs estimated, as the bare loop counts
+            piped[rt].append((res.estimated - 1) / (time.perf_counter() - t))
         print(f"  round {r + 1}/{rounds} done")
-    rows = [["size", "runtime", "bare f/s", "infer f/s", "infer/bare", "vs eager bare"]]
+    rows = [["size", "runtime", "bare pairs/s", "infer pairs/s", "infer/bare", "vs eager bare"]]
     eager_bare = median(bare["eager"])
     for rt in RUNTIMES:
         b, p = median(bare[rt]), median(piped[rt])
@@ -209,6 +213,7 @@ def main() -> None:
     p.add_argument("--gpu", action="store_true", help="also the GPU figures (needs CUDA)")
     args = p.parse_args()
     OUT.mkdir(exist_ok=True)
+    summary = []
     if args.only in (None, "demo", "paper"):
         rows = []
         for label in SIZES:
@@ -216,12 +221,24 @@ def main() -> None:
                 part = bench_size(label, args.rounds)
                 rows += part if not rows else part[1:]
         print(table(rows))
+        for size, rt, _, _, ratio, _ in rows[1:]:
+            name = f"infer_{size.split()[0]}_{rt}"
+            ok = float(ratio) >= 0.8
+            summary.append(f"bench: {name} ratio={ratio} target=0.80 {'pass' if ok else 'FAIL'}")
     if args.only in (None, "rss"):
-        print(table(bench_rss()))
+        rss = bench_rss()
+        print(table(rss))
+        growth = float(rss[2][2]) / float(rss[1][2])  # 3x the frames: memory must not follow
+        ok = growth <= 1.1
+        summary.append(
+            f"bench: infer_rss_3x_log ratio={growth:.2f} target=1.10 {'pass' if ok else 'FAIL'}"
+        )
     if args.only == "gpu" or args.gpu:
         if not torch.cuda.is_available():
             raise SystemExit("no CUDA GPU here")
         print(table(bench_gpu()))
+    for line in summary:  # last lines, one per target, for scripts
+        print(line)
 
 
 if __name__ == "__main__":

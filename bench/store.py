@@ -122,7 +122,12 @@ def main() -> None:
         rss[label] = float(out.stdout.strip().splitlines()[-1])
     print()
     print(common.table([["reading", "peak RSS (MiB)"]] + [[k, f"{v:.0f}"] for k, v in rss.items()]))
-    print(f"peak RSS ratio 3x store / 1x store: {rss['3 sequences'] / rss['1 sequence']:.2f}")
+    growth = rss["3 sequences"] / rss["1 sequence"]
+    print(f"peak RSS ratio 3x store / 1x store: {growth:.2f}")
+    print(f"bench: store_read ratio={b / s:.2f} target=0.90 {'pass' if b / s >= 0.9 else 'FAIL'}")
+    print(
+        f"bench: store_rss_3x ratio={growth:.2f} target=1.10 {'pass' if growth <= 1.1 else 'FAIL'}"
+    )
 
 
 if __name__ == "__main__":
