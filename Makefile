@@ -35,6 +35,8 @@ bench: venv  ## benchmarks (by hand; they print ratios against a baseline run al
 	$(BIN)/python bench/store.py
 	$(BIN)/python bench/ingest.py
 	$(BIN)/python bench/infer.py
+	$(BIN)/python bench/train.py
+	$(BIN)/python bench/metrics.py
 
 clean:
 	rm -rf demo-out seeds-out bench-out .pytest_cache .ruff_cache

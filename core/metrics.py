@@ -98,6 +98,9 @@ def _check_pair(gt, est) -> tuple[np.ndarray, np.ndarray]:
 def _inv(T: np.ndarray) -> np.ndarray:
     # A general 4x4 inverse, not the rigid shortcut (R^T): KITTI files round rotations to
     # 6-7 digits, and the devkit inverts them exactly; R^T moved r_rel by ~3e-4 relative.
+    # Also LAPACK's, as the devkit's: a closed-form (adjugate) inverse, exact as well, moved
+    # r_err of segments with little rotation error by up to 4e-10 relative (arccos near 1
+    # amplifies a last-bit change of the trace), so make fewer of these calls instead.
     return np.linalg.inv(T)
 
 
@@ -107,33 +110,55 @@ def path_lengths(poses: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(steps)])
 
 
+def _errors(E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(translation, rotation in radians) of error poses E."""
+    cos = 0.5 * (np.trace(E[:, :3, :3], axis1=1, axis2=2) - 1.0)
+    return np.linalg.norm(E[:, :3, 3], axis=1), np.arccos(np.clip(cos, -1.0, 1.0))
+
+
 def _pose_errors(gt_a, gt_b, est_a, est_b) -> tuple[np.ndarray, np.ndarray]:
     """(translation, rotation in radians) of inv(inv(Pa) Pb) (inv(Ga) Gb), batched."""
     d_gt = _inv(gt_a) @ gt_b
     d_est = _inv(est_a) @ est_b
-    E = _inv(d_est) @ d_gt
-    cos = 0.5 * (np.trace(E[:, :3, :3], axis1=1, axis2=2) - 1.0)
-    return np.linalg.norm(E[:, :3, 3], axis=1), np.arccos(np.clip(cos, -1.0, 1.0))
+    return _errors(_inv(d_est) @ d_gt)
+
+
+def _have(est: np.ndarray) -> np.ndarray:
+    """(N,) whether each frame has an estimate (a finite pose)."""
+    return np.isfinite(est).all(axis=(1, 2))
 
 
 def kitti_segments(gt, est, lengths=LENGTHS, step: int = STEP) -> Segments:
     """The devkit's segment errors (see the module docstring); vectorised."""
     gt, est = _check_pair(gt, est)
+    return _segments(gt, est, _have(est), lengths, step)
+
+
+def _segments(gt, est, have, lengths, step: int) -> Segments:
     n = len(gt)
     dist = path_lengths(gt)
-    have = np.isfinite(est).all(axis=(1, 2))
+    lengths = np.asarray(lengths, dtype=np.float64)
     firsts = np.arange(0, n, step)
-    F, L = np.meshgrid(firsts, np.asarray(lengths, dtype=np.float64), indexing="ij")
-    F, L = F.ravel(), L.ravel()
+    F = np.repeat(firsts, len(lengths))  # segments by first frame, then by length
+    L = np.tile(lengths, len(firsts))
     last = np.searchsorted(dist, dist[F] + L, side="right")  # first frame with d > d_f + L
     ok = last < n
-    F, L, last = F[ok], L[ok], last[ok]
-    ok = have[F] & have[last]
+    ok[ok] = have[F[ok]] & have[last[ok]]
     F, L, last = F[ok], L[ok], last[ok]
     if len(F) == 0:
         z = np.zeros(0)
         return Segments(F, z, z, z, z)
-    t, r = _pose_errors(gt[F], gt[last], est[F], est[last])
+    # Up to 8 segments share a first frame: invert each used first frame once and gather.
+    k = F // step
+    used = np.zeros(len(firsts), dtype=bool)
+    used[k] = True
+    inv_gt = np.zeros((len(firsts), 4, 4))
+    inv_est = np.zeros((len(firsts), 4, 4))
+    inv_gt[used] = _inv(gt[firsts[used]])
+    inv_est[used] = _inv(est[firsts[used]])
+    d_gt = inv_gt[k] @ gt[last]
+    d_est = inv_est[k] @ est[last]
+    t, r = _errors(_inv(d_est) @ d_gt)
     speed = L / (FRAME_PERIOD_S * (last - F + 1))
     return Segments(F, L, t / L, r / L, speed)
 
@@ -208,22 +233,48 @@ def rpe(gt, est) -> tuple[np.ndarray, np.ndarray]:
 
 def _grouped(values, keys, centres, width) -> dict[float, tuple[float, float, int]]:
     t, r = values
+    member = np.abs(keys[:, None] - np.asarray(centres, dtype=np.float64)) < width  # (S, bins)
+    count = member.sum(axis=0)
+    w = member.astype(np.float64)
+    t_sum, r_sum = t @ w, r @ w
     out = {}
-    for c in centres:
-        m = np.abs(keys - c) < width
-        if m.sum() > 2.5:  # the devkit keeps a bin only with at least 3 segments
+    for j, c in enumerate(centres):
+        if count[j] > 2.5:  # the devkit keeps a bin only with at least 3 segments
             out[float(c)] = (
-                float(t[m].mean() * 100),
-                float(np.degrees(r[m].mean()) * 100),
-                int(m.sum()),
+                float(t_sum[j] / count[j] * 100),
+                float(np.degrees(r_sum[j] / count[j]) * 100),
+                int(count[j]),
             )
     return out
 
 
+def _rebased_ate(gt, est, have) -> float:
+    """:func:`ate` after :func:`align`'s re-basing with ``how="none"``, on positions only."""
+    i0 = int(np.argmax(have))
+    Gi, Pi = _inv(gt[i0]), _inv(est[i0])
+    g = gt[have, :3, 3] @ Gi[:3, :3].T + Gi[:3, 3]
+    p = est[have, :3, 3] @ Pi[:3, :3].T + Pi[:3, 3]
+    d = g - p
+    return float(np.sqrt((d**2).sum(axis=1).mean()))
+
+
 def kitti_metrics(gt, est, how: str = "none") -> KittiResult:
     """t_rel, r_rel (mean over all segments), ATE, and the errors by length and by speed."""
-    g, e, scale = align(gt, est, how)
-    seg = kitti_segments(g, e)
+    if how == "none":
+        # align(..., "none") only re-bases, which the (relative) segment errors do not see:
+        # score the poses as given and re-base just the positions the ATE needs.
+        g, e = _check_pair(gt, est)
+        have = _have(e)
+        if not have.any():
+            raise GeometryError("the estimate has no finite pose")
+        scale = 1.0
+        ate_m = _rebased_ate(g, e, have)
+    else:
+        g, e, scale = align(gt, est, how)
+        have = _have(e)
+        d = g[have, :3, 3] - e[have, :3, 3]
+        ate_m = float(np.sqrt((d**2).sum(axis=1).mean()))
+    seg = _segments(g, e, have, LENGTHS, STEP)
     if len(seg):
         t_rel = float(seg.t_err.mean() * 100)
         r_rel = float(np.degrees(seg.r_err.mean()) * 100)
@@ -233,7 +284,7 @@ def kitti_metrics(gt, est, how: str = "none") -> KittiResult:
         t_rel=t_rel,
         r_rel=r_rel,
         segments=len(seg),
-        ate=ate(g, e),
+        ate=ate_m,
         align=how,
         scale=scale,
         by_length=_grouped((seg.t_err, seg.r_err), seg.length, LENGTHS, 1.0),
