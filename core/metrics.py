@@ -106,14 +106,18 @@ def _inv(T: np.ndarray) -> np.ndarray:
 
 def path_lengths(poses: np.ndarray) -> np.ndarray:
     """(N,) cumulative distance along the positions, from 0 (metres)."""
-    steps = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
-    return np.concatenate([[0.0], np.cumsum(steps)])
+    p = poses[:, :3, 3]
+    d = p[1:] - p[:-1]
+    dist = np.zeros(max(len(poses), 1))  # [0.0] for no poses, as before
+    np.cumsum(np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2]), out=dist[1:])
+    return dist
 
 
 def _errors(E: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(translation, rotation in radians) of error poses E."""
-    cos = 0.5 * (np.trace(E[:, :3, :3], axis1=1, axis2=2) - 1.0)
-    return np.linalg.norm(E[:, :3, 3], axis=1), np.arccos(np.clip(cos, -1.0, 1.0))
+    """(translation, rotation in radians) of error poses E, summed in the devkit's order."""
+    tx, ty, tz = E[:, 0, 3], E[:, 1, 3], E[:, 2, 3]
+    cos = 0.5 * (E[:, 0, 0] + E[:, 1, 1] + E[:, 2, 2] - 1.0)
+    return np.sqrt(tx * tx + ty * ty + tz * tz), np.arccos(np.clip(cos, -1.0, 1.0))
 
 
 def _pose_errors(gt_a, gt_b, est_a, est_b) -> tuple[np.ndarray, np.ndarray]:
@@ -139,25 +143,24 @@ def _segments(gt, est, have, lengths, step: int) -> Segments:
     dist = path_lengths(gt)
     lengths = np.asarray(lengths, dtype=np.float64)
     firsts = np.arange(0, n, step)
-    F = np.repeat(firsts, len(lengths))  # segments by first frame, then by length
-    L = np.tile(lengths, len(firsts))
-    last = np.searchsorted(dist, dist[F] + L, side="right")  # first frame with d > d_f + L
-    ok = last < n
-    ok[ok] = have[F[ok]] & have[last[ok]]
-    F, L, last = F[ok], L[ok], last[ok]
+    # (lengths, firsts): each row's keys ascend, which searchsorted is quick with
+    last = np.searchsorted(dist, dist[firsts] + lengths[:, None], side="right").T
+    ok = last < n  # (firsts, lengths); last: the first frame with d > d_f + L
+    ok &= have[firsts, None]
+    ok[ok] = have[last[ok]]
+    rows, cols = np.nonzero(ok)  # by first frame, then by length
+    F, L, last = firsts[rows], lengths[cols], last[ok]
     if len(F) == 0:
         z = np.zeros(0)
         return Segments(F, z, z, z, z)
     # Up to 8 segments share a first frame: invert each used first frame once and gather.
-    k = F // step
-    used = np.zeros(len(firsts), dtype=bool)
-    used[k] = True
+    used = ok.any(axis=1)
     inv_gt = np.zeros((len(firsts), 4, 4))
     inv_est = np.zeros((len(firsts), 4, 4))
     inv_gt[used] = _inv(gt[firsts[used]])
     inv_est[used] = _inv(est[firsts[used]])
-    d_gt = inv_gt[k] @ gt[last]
-    d_est = inv_est[k] @ est[last]
+    d_gt = inv_gt[rows] @ gt[last]
+    d_est = inv_est[rows] @ est[last]
     t, r = _errors(_inv(d_est) @ d_gt)
     speed = L / (FRAME_PERIOD_S * (last - F + 1))
     return Segments(F, L, t / L, r / L, speed)
@@ -233,18 +236,17 @@ def rpe(gt, est) -> tuple[np.ndarray, np.ndarray]:
 
 def _grouped(values, keys, centres, width) -> dict[float, tuple[float, float, int]]:
     t, r = values
-    member = np.abs(keys[:, None] - np.asarray(centres, dtype=np.float64)) < width  # (S, bins)
-    count = member.sum(axis=0)
-    w = member.astype(np.float64)
-    t_sum, r_sum = t @ w, r @ w
+    centres = np.asarray(centres, dtype=np.float64)
+    gap = np.subtract.outer(centres, keys)
+    np.abs(gap, out=gap)
+    member = gap < width  # (bins, segments)
+    t_sum, r_sum, count = np.stack([t, r, np.ones_like(t)]) @ member.T.astype(np.float64)
     out = {}
-    for j, c in enumerate(centres):
-        if count[j] > 2.5:  # the devkit keeps a bin only with at least 3 segments
-            out[float(c)] = (
-                float(t_sum[j] / count[j] * 100),
-                float(np.degrees(r_sum[j] / count[j]) * 100),
-                int(count[j]),
-            )
+    for c, ts, rs, k in zip(
+        centres.tolist(), t_sum.tolist(), r_sum.tolist(), count.tolist(), strict=True
+    ):
+        if k > 2.5:  # the devkit keeps a bin only with at least 3 segments
+            out[c] = (ts / k * 100, float(np.degrees(rs / k)) * 100, int(k))
     return out
 
 
@@ -252,10 +254,9 @@ def _rebased_ate(gt, est, have) -> float:
     """:func:`ate` after :func:`align`'s re-basing with ``how="none"``, on positions only."""
     i0 = int(np.argmax(have))
     Gi, Pi = _inv(gt[i0]), _inv(est[i0])
-    g = gt[have, :3, 3] @ Gi[:3, :3].T + Gi[:3, 3]
-    p = est[have, :3, 3] @ Pi[:3, :3].T + Pi[:3, 3]
-    d = g - p
-    return float(np.sqrt((d**2).sum(axis=1).mean()))
+    d = gt[:, :3, 3] @ Gi[:3, :3].T - est[:, :3, 3] @ Pi[:3, :3].T
+    d += Gi[:3, 3] - Pi[:3, 3]
+    return float(np.sqrt(np.einsum("ij,ij->i", d, d)[have].mean()))
 
 
 def kitti_metrics(gt, est, how: str = "none") -> KittiResult:
