@@ -145,7 +145,11 @@ def test_evaluate_checkpoint_and_serve_on_a_uri_run(uri_run, tmp_path, capsys):
     out = tmp_path / "report"
     assert evaluate_cli.main(["report", run, "--db", str(db), "--out", str(out)]) == 0
     page = (out / "report.html").read_text()
-    assert "gru" in page and (out / "loss.png").is_file() and (out / "trajectory_validation_v.png").is_file()
+    assert (
+        "gru" in page
+        and (out / "loss.png").is_file()
+        and (out / "trajectory_validation_v.png").is_file()
+    )
 
 
 @pytest.mark.slow

@@ -26,7 +26,9 @@ def test_two_nights_and_a_regression(tmp_path, capsys):
     assert second.compared_with is not None and not second.regressions  # same checkpoint
     assert (tmp_path / "nightly" / second.night / "summary.md").is_file()
     page = (tmp_path / "nightly" / second.night / "tiny" / "report" / "report.html").read_text()
-    assert "constant velocity" in page and "trajectory_validation_v.png" in page  # baselines, figures
+    assert (
+        "constant velocity" in page and "trajectory_validation_v.png" in page
+    )  # baselines, figures
     # A worse checkpoint appears: the model now claims 5 m forward per frame.
     state = ckpt.load(rundir / "epoch_0000")
     last = sorted(k for k in state["model"] if k.startswith("head.") and k.endswith("bias"))[-1]
