@@ -21,6 +21,7 @@ Targets: the trainer's per-step time at world size 1 within 10 % of the plain lo
 wait under 5 %.
 
     python bench/train.py [--sequences 8] [--frames 160] [--rounds 3] [--no-ray]
+    python bench/train.py --options      # --local under each CPU speed option, one epoch each
 """
 
 from __future__ import annotations
@@ -235,6 +236,42 @@ def ray_fit(cfg, workers: int) -> dict:
     }
 
 
+OPTIONS = {
+    # name: overrides on top of the demo config (the trainer's --local, this process)
+    "default (2 threads)": [],
+    "1 thread": ["runtime.threads=1"],
+    "channels-last": ["runtime.channels_last=true"],
+    "no loader worker": ["data.num_workers=0"],
+    "2 loader workers": ["data.num_workers=2"],
+    "bf16 autocast": ["runtime.bf16=true"],
+    "torch.compile": ["runtime.compile=true"],
+}
+
+
+def options(st: Path, batch: int) -> None:
+    """One ``--local`` epoch per CPU speed option (first epoch: torch.compile's compile time
+    is inside its row, said so), pairs/s against the default's."""
+    rows = [["option", "pairs/s", "vs default", "data wait", "loss"]]
+    base = None
+    threads = torch.get_num_threads()
+    for name, extra in OPTIONS.items():
+        torch.set_num_threads(threads)  # runtime.threads of a row must not leak into the next
+        cfg = config(st, OUT / "train_run", batch, extra)
+        try:
+            r = local(cfg)
+        except Exception as exc:  # an option this CPU or build lacks: say so, go on
+            rows.append([name, "-", "-", "-", f"failed: {type(exc).__name__}: {exc}"[:60]])
+            continue
+        loss = _epoch_record(Path(cfg.run_dir))["train_loss"]
+        base = base or r["pairs_s"]
+        rows.append([name, f"{r['pairs_s']:.1f}", f"{r['pairs_s'] / base:.2f}",
+                     f"{r['wait']:.1%}", f"{loss:.4f}"])  # fmt: skip
+        print(f"  {name}: {r['pairs_s']:.1f} pairs/s", flush=True)
+    print()
+    print(table(rows))
+    print("(one epoch each; torch.compile's row includes its compile time)")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--sequences", type=int, default=8)
@@ -242,8 +279,12 @@ def main() -> None:
     p.add_argument("--batch", type=int, default=4, help="clips per rank and step")
     p.add_argument("--rounds", type=int, default=3, help="alternating rounds of plain/local")
     p.add_argument("--no-ray", action="store_true", help="skip the Ray Train rows")
+    p.add_argument("--options", action="store_true", help="--local under each CPU option")
     a = p.parse_args()
     st = store(a.sequences, a.frames)
+    if a.options:
+        options(st, a.batch)
+        return
     run_dir = OUT / "train_run"
     print(f"store {st} ({a.sequences} x {a.frames} frames, 320x96); {torch.get_num_threads()} "
           f"torch threads in this process")  # fmt: skip
