@@ -205,7 +205,9 @@ def test_the_full_recipe_resumes_to_the_weights_of_an_uninterrupted_run(tmp_path
     store = tiny_store(tmp_path / "store")
     recipe = ("optim.ema_decay=0.9", "optim.warmup_steps=5", 'optim.schedule="cosine"',
               "optim.normalise_targets=true", "runtime.threads=1")  # fmt: skip
+    threads = torch.get_num_threads()
     local(tiny_config(store, tmp_path / "whole", "epochs=3", "checkpoint.keep=0", *recipe))
+    assert torch.get_num_threads() == threads  # runtime.threads does not outlive the run
     # The same run stopped after epoch 0 (the cosine schedule depends on the planned epochs,
     # so the stopped run must have planned 3 too): its directory with epoch 0 alone.
     shutil.copytree(tmp_path / "whole", tmp_path / "split")

@@ -376,6 +376,7 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
         RunLog.pull(cfg.run_dir, work)
     say = log if rank == 0 else (lambda s: None)
     device = _device(cfg, ctx)
+    threads_before = torch.get_num_threads()
     if cfg.runtime.threads > 0:
         torch.set_num_threads(cfg.runtime.threads)
     torch.manual_seed(cfg.seed)  # same initial weights on every rank (DDP broadcasts anyway)
@@ -585,4 +586,5 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
     runlog.close()
     if remote and rank == 0:
         ckpt.publish(work, run_dir, RunLog.FILES)  # a run of 0 epochs still leaves its start
+    torch.set_num_threads(threads_before)  # a process that trains again gets its own count
     return model
