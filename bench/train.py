@@ -153,20 +153,13 @@ def plain(cfg) -> dict:
 
     from core.loss import normalise_frames, pose_loss
     from core.model import build_model
-    from core.store import ClipDataset, ClipSampler, ClipSpec, ClipStore
+    from core.store import ClipSampler, ClipStore
     from core.store.clips import collate_clips
+    from trainer.loop import make_datasets  # the same clips and augmentation as the trainer
 
     torch.manual_seed(cfg.seed)
     d = cfg.data
-    spec = ClipSpec(
-        d.clip_length,
-        d.clip_stride,
-        d.max_skip,
-        d.hflip_prob,
-        d.tflip_prob,
-        (cfg.model.image_width, cfg.model.image_height),
-    )
-    ds = ClipDataset(ClipStore.open(d.store), d.train_sequences, spec, seed=cfg.seed)
+    ds, _ = make_datasets(cfg, ClipStore.open(d.store))
     loader = DataLoader(
         ds,
         batch_size=cfg.optim.batch_size,

@@ -216,7 +216,7 @@ def ate(gt, est) -> float:
     """RMSE of the position differences over frames with an estimate (metres; no alignment:
     call :func:`align` first)."""
     gt, est = _check_pair(gt, est)
-    have = np.isfinite(est).all(axis=(1, 2))
+    have = _have(est)
     d = gt[have, :3, 3] - est[have, :3, 3]
     return float(np.sqrt((d**2).sum(axis=1).mean()))
 
@@ -226,7 +226,7 @@ def rpe(gt, est) -> tuple[np.ndarray, np.ndarray]:
     frame has no estimate."""
     gt, est = _check_pair(gt, est)
     t, r = _pose_errors(gt[:-1], gt[1:], est[:-1], est[1:])
-    have = np.isfinite(est).all(axis=(1, 2))
+    have = _have(est)
     ok = have[:-1] & have[1:]
     t[~ok] = np.nan
     r = np.degrees(r)
@@ -273,8 +273,7 @@ def kitti_metrics(gt, est, how: str = "none") -> KittiResult:
     else:
         g, e, scale = align(gt, est, how)
         have = _have(e)
-        d = g[have, :3, 3] - e[have, :3, 3]
-        ate_m = float(np.sqrt((d**2).sum(axis=1).mean()))
+        ate_m = ate(g, e)
     seg = _segments(g, e, have, LENGTHS, STEP)
     if len(seg):
         t_rel = float(seg.t_err.mean() * 100)

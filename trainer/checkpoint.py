@@ -383,9 +383,10 @@ def prune(
     """Delete the run's complete checkpoints that :func:`retained` does not keep; the epochs
     deleted. ``scores`` and ``settled`` come from the eval service (mean t_rel per scored
     epoch; the epochs it has finished with, scored or failed); with an eval service, every
-    epoch not settled yet is pending and kept. ``settled`` None: no eval service. meta.json goes first, so a deletion cut short leaves an incomplete checkpoint
-    (skipped by every reader), never one that looks whole. Incomplete ones (no meta.json: being
-    written now) are left alone."""
+    epoch not settled yet is pending and kept. ``settled`` None: no eval service. meta.json
+    goes first, so a deletion cut short leaves an incomplete checkpoint (skipped by every
+    reader), never one that looks whole. Incomplete ones (no meta.json: being written now) are
+    left alone."""
     if keep <= 0:
         return []
     found: dict[int, tuple[Location, float | None]] = {}

@@ -94,7 +94,7 @@ def write_report(
                 model = read_kitti_poses(p)
         baseline_rows += _figures(out, "validation", name, st, gt, model, cfg, figures)
     # Test: the epoch chosen on validation, scored on the test split here and now.
-    test_rows, test_missing = [], []
+    test_rows = []
     tests = [t for t in cfg.data.test_sequences if _in_store(st, t)]
     test_missing = [t for t in cfg.data.test_sequences if t not in tests]
     if best is not None and tests:
@@ -127,7 +127,7 @@ def write_report(
 
 def _in_store(st: ClipStore, name: str) -> bool:
     try:
-        return bool(np.isfinite(st.poses(name)).all())
+        return st.has_poses(name)
     except (ClipRangeError, StoreError):
         return False
 
