@@ -18,7 +18,7 @@ from trainer.config import load_config
 EPILOG = """\
 examples:
   python -m trainer.main --config configs/cpu-demo.toml --store demo-out/store --run-dir demo-out/run
-  python -m trainer.main --config configs/paper.toml --set model.variant=onlyCNN --run-dir /runs/cnn
+  python -m trainer.main --config configs/paper-onlycnn.toml --run-dir /runs/cnn            # stage 1
   python -m trainer.main --config configs/paper.toml --init-from /runs/cnn/epoch_0089 --run-dir /runs/gru
   python -m trainer.main --config configs/paper.toml --store s3://bucket/kitti-store \\
       --run-dir s3://bucket/runs/gru      # checkpoints and metrics on object storage
