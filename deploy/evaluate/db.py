@@ -49,8 +49,22 @@ class EvalDB:
         self.lease_s = lease_s
         # autocommit off by default in sqlite3; a 30 s busy timeout rides out a racing writer
         self.con = sqlite3.connect(self.path, timeout=30.0, isolation_level=None)
-        self.con.execute("PRAGMA journal_mode=WAL")
+        self._wal()
         self.con.executescript(SCHEMA)
+
+    def _wal(self, within_s: float = 30.0) -> None:
+        # Switching a new database to WAL takes an exclusive lock that SQLite's busy timeout
+        # does not wait for: two services opening the same fresh file at once saw "database
+        # is locked" (CI). Retry for as long as the busy timeout would have waited.
+        deadline = time.monotonic() + within_s
+        while True:
+            try:
+                self.con.execute("PRAGMA journal_mode=WAL")
+                return
+            except sqlite3.OperationalError as exc:
+                if "locked" not in str(exc) or time.monotonic() > deadline:
+                    raise
+                time.sleep(0.05)
 
     def close(self) -> None:
         self.con.close()
