@@ -248,33 +248,31 @@ def _add_synth(sub) -> None:
         help="kitti: OUT/sequences/NN + OUT/poses/NN.txt (default); mcap: OUT/NN.mcap with "
         "JPEG frames, a ground-truth pose topic and the calibration (foxglove schemas)",
     )
-    p.add_argument("--workers", type=int, default=1, help="sequences rendered in parallel")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="processes rendering at once (a long sequence is split between them)",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_run_synth)
 
 
-def _synth_one(fmt: str, out: Path, name: str, kwargs: dict, bar) -> Path:
-    from ingest.synth import generate_log, generate_sequence
-
-    write = generate_log if fmt == "mcap" else generate_sequence
-    return write(out, name, progress=bar, **kwargs)
-
-
 def _run_synth(args) -> None:
-    from concurrent.futures import ProcessPoolExecutor
-
     from tqdm import tqdm
 
     from ingest.from_kitti import parse_size
+    from ingest.synth.generate import SynthJob, generate_many
 
     width, height = parse_size(args.size)
-    jobs = (
+    names = (
         [(p.stem, p) for p in args.follow]
         if args.follow
         else [(f"{args.first_name + i:02d}", None) for i in range(args.sequences)]
     )
-    kw = [
-        dict(
+    jobs = [
+        SynthJob(
+            name,
             num_frames=args.frames,
             width=width,
             height=height,
@@ -283,30 +281,21 @@ def _run_synth(args) -> None:
             start=args.start,
             stride=args.stride,
         )
-        for i, (_, pose_file) in enumerate(jobs)
+        for i, (name, pose_file) in enumerate(names)
     ]
-    if args.workers <= 1:
-        for (name, _), k in zip(jobs, kw, strict=True):
-            with tqdm(
-                desc=f"render {name}", unit="frame", disable=True if args.quiet else None
-            ) as bar:
-                print(f"wrote {_synth_one(args.format, args.out, name, k, bar)}")
-        return
-    # whole sequences per process: rendering is pure CPU, one world per sequence
-    with (
-        ProcessPoolExecutor(args.workers) as pool,
-        tqdm(
-            total=len(jobs), desc="render", unit="seq", disable=True if args.quiet else None
-        ) as bar,
-    ):
-        futures = [
-            pool.submit(_synth_one, args.format, args.out, name, k, None)
-            for (name, _), k in zip(jobs, kw, strict=True)
-        ]
-        for f in futures:
-            path = f.result()
-            bar.update(1)
-            tqdm.write(f"wrote {path}")
+    total = sum(len(job.poses()) for job in jobs)
+    # Frames, not sequences, are shared out: a long sequence keeps every worker busy too.
+    with tqdm(
+        total=total, desc="render", unit="frame", disable=True if args.quiet else None
+    ) as bar:
+        generate_many(
+            args.out,
+            jobs,
+            fmt=args.format,
+            workers=args.workers,
+            progress=bar,
+            done=lambda path: tqdm.write(f"wrote {path}"),
+        )
 
 
 def _split(values: list[str] | None) -> list[str] | None:

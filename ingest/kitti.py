@@ -161,10 +161,30 @@ def write_sequence(
     (seq / camera).mkdir(parents=True, exist_ok=True)
     n = 0
     for i, frame in enumerate(frames):
-        path = seq / camera / f"{i:06d}.png"
-        if not cv2.imwrite(str(path), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)):
-            raise IngestError(f"{path}: could not write image")
+        write_frame(seq / camera / f"{i:06d}.png", frame)
         n += 1
+    return write_sequence_meta(root, name, n, times_s, projection, poses, camera)
+
+
+def write_frame(path: Path, frame: np.ndarray) -> None:
+    """One (H, W, 3) uint8 RGB frame as the PNG at ``path``."""
+    if not cv2.imwrite(str(path), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)):
+        raise IngestError(f"{path}: could not write image")
+
+
+def write_sequence_meta(
+    root: str | Path,
+    name: str,
+    n: int,
+    times_s: np.ndarray,
+    projection: np.ndarray,
+    poses: np.ndarray | None = None,
+    camera: str = "image_2",
+) -> Path:
+    """A sequence's times.txt, calib.txt and poses file, for its ``n`` frames already written
+    (see :func:`write_sequence`); returns the sequence folder."""
+    root = Path(root)
+    seq = root / "sequences" / name
     times_s = np.asarray(times_s, dtype=np.float64)
     if len(times_s) != n:
         raise IngestError(f"{seq}: {len(times_s)} timestamps for {n} frames")

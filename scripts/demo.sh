@@ -34,7 +34,7 @@ else
   echo "== 1/6 render the synthetic world: $SEQS + 1 KITTI-layout sequences, 2 MCAP logs (320x96)"
   ingest synth --out "$DATA/kitti" --sequences "$SEQS" --frames "$FRAMES" --size 320x96 --seed 0 --workers 2
   ingest synth --out "$DATA/kitti" --sequences 1 --frames "$LONG" --size 320x96 --seed "$SEQS" \
-    --first-name "$SEQS" -q
+    --first-name "$SEQS" --workers 2 -q
   ingest synth --out "$DATA/logs" --format mcap --sequences 2 --frames "$LOGS" --size 320x96 \
     --seed 50 --first-name 50 --workers 2
 

@@ -260,3 +260,68 @@ def test_mcap_log_matches_the_kitti_sequence(tmp_path):
     argv = ["synth", "--out", str(tmp_path / "cli"), "--format", "mcap", "--sequences", "2"]
     assert ingest_main([*argv, "--frames", "3", "--size", "96x80", "--workers", "2", "-q"]) == 0
     assert sorted(p.name for p in (tmp_path / "cli").iterdir()) == ["00.mcap", "01.mcap"]
+
+
+# --------------------------------------------------------------------------------------------------
+# Rendering faster: the batched painter and frames shared out between workers
+
+
+def test_batched_painter_paints_the_per_face_loops_pixels(moving, monkeypatch):
+    import synth_reference
+
+    from ingest.synth import render
+
+    poses, world, _ = moving
+    r = Renderer(world, 320, 96)
+    frames = list(enumerate(poses[::3]))
+    new = [r.render(p, frame_index=i) for i, p in frames]
+    monkeypatch.setattr(render, "draw_scenery", synth_reference.draw_scenery)
+    old = [r.render(p, frame_index=i) for i, p in frames]
+    for a, b in zip(new, old, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_parts_share_frames_between_workers():
+    from ingest.synth.generate import _parts
+
+    assert sorted(_parts([160] * 24, 2)) == [(j, 0, 160) for j in range(24)]  # enough whole
+    one = _parts([400], 2)
+    assert [(a, b) for _, a, b in sorted(one)] == [(0, 100), (100, 200), (200, 300), (300, 400)]
+    assert len(_parts([60], 2)) == 1  # no part shorter than MIN_CHUNK (50) frames
+    mixed = _parts([300, 40], 2)
+    assert sum(b - a for _, a, b in mixed) == 340 and mixed[0][2] - mixed[0][1] >= 75
+
+
+@pytest.mark.parametrize("fmt", ["kitti", "mcap"])
+def test_generate_many_in_parts_writes_the_same_bytes(tmp_path, fmt):
+    from ingest.synth import generate_log
+    from ingest.synth.generate import SynthJob, generate_many
+
+    jobs = [SynthJob("00", num_frames=30, width=64, height=32, seed=4),
+            SynthJob("01", num_frames=12, width=64, height=32, seed=5)]  # fmt: skip
+    ticks, done = [], []
+    paths = generate_many(
+        tmp_path / "many", jobs, fmt=fmt, workers=2, min_chunk=8, progress=ticks.append,
+        done=done.append,
+    )  # fmt: skip
+    assert ticks[-1] == 42 and len(ticks) >= 4  # frames, part by part: the 30 went in parts
+    assert sorted(done) == sorted(paths)
+    write = generate_log if fmt == "mcap" else generate_sequence
+    for job in jobs:
+        write(tmp_path / "one", job.name, num_frames=job.num_frames, width=64, height=32,
+              seed=job.seed)  # fmt: skip
+    one = {p.relative_to(tmp_path / "one"): p.read_bytes() for p in (tmp_path / "one").rglob("*")
+           if p.is_file()}  # fmt: skip
+    many = {p.relative_to(tmp_path / "many"): p.read_bytes()
+            for p in (tmp_path / "many").rglob("*") if p.is_file()}  # fmt: skip
+    assert one.keys() == many.keys() and len(one) >= (2 if fmt == "mcap" else 46)
+    assert all(one[k] == many[k] for k in one)
+
+
+def test_generate_many_checks_every_job_before_rendering(tmp_path):
+    from ingest.synth.generate import SynthJob, generate_many
+
+    jobs = [SynthJob("00", num_frames=10, width=64, height=32), SynthJob("01", num_frames=1)]
+    with pytest.raises(IngestError, match="at least 2"):
+        generate_many(tmp_path, jobs, workers=2)
+    assert not (tmp_path / "sequences").exists()  # nothing written

@@ -66,11 +66,12 @@ def visible_objects(sc: Scenery, R_cw: np.ndarray, cam: np.ndarray, K: np.ndarra
     return idx[order], dist[idx][order]
 
 
-def draw_scenery(img, sc: Scenery, library, means, R_cw, cam, K, shade_fn, fog_fn, haze):
+def draw_scenery(img, sc: Scenery, library, means, tiles, R_cw, cam, K, shade_fn, fog_fn, haze):
     """Paint the scenery into ``img`` ((H, W, 3) float32 RGB in [0, 1]) in place.
 
     ``R_cw`` rotates world to camera, ``cam`` is the camera centre in the world, ``library`` is
-    [texture][variant] -> mip chain, ``means`` the same as mean colours (for sub-pixel faces),
+    [texture][variant] -> mip chain, ``means`` (T, V, 3) their mean colours (for faces of a few
+    pixels), ``tiles`` (T, V, 2) their level-0 size (texels across, down),
     ``shade_fn(normals)`` the lighting factor of faces, ``fog_fn(dist)`` the fraction of the
     ``haze`` colour (RGB) mixed in at a distance.
     """
@@ -94,13 +95,8 @@ def draw_scenery(img, sc: Scenery, library, means, R_cw, cam, K, shade_fn, fog_f
         return
     # Unit square -> pixels, then level-0 texels of the repeated tile -> pixels, inverted.
     H = K[None] @ _square_to_quad(Xc)
-    tile = np.array(
-        [
-            [len(library[t][v][0][0]), len(library[t][v][0])]
-            for t, v in zip(sc.texture[faces], sc.variant[faces], strict=True)
-        ],
-        np.float64,
-    )
+    tex_f, var_f = sc.texture[faces], sc.variant[faces]
+    tile = tiles[tex_f, var_f]
     span = sc.repeat[faces] * tile  # texels across the face (u, v)
     H[:, :, 0] /= span[:, 0:1]
     H[:, :, 1] /= span[:, 1:2]
@@ -132,32 +128,83 @@ def draw_scenery(img, sc: Scenery, library, means, R_cw, cam, K, shade_fn, fog_f
     fog = fog_fn(fdist)
     cols = shade[:, None] * (1.0 - fog[:, None]) * np.ones(3, np.float32)
     haze_part = fog[:, None] * haze
+    # Painter's algorithm, batched: a Python loop per face was this renderer's cost (~450 faces a
+    # frame). Faces whose boxes do not overlap can be blended in either order, so each face goes
+    # one layer above the highest earlier face its box overlaps, and each layer is blended in
+    # one vectorised step. Per pixel the faces still blend in the same order, with the same float
+    # operations as face by face: the image is bit for bit the one the per-face loop painted.
+    idx = np.flatnonzero(ok)
+    if len(idx) == 0:
+        return
+    boxes = np.concatenate([box0, size], axis=1)[idx]
+    layer = np.empty(len(idx), np.int64)
+    depth = np.zeros((h, w), np.int32)  # highest layer painted at each pixel so far
+    for j, (x0, y0, rw, rh) in enumerate(boxes.tolist()):
+        cell = depth[y0 : y0 + rh, x0 : x0 + rw]
+        layer[j] = top = cell.max() + 1
+        cell[...] = top
+    order = np.argsort(layer, kind="stable")  # within a layer: drawing order
+    idx, boxes, layer = idx[order], boxes[order], layer[order]
+    npx = boxes[:, 2] * boxes[:, 3]
+    start = np.r_[0, np.cumsum(npx)]
+    total = int(start[-1])
+    mask = np.zeros(total, np.uint8)  # every face's coverage, face after face
+    patch = np.zeros((total, 3), np.float32)  # every face's warped texture (textured faces)
+    warped = np.zeros(len(idx), bool)
     scale = 1 << SUBPIXEL_BITS
-    for i in np.flatnonzero(ok):
-        f = faces[i]
-        x0, y0 = box0[i]
-        rw, rh = size[i]
-        uv = uv_all[i] if polys[i] is None else polys[i]
-        mask = np.zeros((rh, rw), np.uint8)
-        pts = np.rint((uv - [x0, y0]) * scale).astype(np.int32)
-        cv2.fillConvexPoly(mask, pts, 255, cv2.LINE_AA, SUBPIXEL_BITS)
-        tex_id, var = sc.texture[f], sc.variant[f]
-        if rw * rh <= 24 or tex_id in FLAT:  # a few pixels, or a plain colour: no warp
-            patch = means[tex_id][var]
+    pts_all = np.rint((uv_all - box0[:, None, :]) * scale).astype(np.int32)
+    tex, var = tex_f.tolist(), var_f.tolist()
+    shift = np.zeros((len(faces), 3, 3))
+    shift[:, 0, 0] = shift[:, 1, 1] = shift[:, 2, 2] = 1.0
+    shift[:, :2, 2] = box0
+    M_all = Hi @ shift  # ROI pixels -> level-0 texels
+    levels = level_f.tolist()
+    for j, (i, (x0, y0, rw, rh), a) in enumerate(
+        zip(idx.tolist(), boxes.tolist(), start.tolist(), strict=False)
+    ):
+        if polys[i] is None:
+            pts = pts_all[i]
         else:
-            chain = library[tex_id][var]
-            level = int(min(max(level_f[i], 0), len(chain) - 1))
-            s = 0.5**level
-            M = Hi[i] @ np.array([[1.0, 0.0, x0], [0.0, 1.0, y0], [0.0, 0.0, 1.0]])
-            M[:2] *= s  # ROI pixels -> texels of that level
-            patch = cv2.warpPerspective(
-                chain[level],
-                M,
-                (int(rw), int(rh)),
-                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                borderMode=cv2.BORDER_WRAP,
-            )
-        col = patch * cols[i] + haze_part[i]
-        alpha = mask.astype(np.float32)[..., None] * np.float32(1.0 / 255.0)
-        roi = img[y0 : y0 + rh, x0 : x0 + rw]
-        roi += alpha * (col - roi)
+            pts = np.rint((polys[i] - [x0, y0]) * scale).astype(np.int32)
+        b = a + rw * rh
+        cv2.fillConvexPoly(mask[a:b].reshape(rh, rw), pts, 255, cv2.LINE_AA, SUBPIXEL_BITS)
+        tex_id, v = tex[i], var[i]
+        if rw * rh <= 24 or tex_id in FLAT:  # a few pixels, or a plain colour: no warp
+            continue
+        warped[j] = True
+        chain = library[tex_id][v]
+        level = int(min(max(levels[i], 0), len(chain) - 1))
+        M = M_all[i]
+        if level:
+            M = M.copy()
+            M[:2] *= 0.5**level  # ROI pixels -> texels of that level
+        cv2.warpPerspective(
+            chain[level],
+            M,
+            (rw, rh),
+            dst=patch[a:b].reshape(rh, rw, 3),
+            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+            borderMode=cv2.BORDER_WRAP,
+        )
+    # Per pixel of every face: its face, image pixel, colour (texture or mean, shaded, hazed).
+    face = np.repeat(np.arange(len(idx)), npx)
+    local = np.arange(total) - start[:-1][face]
+    bw = boxes[face, 2]
+    row = local // bw
+    pix = (boxes[face, 1] + row) * w + boxes[face, 0] + (local - row * bw)
+    fi = idx[face]
+    plain = ~warped[face]
+    patch[plain] = means[tex_f, var_f][fi[plain]]
+    col = patch * cols[fi] + haze_part[fi]
+    alpha = _ALPHA[mask]
+    flat_img = img.reshape(-1, 3)
+    bounds = np.flatnonzero(np.diff(layer)) + 1
+    for a, b in zip(
+        start[np.r_[0, bounds]].tolist(), start[np.r_[bounds, len(idx)]].tolist(), strict=True
+    ):
+        p = pix[a:b]
+        roi = flat_img[p]
+        flat_img[p] = roi + alpha[a:b] * (col[a:b] - roi)
+
+
+_ALPHA = (np.arange(256, dtype=np.float32) * np.float32(1.0 / 255.0))[:, None]  # mask -> alpha

@@ -41,6 +41,12 @@ def kitti_intrinsics(width: int, height: int) -> tuple[float, float, float, floa
     return fx * sx, fy * sy, cx * sx, cy * sy
 
 
+def kitti_projection(width: int, height: int) -> np.ndarray:
+    """The 3x4 projection K @ [I | 0] of :func:`kitti_intrinsics` (what calib.txt holds)."""
+    fx, fy, cx, cy = kitti_intrinsics(width, height)
+    return np.array([[fx, 0.0, cx, 0.0], [0.0, fy, cy, 0.0], [0.0, 0.0, 1.0, 0.0]])
+
+
 def _smoothstep(x: np.ndarray) -> np.ndarray:
     x = np.clip(x, 0.0, 1.0)
     return x * x * (3.0 - 2.0 * x)
@@ -65,7 +71,7 @@ class Renderer:
         self.intrinsics = kitti_intrinsics(self.width, self.height)
         fx, fy, cx, cy = self.intrinsics
         self.K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-        self.projection = np.hstack([self.K, np.zeros((3, 1))])  # K @ [I | 0]
+        self.projection = kitti_projection(self.width, self.height)  # K @ [I | 0]
         u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))
         self._rays = np.stack(
             [(u.ravel() - cx) / fx, (v.ravel() - cy) / fy, np.ones(u.size)], axis=0
@@ -82,7 +88,11 @@ class Renderer:
             for layer in world.hills
         ]
         lib = world.library
-        self._means = [[chain[-1].reshape(-1, 3).mean(0) for chain in tex] for tex in lib]
+        # Per [texture, variant]: mean colour (faces of a few pixels) and level-0 tile size.
+        self._means = np.array([[chain[-1].reshape(-1, 3).mean(0) for chain in t] for t in lib])
+        self._tiles = np.array(
+            [[(len(chain[0][0]), len(chain[0])) for chain in t] for t in lib], np.float64
+        )
 
     def render(self, pose: np.ndarray, frame_index: int | None = None) -> np.ndarray:
         """The view from camera-to-world ``pose`` (4x4) as (H, W, 3) uint8 RGB.
@@ -127,6 +137,7 @@ class Renderer:
             self.world.scenery,
             self.world.library,
             self._means,
+            self._tiles,
             R.T,
             cam,
             self.K,
