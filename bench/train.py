@@ -22,6 +22,7 @@ wait under 5 %.
 
     python bench/train.py [--sequences 8] [--frames 160] [--rounds 3] [--no-ray]
     python bench/train.py --options      # --local under each CPU speed option, one epoch each
+    python bench/train.py --gpu [...]    # the GPU bench, bench/train_gpu.py (its --help)
 """
 
 from __future__ import annotations
@@ -333,4 +334,10 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    import sys
+
+    if "--gpu" in sys.argv[1:]:  # the GPU bench takes every other argument
+        import train_gpu
+
+        sys.exit(train_gpu.main([x for x in sys.argv[1:] if x != "--gpu"]))
     main()
