@@ -78,7 +78,9 @@ def run_stage(tree: Path, out: Path, scale: float) -> tuple[float, int]:
     cmds, frames = stage_commands(out, scale)
     t0 = time.perf_counter()
     for args in cmds:
-        subprocess.run([sys.executable, "-c", CLI, *args], cwd=tree, check=True)
+        subprocess.run(
+            [sys.executable, "-c", CLI, *args], cwd=tree, check=True, stdout=subprocess.DEVNULL
+        )
     return time.perf_counter() - t0, frames
 
 
@@ -129,7 +131,8 @@ def main() -> None:
           + (f" (first: {', '.join(differ[:5])})" if differ else ""))  # fmt: skip
     speed = median(stage["baseline"]) / median(stage["this tree"])
     per_frame = median(frame["baseline"]) / median(frame["this tree"])
-    print(f"bench: synth_frame_speedup ratio={per_frame:.2f} target=- pass")
+    print(f"bench: synth_frame_speedup ratio={per_frame:.2f} target=1.00 "
+          f"{'pass' if per_frame >= 1.0 else 'FAIL'}")  # fmt: skip
     print(f"bench: synth_output_identical ratio={int(not differ)} target=1 "
           f"{'pass' if not differ else 'FAIL'}")  # fmt: skip
     print(f"bench: synth_stage_speedup ratio={speed:.2f} target=2.00 "

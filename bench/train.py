@@ -22,6 +22,7 @@ wait under 5 %.
 
     python bench/train.py [--sequences 8] [--frames 160] [--rounds 3] [--no-ray]
     python bench/train.py --options      # --local under each CPU speed option, one epoch each
+    python bench/train.py --layouts      # the demo's 4 clips a step: 2 DDP workers or 1 worker
     python bench/train.py --gpu [...]    # the GPU bench, bench/train_gpu.py (its --help)
 """
 
@@ -230,6 +231,42 @@ def ray_fit(cfg, workers: int) -> dict:
     }
 
 
+# The same 4 clips a step and epoch, laid out over this machine's 2 CPUs in two ways.
+LAYOUTS = {
+    "2 workers x 2 clips, 1 thread (DDP)": (2, 2, ["runtime.threads=1"]),
+    "1 worker x 4 clips, 2 threads": (
+        1,
+        4,
+        ["runtime.threads=2", "scaling.cpus_per_worker=2.0"],
+    ),
+}
+
+
+def layouts(st: Path, rounds: int) -> None:
+    """Ray Train (the demo's path: ``fit()``) under each LAYOUTS row, alternating rounds."""
+    res: dict[str, list[dict]] = {k: [] for k in LAYOUTS}
+    for r in range(rounds):
+        for name in LAYOUTS if r % 2 == 0 else reversed(list(LAYOUTS)):
+            workers, batch, extra = LAYOUTS[name]
+            cfg = config(st, OUT / "train_run", batch, extra)
+            out = ray_fit(cfg, workers)
+            out["loss"] = _epoch_record(Path(cfg.run_dir))["train_loss"]
+            res[name].append(out)
+            print(f"  round {r + 1}/{rounds}: {name}: {out['pairs_s']:.1f} pairs/s", flush=True)
+    base = median([x["pairs_s"] for x in res[next(iter(LAYOUTS))]])
+    rows = [["layout", "pairs/s", "s/step", "vs DDP", "data wait", "loss after the epoch"]]
+    for name, runs in res.items():
+        ps = median([x["pairs_s"] for x in runs])
+        rows.append([name, f"{ps:.1f}", f"{median([x['step_s'] for x in runs]):.3f}",
+                     f"{ps / base:.2f}", f"{median([x['wait'] for x in runs]):.1%}",
+                     " ".join(f"{x['loss']:.4f}" for x in runs)])  # fmt: skip
+    print()
+    print(table(rows))
+    ratio = median([x["pairs_s"] for x in res[list(LAYOUTS)[1]]]) / base
+    print(f"bench: train_demo_layout_speedup ratio={ratio:.2f} target=1.50 "
+          f"{'pass' if ratio >= 1.5 else 'FAIL'}")  # fmt: skip
+
+
 OPTIONS = {
     # name: overrides on top of the demo config (the trainer's --local, this process)
     "default (2 threads)": [],
@@ -274,10 +311,16 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=3, help="alternating rounds of plain/local")
     p.add_argument("--no-ray", action="store_true", help="skip the Ray Train rows")
     p.add_argument("--options", action="store_true", help="--local under each CPU option")
+    p.add_argument(
+        "--layouts", action="store_true", help="Ray Train: 2 DDP workers vs 1 with 2 threads"
+    )
     a = p.parse_args()
     st = store(a.sequences, a.frames)
     if a.options:
         options(st, a.batch)
+        return
+    if a.layouts:
+        layouts(st, a.rounds)
         return
     run_dir = OUT / "train_run"
     print(f"store {st} ({a.sequences} x {a.frames} frames, 320x96); {torch.get_num_threads()} "

@@ -286,10 +286,12 @@ def test_parts_share_frames_between_workers():
 
     assert sorted(_parts([160] * 24, 2)) == [(j, 0, 160) for j in range(24)]  # enough whole
     one = _parts([400], 2)
-    assert [(a, b) for _, a, b in sorted(one)] == [(0, 100), (100, 200), (200, 300), (300, 400)]
+    assert [(a, b) for _, a, b in sorted(one)] == [(0, 200), (200, 400)]
+    assert [(a, b) for _, a, b in sorted(_parts([400], 3))] == [(0, 133), (133, 267), (267, 400)]
     assert len(_parts([60], 2)) == 1  # no part shorter than MIN_CHUNK (50) frames
-    mixed = _parts([300, 40], 2)
-    assert sum(b - a for _, a, b in mixed) == 340 and mixed[0][2] - mixed[0][1] >= 75
+    mixed = _parts([300, 40, 100], 4)  # the longest is split first, the longest part first
+    assert sorted(mixed) == [(0, 0, 150), (0, 150, 300), (1, 0, 40), (2, 0, 100)]
+    assert mixed[0][2] - mixed[0][1] == 150
 
 
 @pytest.mark.parametrize("fmt", ["kitti", "mcap"])

@@ -190,10 +190,10 @@ def _parts(
     lengths: list[int], workers: int, min_chunk: int = MIN_CHUNK
 ) -> list[tuple[int, int, int]]:
     """(job, lo, hi) work units: whole sequences, split into equal parts of at least
-    ``min_chunk`` frames while there are fewer units than 2 per worker (so that no worker
-    idles at the end), longest first."""
+    ``min_chunk`` frames while there are fewer units than workers (each part builds its
+    world again, so no finer than that), longest first."""
     splits = [1] * len(lengths)
-    while sum(splits) < 2 * workers:
+    while sum(splits) < workers:
         j = max(range(len(lengths)), key=lambda k: lengths[k] / splits[k])
         if lengths[j] / (splits[j] + 1) < min_chunk:
             break
