@@ -303,10 +303,10 @@ def test_generate_many_in_parts_writes_the_same_bytes(tmp_path, fmt):
             SynthJob("01", num_frames=12, width=64, height=32, seed=5)]  # fmt: skip
     ticks, done = [], []
     paths = generate_many(
-        tmp_path / "many", jobs, fmt=fmt, workers=2, min_chunk=8, progress=ticks.append,
+        tmp_path / "many", jobs, fmt=fmt, workers=3, min_chunk=8, progress=ticks.append,
         done=done.append,
     )  # fmt: skip
-    assert ticks[-1] == 42 and len(ticks) >= 4  # frames, part by part: the 30 went in parts
+    assert ticks[-1] == 42 and len(ticks) == 3  # frames, part by part: the 30 went in 2 parts
     assert sorted(done) == sorted(paths)
     write = generate_log if fmt == "mcap" else generate_sequence
     for job in jobs:
