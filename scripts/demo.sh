@@ -2,7 +2,7 @@
 # `make demo`: the whole system on the embedded synthetic world, as a user would type it.
 #   1. render synthetic driving sequences: KITTI-layout folders and MCAP camera logs
 #   2. ingest them into one clip store (`ingest kitti` and `ingest mcap`)
-#   3. train PoseConvGRU with 2 Ray Train DDP workers; the eval service scores every epoch
+#   3. train PoseConvGRU under Ray Train (1 worker, 2 threads); the eval service scores every epoch
 #   4. the run's report (metrics per epoch, baselines, trajectories, errors, loss curves)
 #   5. export the best epoch (chosen on validation only) as an ONNX package
 #   6. `deploy infer` on a held-out MCAP log (never seen in training or model selection),
@@ -15,7 +15,7 @@ set -euo pipefail
 OUT=${DEMO_OUT:-demo-out}
 DATA=${DEMO_DATA:-$OUT}          # kitti/, logs/, store/ (rendered and ingested here if missing)
 SEED=${DEMO_SEED:-0}
-THREADS=${DEMO_THREADS:-0}
+THREADS=${DEMO_THREADS:-2}
 SEQS=${DEMO_SEQUENCES:-24}       # short KITTI-layout training sequences: many worlds, not long ones
 FRAMES=${DEMO_FRAMES:-160}       # frames per training sequence (10 Hz)
 LONG=${DEMO_LONG_FRAMES:-400}    # frames of the validation sequence (>= 100 m for the KITTI metric)
@@ -47,9 +47,9 @@ else
   touch "$DATA/store/.demo-complete"
 fi
 
-echo "== 3/6 train (configs/cpu-demo.toml, $EPOCHS epochs, seed $SEED, 2 Ray Train workers, eval service on)"
+echo "== 3/6 train (configs/cpu-demo.toml, $EPOCHS epochs, seed $SEED, Ray Train: 1 worker x $THREADS threads, eval service on)"
 python -m trainer.main --config configs/cpu-demo.toml --store "$DATA/store" --run-dir "$OUT/run" \
-  --epochs "$EPOCHS" --workers 2 --set "eval.db=\"$OUT/eval.sqlite\"" --set "seed=$SEED" \
+  --epochs "$EPOCHS" --set "eval.db=\"$OUT/eval.sqlite\"" --set "seed=$SEED" \
   --set "runtime.threads=$THREADS" \
   --set "data.train_sequences=$train" --set "data.val_sequences=[\"$(printf %02d "$SEQS")\"]" \
   --set 'data.test_sequences=["51"]' \

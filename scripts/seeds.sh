@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # `make seeds`: the demo trained under N seeds on one rendered world; one row per seed.
-#   SEEDS="0 1 2" (default) or SEEDS="0 1 2 3 4"; DEMO_THREADS=2 reruns them with another
+#   SEEDS="0 1 2" (default) or SEEDS="0 1 2 3 4"; DEMO_THREADS=1 reruns them with another
 #   torch thread count per worker (other float results: the check that a pass is not luck).
-# Each seed is a whole `make demo` run (train with 2 Ray workers, eval service, report, ONNX
+# Each seed is a whole `make demo` run (train under Ray Train, eval service, report, ONNX
 # export, deploy infer on the held-out log, the gate) in seeds-out/seed-N/; the world is
 # rendered and ingested once, in seeds-out/data/. Exit 1 if any seed fails its gate.
 # Do not run the test suite beside it: its Ray tests call `ray stop`, which ends every Ray

@@ -146,14 +146,19 @@ def make_datasets(cfg: TrainConfig, store: ClipStore) -> tuple[ClipDataset, Clip
     return train, val
 
 
-def _loader(ds: ClipDataset, sampler, batch_size: int, workers: int) -> DataLoader:
+def _loader(
+    ds: ClipDataset, sampler, batch_size: int, workers: int, pin: bool = False
+) -> DataLoader:
     return DataLoader(
         ds,
         batch_size=batch_size,
         sampler=sampler,
         num_workers=workers,
         collate_fn=collate_clips,
-        persistent_workers=False,  # re-created each epoch: workers see the new set_epoch
+        # Re-created each epoch: workers see the new set_epoch (the augmentation draws). What
+        # that costs is inside the data-wait fraction, ~3 % at the demo's size.
+        persistent_workers=False,
+        pin_memory=pin,  # on a GPU, batches in page-locked memory: the copy overlaps compute
     )
 
 
@@ -439,7 +444,9 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
         net = torch.compile(net)
 
     sampler = ClipSampler(len(train_ds), rank, world, seed=cfg.seed)
-    loader = _loader(train_ds, sampler, cfg.optim.batch_size, cfg.data.num_workers)
+    loader = _loader(
+        train_ds, sampler, cfg.optim.batch_size, cfg.data.num_workers, device.type == "cuda"
+    )
     # Rank 0 has the largest share: its step count is every rank's schedule length.
     steps_per_epoch = -(-len(range(0, len(train_ds), world)) // cfg.optim.batch_size)
     pairs_per_clip = (cfg.data.clip_length - 1) * (2 if cfg.model.consistency else 1)
