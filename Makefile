@@ -37,6 +37,7 @@ bench: venv  ## benchmarks (by hand; they print ratios against a baseline run al
 	$(BIN)/python bench/infer.py
 	$(BIN)/python bench/train.py
 	$(BIN)/python bench/metrics.py
+	$(BIN)/python bench/synth.py
 
 clean:
 	rm -rf demo-out seeds-out bench-out .pytest_cache .ruff_cache

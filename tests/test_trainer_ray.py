@@ -123,3 +123,12 @@ def test_each_epoch_is_scored_during_training(ray_local, tmp_path):
     assert all(r["t_rel"] > 0 for r in rows)
     # A service started afterwards finds nothing left to score.
     assert serve(tmp_path / "run", db, once=True, log=lambda s: None).scored == []
+
+
+def test_more_cpus_than_the_private_instance_has_is_a_config_error(ray_local, tmp_path):
+    from trainer.config import ConfigError
+
+    store = tiny_store(tmp_path / "store")
+    cfg = tiny_config(store, tmp_path / "run", "scaling.num_workers=2", "scaling.cpus_per_worker=2")
+    with pytest.raises(ConfigError, match=r"need 4 CPUs; this machine's Ray instance has 2"):
+        fit(cfg, progress=False, log=lambda s: None)  # instead of Ray Train waiting forever
