@@ -12,6 +12,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 OUT = ROOT / "bench-out"
 
+from core.text import table  # noqa: E402, F401  (after the path insert; benches import it from here)
+
 
 def synthetic_kitti(frames_per_seq: int, sequences: int, width: int, height: int) -> Path:
     """Render (once; cached under bench-out/) a KITTI-layout folder of synthetic sequences."""
@@ -58,13 +60,6 @@ def tree_rss(pid: int) -> int:
 
 def median(values: list[float]) -> float:
     return statistics.median(values)
-
-
-def table(rows: list[list[str]]) -> str:
-    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
-    lines.insert(1, "  ".join("-" * w for w in widths))
-    return "\n".join(lines)
 
 
 def synthetic_mcap(kitti_root: Path, repeats: int = 1) -> Path:

@@ -37,3 +37,19 @@ class FormatVersionError(StoreError):
 
 class ClipRangeError(StoreError):
     """A clip or frame was requested outside a sequence's frames."""
+
+
+def unknown_keys(given, known, where: str = "") -> str | None:
+    """The message for keys of ``given`` not in ``known`` (each with the nearest known key, a
+    misspelling's likely meaning), or None when every key is known."""
+    import difflib
+
+    known = sorted(known)
+    unknown = sorted(set(given) - set(known))
+    if not unknown:
+        return None
+    parts = []
+    for key in unknown:
+        near = difflib.get_close_matches(key, known, n=1, cutoff=0.6)
+        parts.append(f"{key!r}" + (f" (did you mean {near[0]!r}?)" if near else ""))
+    return f"unknown key(s){where}: {', '.join(parts)}; known: {', '.join(known)}"

@@ -136,8 +136,10 @@ def _vectors(v, name: str, expected: str = "(..., 6)", ndim_min: int = 1) -> np.
     return arr
 
 
-def _rigidity_problem(T: np.ndarray, tol: float) -> str | None:
-    """Why the finite ``(..., 4, 4)`` array ``T`` is not a stack of rigid transforms, or None."""
+def first_non_rigid(T: np.ndarray, tol: float) -> tuple[int, str] | None:
+    """(flat index, why) of the first matrix of the finite ``(..., 4, 4)`` array ``T`` that is
+    not a rigid transform within ``tol`` (bottom row, orthonormality, det = +1), or None. The
+    one rigidity check: the SE(3) functions and the pose-file readers both use it."""
     if T.size == 0:
         return None
     flat = T.reshape(-1, 4, 4)
@@ -145,21 +147,31 @@ def _rigidity_problem(T: np.ndarray, tol: float) -> str | None:
     R = flat[:, :3, :3]
     ortho = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(axis=(1, 2))
     det = np.abs(np.linalg.det(R) - 1.0)
+    found = None
     for values, what in (
         (bottom, "bottom row differs from [0, 0, 0, 1] by"),
         (ortho, "3x3 part is not orthonormal: |R^T R - I| ="),
         (det, "3x3 part is not a proper rotation: |det R - 1| ="),
     ):
-        bad = np.flatnonzero(values > tol)
-        if bad.size:
+        bad = np.flatnonzero(~(values <= tol))  # NaN counts as bad
+        if bad.size and (found is None or bad[0] < found[0]):
             i = int(bad[0])
-            index = tuple(int(k) for k in np.unravel_index(i, T.shape[:-2]))
-            where = f"matrix {index}" if T.ndim > 2 else "matrix"
-            return (
-                f"{where}: {what} {values[i]:.3g} > tolerance {tol:g} "
-                f"({bad.size} bad of {values.size}); expected rigid 4x4 transforms [R t; 0 0 0 1]"
+            found = (
+                i,
+                f"{what} {values[i]:.3g} > tolerance {tol:g} ({bad.size} bad of {values.size})",
             )
-    return None
+    return found
+
+
+def _rigidity_problem(T: np.ndarray, tol: float) -> str | None:
+    """Why the finite ``(..., 4, 4)`` array ``T`` is not a stack of rigid transforms, or None."""
+    found = first_non_rigid(T, tol)
+    if found is None:
+        return None
+    i, why = found
+    index = tuple(int(k) for k in np.unravel_index(i, T.shape[:-2]))
+    where = f"matrix {index}" if T.ndim > 2 else "matrix"
+    return f"{where}: {why}; expected rigid 4x4 transforms [R t; 0 0 0 1]"
 
 
 def _rigid(T, name: str, expected: str = "(..., 4, 4)", ndim: int | None = None) -> np.ndarray:

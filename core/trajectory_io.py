@@ -21,12 +21,13 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from core.errors import PoseFileError
+from core.geometry import INPUT_TOLERANCE, first_non_rigid
 
 PathOrFile = str | os.PathLike | IO[str]
 
 # Tolerance on |R^T R - I| and |det R - 1|. KITTI ground truth is written with 6 significant
 # digits (~1e-6 per entry), so the check must allow that while catching real garbage.
-ROTATION_TOLERANCE = 1e-3
+ROTATION_TOLERANCE = INPUT_TOLERANCE  # 1e-3
 
 
 @contextmanager
@@ -38,13 +39,27 @@ def _open(source: PathOrFile, mode: str) -> Iterator[tuple[IO[str], str]]:
         yield source, getattr(source, "name", "<stream>")
 
 
-def _check_rotation(R: np.ndarray, where: str) -> None:
-    err = np.abs(R.T @ R - np.eye(3)).max()
-    det = np.linalg.det(R)
-    if not np.isfinite(err) or err > ROTATION_TOLERANCE or abs(det - 1.0) > ROTATION_TOLERANCE:
+def _check_finite(values, name: str, lineno: int) -> None:
+    """A NaN or inf anywhere in a row is an error: a pose made of it would be dropped or
+    propagated silently by everything downstream (a NaN row scored as a perfect 0 %)."""
+    bad = [k for k, v in enumerate(values, start=1) if not np.isfinite(v)]
+    if bad:
         raise PoseFileError(
-            f"{where}: the 3x3 part is not a rotation (|R^T R - I| = {err:.3g}, det = {det:.4g});"
-            " a pose must be a rigid camera-to-world transform"
+            f"{name}:{lineno}: column {bad[0]} is {values[bad[0] - 1]} (not a finite number); "
+            "fix or remove the row (a trajectory may skip frames: KITTI's 13-column form "
+            "or TUM timestamps)"
+        )
+
+
+def _check_rigid(poses: list[np.ndarray], lines: list[int], name: str) -> None:
+    """Every pose read is a rigid transform (``core.geometry``'s check, to the tolerance of
+    files written with 6-7 significant digits); the error names the file and line."""
+    found = first_non_rigid(np.stack(poses), ROTATION_TOLERANCE) if poses else None
+    if found is not None:
+        i, why = found
+        raise PoseFileError(
+            f"{name}:{lines[i]}: not a rotation: {why}; a pose must be a rigid camera-to-world "
+            "transform"
         )
 
 
@@ -62,7 +77,7 @@ def read_kitti_poses_indexed(source: PathOrFile) -> tuple[np.ndarray, np.ndarray
 
 
 def _read_kitti(source: PathOrFile, indexed: bool) -> tuple[np.ndarray, np.ndarray]:
-    rows, frames = [], []
+    rows, frames, lines = [], [], []
     allowed = (12, 13) if indexed else (12,)
     with _open(source, "r") as (f, name):
         for lineno, line in enumerate(f, start=1):
@@ -80,6 +95,7 @@ def _read_kitti(source: PathOrFile, indexed: bool) -> tuple[np.ndarray, np.ndarr
                 values = [float(v) for v in fields]
             except ValueError as exc:
                 raise PoseFileError(f"{name}:{lineno}: not a number ({exc})") from None
+            _check_finite(values, name, lineno)
             if len(values) == 13:
                 frame, values = values[0], values[1:]
                 if frame != int(frame) or frame < 0:
@@ -89,8 +105,9 @@ def _read_kitti(source: PathOrFile, indexed: bool) -> tuple[np.ndarray, np.ndarr
                 frames.append(len(rows))
             T = np.eye(4)
             T[:3, :] = np.asarray(values).reshape(3, 4)
-            _check_rotation(T[:3, :3], f"{name}:{lineno}")
             rows.append(T)
+            lines.append(lineno)
+    _check_rigid(rows, lines, name)
     if not rows:
         return np.zeros(0, np.int64), np.zeros((0, 4, 4))
     idx = np.asarray(frames, dtype=np.int64)
@@ -139,6 +156,7 @@ def read_tum(source: PathOrFile) -> tuple[np.ndarray, np.ndarray]:
                 values = np.array([float(v) for v in fields])
             except ValueError as exc:
                 raise PoseFileError(f"{name}:{lineno}: not a number ({exc})") from None
+            _check_finite(values, name, lineno)
             q = values[4:]
             norm = np.linalg.norm(q)
             if not np.isfinite(norm) or abs(norm - 1.0) > 1e-2:

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from core.errors import PoseConvGRUError
-from trainer.checkpoint import sha256_of  # one hashing helper for checkpoints and packages
+from trainer.checkpoint import sha256_of, verify_file  # one check for checkpoints, packages
 
 PACKAGE_FORMAT = 1
 MANIFEST = "model.json"
@@ -109,13 +109,7 @@ def read_package(path: str | Path) -> ModelPackage:
     file = d / manifest["file"]
     if not file.is_file():
         raise PackageError(f"{d}: {manifest['file']} is missing")
-    digest, size = sha256_of(file)
-    if size != manifest["bytes"]:
-        raise PackageError(
-            f"{file}: {size} bytes, the manifest says {manifest['bytes']}: truncated"
-        )
-    if digest != manifest["sha256"]:
-        raise PackageError(f"{file}: sha256 does not match {MANIFEST}: the file is corrupt")
+    verify_file(file, manifest, MANIFEST, PackageError)
     return ModelPackage(d, manifest)
 
 

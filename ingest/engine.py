@@ -133,14 +133,24 @@ def chunks_of(plan: SequencePlan, frames_per_shard: int) -> list[Chunk]:
     ]
 
 
-def _run_chunk(source: Source, root: str, chunk: Chunk) -> tuple[ShardInfo | None, list[str]]:
+def _read(source: Source, chunk: Chunk) -> tuple[dict, list[str]]:
+    """A chunk's rows, and the notes of what a salvaging source skipped (for the report)."""
     rows = source.read_chunk(chunk.sequence, chunk.first, chunk.last)
-    notes = rows.pop("notes", [])  # what a salvaging source skipped, for the report
+    return rows, rows.pop("notes", [])
+
+
+def _write(root: str, chunk: Chunk, rows: dict) -> ShardInfo | None:
+    """The chunk's shard, unfinished (temporary name, no fsync: the engine waits for the disk
+    on its own thread); None when every frame of the chunk was lost (the notes say why)."""
     if not rows["frame"]:
-        return None, notes  # every frame of the chunk was lost; the notes say why
-    # Unfinished (temporary name, no fsync): the engine waits for the disk on its own thread.
-    info = write_shard(root, chunk.sequence, rows, span=(chunk.first, chunk.last), finish=False)
-    return info, notes
+        return None
+    return write_shard(root, chunk.sequence, rows, span=(chunk.first, chunk.last), finish=False)
+
+
+def _run_chunk(source: Source, root: str, chunk: Chunk) -> tuple[ShardInfo | None, list[str]]:
+    """One chunk on a worker process or Ray task: read, then write."""
+    rows, notes = _read(source, chunk)
+    return _write(root, chunk, rows), notes
 
 
 def _inline(source: Source, root: str, chunks: list[Chunk]):
@@ -149,20 +159,14 @@ def _inline(source: Source, root: str, chunks: list[Chunk]):
     with ThreadPoolExecutor(1, thread_name_prefix="shard-writer") as writer:
         pending: deque = deque()
         for c in chunks:
-            rows = source.read_chunk(c.sequence, c.first, c.last)
-            notes = rows.pop("notes", [])
-            fut = (
-                writer.submit(write_shard, root, c.sequence, rows, (c.first, c.last), False)
-                if rows["frame"]
-                else None
-            )
-            pending.append((c, fut, notes))
+            rows, notes = _read(source, c)
+            pending.append((c, writer.submit(_write, root, c, rows), notes))
             while len(pending) > 1:
                 done, f, n = pending.popleft()
-                yield done, (f.result() if f else None, n)
+                yield done, (f.result(), n)
         while pending:
             done, f, n = pending.popleft()
-            yield done, (f.result() if f else None, n)
+            yield done, (f.result(), n)
 
 
 def _bounded(chunks: list[Chunk], submit, next_done, limit: int):

@@ -63,7 +63,7 @@ first, last = rows[0], rows[-1]
 print(f"\ntrain loss {first['train_loss']:.4f} -> {last['train_loss']:.4f}; "
       f"val loss {first['val_loss']:.4f} -> {last['val_loss']:.4f} "
       f"(zero-motion baseline {last['val_zero_motion_loss']:.4f})", file=sys.stderr)
-from deploy.evaluate.db import EvalDB
+from core.evaldb import EvalDB
 db = EvalDB(f"{out}/eval.sqlite")
 print("\nKITTI metric per epoch on the validation sequence (scored while training ran):", file=sys.stderr)
 fmt = lambda v: "n/a" if v is None else f"{v:.2f}"

@@ -14,8 +14,8 @@ import pytest
 import torch
 from trainer_setup import tiny_config, tiny_store
 
+from core.evaldb import EvalDB
 from deploy.evaluate import cli as evaluate_cli
-from deploy.evaluate.db import EvalDB
 from deploy.evaluate.service import serve
 from trainer import checkpoint as ckpt
 from trainer.config import save_config

@@ -7,7 +7,7 @@ import sys
 from factories import make_store
 from trainer_setup import tiny_config
 
-from deploy.evaluate.db import EvalDB
+from core.evaldb import EvalDB
 from deploy.evaluate.service import serve
 from trainer.loop import LocalContext, run
 
@@ -37,14 +37,17 @@ def test_scores_each_checkpoint_once_and_marks_the_best(tmp_path):
     assert (rundir / "eval" / "epoch_0002" / "v.txt").is_file()
 
 
-def test_a_broken_checkpoint_is_recorded_failed_and_not_retried(tmp_path):
+def test_a_broken_checkpoint_is_recorded_failed_and_not_retried(tmp_path, monkeypatch):
+    from deploy.evaluate import service
+
+    monkeypatch.setattr(service, "ARRIVAL_WAITS_S", (0.05, 0.1))
     rundir = trained_run(tmp_path, epochs=2)
     state = rundir / "epoch_0001" / "state.pt"
     state.write_bytes(state.read_bytes()[:1000])
     r = serve(rundir, tmp_path / "db.sqlite", once=True, log=lambda s: None)
     assert r.scored == [0] and r.failed == [1]
     (bad,) = [c for c in EvalDB(tmp_path / "db.sqlite").checkpoints() if c["status"] == "failed"]
-    assert bad["epoch"] == 1 and "truncated" in bad["error"]
+    assert bad["epoch"] == 1 and "truncated" in bad["error"] and "after 3 tries" in bad["error"]
     assert serve(rundir, tmp_path / "db.sqlite", once=True, log=lambda s: None).failed == []
 
 
@@ -60,3 +63,24 @@ def test_two_racing_services_score_each_checkpoint_once(tmp_path):
     ck = EvalDB(tmp_path / "race.sqlite").checkpoints("run")
     assert [c["status"] for c in ck] == ["done"] * 3
     assert json.dumps(ck)  # plain rows
+
+
+def test_a_checkpoint_still_arriving_is_waited_for_not_failed(tmp_path, monkeypatch):
+    """meta.json before state.pt is whole (Ray copies a checkpoint's files in no set order):
+    the service looks again after a wait instead of recording a failure it never retries."""
+    import threading
+
+    from deploy.evaluate import service
+
+    monkeypatch.setattr(service, "ARRIVAL_WAITS_S", (0.3, 0.6, 1.2, 2.4))
+    rundir = trained_run(tmp_path, epochs=1)
+    state = rundir / "epoch_0000" / "state.pt"
+    whole = state.read_bytes()
+    state.write_bytes(whole[: len(whole) // 2])  # half copied
+    done = threading.Timer(0.5, state.write_bytes, args=(whole,))  # the copy finishes
+    done.start()
+    try:
+        r = serve(rundir, tmp_path / "db.sqlite", once=True, log=lambda s: None)
+    finally:
+        done.join()
+    assert r.scored == [0] and r.failed == []

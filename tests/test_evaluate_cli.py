@@ -99,3 +99,20 @@ def test_evaluate_checkpoint_writes_and_scores_trajectories(tmp_path, capsys):
     np.testing.assert_allclose(rel, pose6_to_matrix(whole[0].double().numpy()), atol=1e-5)
     reset = predict_sequence(model, c, s, "v", state="reset")
     assert reset.shape == rel.shape and not np.allclose(reset, rel)  # the state matters
+
+
+def test_a_nan_row_is_an_error_and_missing_frames_are_in_the_table(tmp_path, capsys):
+    """A NaN in one row scored as t_rel 0.0000 % once (the row was dropped silently)."""
+    gt = make_poses(271, seed=2)
+    write_kitti_poses(tmp_path / "gt.txt", gt)
+    est = gt.copy()
+    est[100, 0, 3] = np.nan
+    write_kitti_poses(tmp_path / "est.txt", est)
+    args = ["poses", "--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / "est.txt")]
+    assert main(args) == 1
+    assert "est.txt:101: column 4 is nan" in capsys.readouterr().err
+    frames = np.delete(np.arange(271), 100)
+    write_kitti_poses(tmp_path / "est.txt", np.delete(gt, 100, axis=0), frames=frames)
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "270/271" in out and "lacks 1 of 271 frames" in out

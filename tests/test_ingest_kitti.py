@@ -67,7 +67,7 @@ def _break_pose_row(src, text):
     [
         (lambda s: _break_pose_row(s, "1 0 0"), PoseFileError, r"00.txt:3: .*12 numbers"),
         (lambda s: _break_pose_row(s, "1 0 0 0 0 1 0 0 0 0 1 zz"), PoseFileError, "00.txt:3: not a number"),
-        (lambda s: _break_pose_row(s, "3 0 0 0 0 1 0 0 0 0 1 0"), PoseFileError, "00.txt:3: the 3x3 part is not a rotation"),
+        (lambda s: _break_pose_row(s, "3 0 0 0 0 1 0 0 0 0 1 0"), PoseFileError, "00.txt:3: not a rotation: 3x3 part is not orthonormal"),
         (lambda s: (s / "sequences/00/image_2/000009.png").write_bytes(b"\x89PNG garbage"), IngestError, "000009.png: not a decodable image"),
         (lambda s: (s / "sequences/00/image_2/000011.png").unlink(), IngestError, "12 timestamps for 11 images"),
         (lambda s: (s / "sequences/00/image_2/000005.png").unlink(), IngestError, "frame 000005.png is missing"),

@@ -1,4 +1,5 @@
-"""`core` imports nothing of the project's other packages (the data flows one way)."""
+"""The layering: `core` imports nothing of the project's other packages, `ingest` nothing of
+`trainer` or `deploy`, `trainer` nothing of `deploy` (the data flows one way)."""
 
 import ast
 from pathlib import Path
@@ -26,3 +27,16 @@ def test_ingest_does_not_import_trainer_or_deploy():
     for path in (ROOT / "ingest").rglob("*.py"):
         bad = _imports(path) & {"trainer", "deploy"}
         assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}"
+
+
+def test_trainer_does_not_import_deploy():
+    for path in (ROOT / "trainer").rglob("*.py"):
+        bad = _imports(path) & {"deploy"}
+        assert not bad, f"{path.relative_to(ROOT)} imports {sorted(bad)}"
+
+
+def test_the_trainer_finds_the_eval_service_by_entry_point():
+    from deploy.evaluate.service import validate_checkpoint
+    from trainer.launch import validator
+
+    assert validator("kitti") is validate_checkpoint

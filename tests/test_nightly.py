@@ -64,3 +64,26 @@ def test_shipped_schedules_are_well_formed():
         next(x for x in docs if x["kind"] == "ConfigMap")["data"]["rayjob.yaml"]
     )
     assert rayjob["kind"] == "RayJob" and "evaluate nightly" in rayjob["spec"]["entrypoint"]
+
+
+def test_a_misspelt_nightly_key_is_named_with_its_likely_meaning(tmp_path):
+    import pytest
+
+    from deploy.evaluate.nightly import NightlyConfig, NightlyConfigError
+
+    base = 'db = "e.sqlite"\nout = "o"\n[[runs]]\nname = "a"\nrun_dir = "r"\n'
+    base += '[[stores]]\nname = "s"\nstore = "st"\n'
+    cases = {
+        "treshold = 0.05\n": r"unknown key\(s\): 'treshold' \(did you mean 'threshold'\?\)",
+        "threshold = -1\n": "threshold must be a number > 0",
+        "threshold = true\n": "threshold must be a number > 0",
+    }
+    for extra, message in cases.items():
+        (tmp_path / "n.toml").write_text(extra + base)
+        with pytest.raises(NightlyConfigError, match=message):
+            NightlyConfig.load(tmp_path / "n.toml")
+    (tmp_path / "n.toml").write_text(base.replace("store = ", "stor = "))
+    with pytest.raises(NightlyConfigError, match=r"in stores\[0\]: 'stor' \(did you mean 'store'"):
+        NightlyConfig.load(tmp_path / "n.toml")
+    (tmp_path / "n.toml").write_text(base)
+    assert NightlyConfig.load(tmp_path / "n.toml").threshold == 0.05

@@ -15,10 +15,10 @@ from factories import make_store
 from trainer_setup import records, tiny_config, tiny_store
 
 from core import geometry
+from core.evaldb import EvalDB
 from core.store import ClipDataset, ClipSpec, ClipStore
 from core.store.clips import target_stats
 from core.store.slices import file_stem, overlapping, parse_sequence
-from deploy.evaluate.db import EvalDB
 from trainer import checkpoint as ckpt
 from trainer.config import ConfigError, load_config
 from trainer.loop import LocalContext, apply_retention, lr_factor, run

@@ -161,6 +161,24 @@ def test_damaged_shard(tmp_path):
         ClipStore.open(tmp_path)
 
 
+def test_a_flipped_pose_byte_fails_loudly_naming_the_frame(tmp_path):
+    """Image bytes have their decoder's checks; the pose column had none: training would have
+    learnt from a wrong pose. The reader checks each row against the CRC written at ingest."""
+    make_store(tmp_path, {"a": 30})
+    store = ClipStore.open(tmp_path)
+    info = store.manifest.shards[1]  # frames 8..15
+    truth = store.poses("a")[11]
+    shard = tmp_path / info.path
+    data = bytearray(shard.read_bytes())
+    at = bytes(data).find(np.float64(truth[0, 3]).tobytes())  # frame 11's x, as stored
+    assert at > 0
+    data[at + 3] ^= 0x10  # a plausible wrong number, not a NaN: nothing else would notice
+    shard.write_bytes(bytes(data))
+    with pytest.raises(ChecksumError, match=rf"{shard.name}: frame 11 \(row 3\).*ingest verify"):
+        ClipStore.open(tmp_path).poses("a")
+    ClipStore.open(tmp_path).image("a", 0)  # other shards still read
+
+
 def test_newer_format_version(tmp_path):
     make_store(tmp_path)
     manifest = ClipStore.open(tmp_path).manifest

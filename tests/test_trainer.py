@@ -168,3 +168,47 @@ def test_normalise_frames_moves_channels():
     out = normalise_frames(frames)
     assert out.shape == (2, 3, 3, 4, 5) and out.is_contiguous()
     torch.testing.assert_close(out, frames.permute(0, 1, 4, 2, 3).float() / 255 - 0.5)
+
+
+def test_unknown_keys_suggest_and_sequences_are_checked_against_the_store(tmp_path):
+    from factories import make_store
+
+    from core.store import ClipStore
+    from trainer.config import check_against_store
+
+    with pytest.raises(
+        ConfigError, match=r"in \[optim\]: 'lr_decay_evry' \(did you mean 'lr_decay_every'"
+    ):
+        load_config(None, ["optim.lr_decay_evry=3"])
+    store = ClipStore.open(make_store(tmp_path / "s", {"00": 12, "01": 12}, width=32, height=16))
+    ok = load_config(None, ['data.train_sequences=["00"]', 'data.val_sequences=["01[0:6]"]'])
+    check_against_store(ok, store)
+    bad = {
+        'data.val_sequences=["011"]': r"data.val_sequences: '011' \(did you mean '01'\?\)",
+        'data.test_sequences=["01[6:40]"]': "data.test_sequences: '01\\[6:40\\]'.*has 12 frames",
+        'eval.sequences=["zz"]': r"eval.sequences: 'zz': .*no sequence 'zz'",
+    }
+    for override, message in bad.items():
+        cfg = load_config(
+            None, ['data.train_sequences=["00"]', 'data.val_sequences=["01[0:6]"]', override]
+        )
+        with pytest.raises(ConfigError, match=message):
+            check_against_store(cfg, store)
+
+
+@pytest.mark.parametrize(
+    "override,message",
+    [
+        (
+            "data.hflip_prob=1.5",
+            r"data.hflip_prob is 1.5; it must be in \[0, 1\] \(a probability\)",
+        ),
+        ("optim.batch_size=0", r"optim.batch_size is 0; it must be >= 1"),
+        ("data.clip_length=1", "data.clip_length is 1"),
+        ("optim.lr=-1e-4", "optim.lr"),
+        ("scaling.cpus_per_worker=0", "scaling.cpus_per_worker"),
+    ],
+)
+def test_values_out_of_range_are_refused(override, message):
+    with pytest.raises(ConfigError, match=message):
+        load_config(None, [override])

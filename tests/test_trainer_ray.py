@@ -110,7 +110,7 @@ def test_each_epoch_is_scored_during_training(ray_local, tmp_path):
     """Ray Train's ValidationConfig runs the eval service on every reported checkpoint."""
     from factories import make_store
 
-    from deploy.evaluate.db import EvalDB
+    from core.evaldb import EvalDB
     from deploy.evaluate.service import serve
 
     store = make_store(tmp_path / "store", {"a": 40, "b": 40, "v": 130}, width=72, height=72)

@@ -50,6 +50,8 @@ def test_tum_round_trip(tmp_path):
         ("1 0 0 0 0 1 0 x 0 0 1 0", "not a number"),
         ("2 0 0 0 0 1 0 0 0 0 1 0", "not a rotation"),
         ("1 0 0 0 0 1 0 0 0 0 -1 0", "not a rotation"),
+        ("1 0 0 nan 0 1 0 0 0 0 1 0", "column 4 is nan"),  # a NaN translation: was read
+        ("1 0 0 0 0 1 0 0 0 0 1 inf", "column 12 is inf"),
     ],
 )
 def test_kitti_malformed(row, message):
@@ -64,6 +66,8 @@ def test_kitti_malformed(row, message):
         ("0 1 2 3 0 0 0", "8 numbers"),
         ("0 1 2 3 0 0 0 q", "not a number"),
         ("0 1 2 3 0 0 0 2", "unit"),
+        ("0 nan 2 3 0 0 0 1", r"<stream>:2: column 2 is nan"),
+        ("inf 1 2 3 0 0 0 1", "column 1 is inf"),
     ],
 )
 def test_tum_malformed(row, message):

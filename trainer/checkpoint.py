@@ -45,6 +45,12 @@ class CheckpointError(PoseConvGRUError):
     """A checkpoint is missing, truncated, corrupt or not one of ours."""
 
 
+class IncompleteCheckpointError(CheckpointError):
+    """state.pt is missing, or its size or sha256 does not (yet) match meta.json: a checkpoint
+    still being copied looks like this (Ray may copy meta.json first), and so does a damaged
+    one; a reader that can wait tries again before calling it damaged."""
+
+
 def dir_name(epoch: int) -> str:
     return f"epoch_{epoch:04d}"
 
@@ -182,6 +188,22 @@ def sha256_of(path: str | Path) -> tuple[str, int]:
     return h.hexdigest(), n
 
 
+def verify_file(path: str | Path, record: dict, record_name: str, error=None) -> None:
+    """``path``'s size and sha256 against ``record["bytes"]`` and ``record["sha256"]`` (a
+    checkpoint's meta.json, a model package's manifest): ``error`` (default
+    :class:`IncompleteCheckpointError`) naming the file and what differs otherwise. The one
+    check of a written file against what its writer recorded, for checkpoints and packages."""
+    error = error or IncompleteCheckpointError
+    digest, size = sha256_of(path)
+    if size != record["bytes"]:
+        raise error(
+            f"{path}: {size} bytes, but {record_name} says {record['bytes']} (it was written "
+            "with that many): truncated or still being copied"
+        )
+    if digest != record["sha256"]:
+        raise error(f"{path}: sha256 does not match {record_name}: the file is corrupt")
+
+
 def _save_local(d: Path, state: dict[str, Any], metrics: dict | None) -> Path:
     d.mkdir(parents=True, exist_ok=True)
     tmp = d / (STATE + ".tmp")
@@ -258,9 +280,9 @@ def load(directory: Location, map_location: str | torch.device = "cpu") -> dict[
     where = describe(join(directory, STATE))
     info = fs.get_file_info(f"{root}/{STATE}")
     if info.type != pafs.FileType.File:
-        raise CheckpointError(f"{describe(directory)}: {STATE} is missing")
+        raise IncompleteCheckpointError(f"{describe(directory)}: {STATE} is missing")
     if info.size != meta["bytes"]:  # before any download: a truncated upload costs one stat
-        raise CheckpointError(
+        raise IncompleteCheckpointError(
             f"{where}: {info.size} bytes, but the checkpoint was written with {meta['bytes']}: "
             "truncated"
         )
@@ -284,13 +306,10 @@ def load(directory: Location, map_location: str | torch.device = "cpu") -> dict[
 
 
 def _verified_load(path: Path, where: str, meta: dict, map_location) -> dict[str, Any]:
-    digest, size = sha256_of(path)
-    if size != meta["bytes"]:
-        raise CheckpointError(
-            f"{where}: {size} bytes, but the checkpoint was written with {meta['bytes']}: truncated"
-        )
-    if digest != meta["sha256"]:
-        raise CheckpointError(f"{where}: sha256 does not match {META}: the file is corrupt")
+    try:
+        verify_file(path, meta, META)
+    except IncompleteCheckpointError as exc:  # named as the checkpoint is (a URI's download)
+        raise IncompleteCheckpointError(str(exc).replace(str(path), where, 1)) from None
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # pickle/zip errors, or an object weights_only refuses

@@ -17,7 +17,7 @@ from typing import Any
 
 import tomli_w
 
-from core.errors import PoseConvGRUError, StoreError
+from core.errors import PoseConvGRUError, StoreError, unknown_keys
 from core.model import ModelConfig
 from core.store.slices import overlapping
 
@@ -207,10 +207,9 @@ def _coerce(value: Any, typ: Any, name: str) -> Any:
 
 def _build(cls, values: dict, prefix: str = ""):
     types_ = _field_types(cls)
-    unknown = sorted(set(values) - set(types_))
-    if unknown:
-        where = f" in [{prefix}]" if prefix else ""
-        raise ConfigError(f"unknown config key(s){where}: {unknown}; known: {sorted(types_)}")
+    msg = unknown_keys(values, types_, f" in [{prefix}]" if prefix else "")
+    if msg:
+        raise ConfigError(f"config: {msg}")
     kwargs = {k: _coerce(v, types_[k], f"{prefix}.{k}" if prefix else k) for k, v in values.items()}
     if cls is ModelConfig:
         return ModelConfig.from_dict({**ModelConfig().to_dict(), **kwargs})
@@ -220,8 +219,48 @@ def _build(cls, values: dict, prefix: str = ""):
 SCHEDULES = ("step", "cosine")
 
 
+# (field, lowest, highest, what): values outside are refused before any work starts.
+RANGES = (
+    ("data.clip_length", 2, None, "frames a clip (2: one pair)"),
+    ("data.clip_stride", 1, None, "frames between clip starts"),
+    ("data.max_skip", 1, None, "the largest frame skip"),
+    ("data.hflip_prob", 0.0, 1.0, "a probability"),
+    ("data.tflip_prob", 0.0, 1.0, "a probability"),
+    ("data.num_workers", 0, None, "DataLoader processes"),
+    ("optim.lr", 1e-12, None, "a learning rate"),
+    ("optim.weight_decay", 0.0, None, "a weight decay"),
+    ("optim.lr_decay_gamma", 1e-12, 1.0, "a decay factor"),
+    ("optim.lr_decay_every", 1, None, "epochs"),
+    ("optim.batch_size", 1, None, "clips a step"),
+    ("optim.beta", 0.0, None, "a loss weight"),
+    ("optim.beta_reverse", 0.0, None, "a loss weight"),
+    ("optim.grad_clip", 0.0, None, "a gradient norm (0: off)"),
+    ("optim.min_lr_ratio", 0.0, 1.0, "a fraction of the learning rate"),
+    ("optim.warmup_steps", 0, None, "steps"),
+    ("epochs", 0, None, "epochs"),
+    ("scaling.num_workers", 1, None, "Ray Train workers"),
+    ("scaling.cpus_per_worker", 1e-3, None, "CPUs"),
+    ("checkpoint.keep", 0, None, "checkpoints (0: all)"),
+    ("checkpoint.max_failures", 0, None, "worker-group failures"),
+    ("eval.cpus", 0.0, None, "CPUs"),
+    ("runtime.log_every", 1, None, "steps"),
+    ("runtime.threads", 0, None, "torch threads (0: torch's default)"),
+)
+
+
+def _check_ranges(cfg: TrainConfig) -> None:
+    for name, lo, hi, what in RANGES:
+        value = cfg
+        for part in name.split("."):
+            value = getattr(value, part)
+        if (lo is not None and value < lo) or (hi is not None and value > hi):
+            bounds = f">= {lo:g}" if hi is None else f"in [{lo:g}, {hi:g}]"
+            raise ConfigError(f"config field {name} is {value!r}; it must be {bounds} ({what})")
+
+
 def config_from_dict(values: dict) -> TrainConfig:
     cfg = _build(TrainConfig, values)
+    _check_ranges(cfg)
     o = cfg.optim
     if o.schedule not in SCHEDULES:
         raise ConfigError(
@@ -289,3 +328,33 @@ def load_config(path: str | Path | None = None, overrides: list[str] = ()) -> Tr
 
 def save_config(cfg: TrainConfig, path: str | Path) -> None:
     Path(path).write_text(tomli_w.dumps(config_to_dict(cfg)), encoding="utf-8")
+
+
+SPLITS = (
+    ("data.train_sequences", lambda c: c.data.train_sequences),
+    ("data.val_sequences", lambda c: c.data.val_sequences),
+    ("data.test_sequences", lambda c: c.data.test_sequences),
+    ("eval.sequences", lambda c: c.eval.sequences),
+)
+
+
+def check_against_store(cfg: TrainConfig, store) -> None:
+    """Every sequence (or slice) the config names is in ``store`` (a ``ClipStore``) and within
+    its frames: a ConfigError naming the field and the nearest stored name otherwise. Run
+    before any work starts (before Ray: an error no retry can fix must not reach a worker)."""
+    import difflib
+
+    from core.store.slices import parse_sequence
+
+    for field_name, get in SPLITS:
+        for spec in get(cfg):
+            try:
+                store.num_frames(spec)
+            except StoreError as exc:
+                try:
+                    name = parse_sequence(spec).name
+                except StoreError:
+                    name = spec
+                near = difflib.get_close_matches(name, store.sequences, n=1, cutoff=0.6)
+                hint = f" (did you mean {near[0]!r}?)" if near and near[0] != name else ""
+                raise ConfigError(f"config field {field_name}: {spec!r}{hint}: {exc}") from None

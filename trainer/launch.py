@@ -20,7 +20,7 @@ from pathlib import Path
 import tomli_w
 from tqdm import tqdm
 
-from trainer.config import TrainConfig, config_to_dict, save_config
+from trainer.config import ConfigError, TrainConfig, config_to_dict, save_config
 
 # Measured on Ray 2.61 (FIELD-NOTES): worker prints once, no preemption watcher, a faster
 # health check, no usage stats; several seconds less per fit().
@@ -50,6 +50,10 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
     cfg.data.store = _absolute(cfg.data.store)
     if cfg.init_from:
         cfg.init_from = _absolute(cfg.init_from)
+    from core.store import ClipStore
+    from trainer.config import check_against_store
+
+    check_against_store(cfg, ClipStore.open(cfg.data.store))  # before Ray: nothing to retry
     write_run_config(cfg)
     env = dict(RAY_ENV)
     if cfg.runtime.threads > cfg.scaling.cpus_per_worker:
@@ -82,11 +86,9 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
         # asynchronously, and merges its metrics (val_t_rel, val_r_rel) into the record.
         from ray.train import ValidationConfig, ValidationTaskConfig
 
-        from deploy.evaluate.service import validate_checkpoint
-
         cfg.eval.db = _absolute(cfg.eval.db)
         validation = ValidationConfig(
-            fn=validate_checkpoint,
+            fn=validator(),
             task_config=ValidationTaskConfig(
                 fn_kwargs={
                     "run_dir": str(run_dir),
@@ -207,3 +209,26 @@ def _follow(run_dir, stop: threading.Event, enabled: bool) -> None:
                 bar.set_postfix(post, refresh=True)
     if bar is not None:
         bar.close()
+
+
+VALIDATORS = "poseconvgru.validators"  # the entry-point group of checkpoint validators
+
+
+def validator(name: str = "kitti"):
+    """The function that scores each reported checkpoint while training runs: Ray Train's
+    ``ValidationConfig`` fn, ``fn(checkpoint, run_dir, db, store, sequences) -> dict``.
+
+    Looked up by entry point (pyproject.toml: ``kitti`` is the eval service's
+    ``deploy.evaluate.service:validate_checkpoint``), so the trainer depends on the call, not
+    on the package above it that implements it (the layering: trainer imports nothing from
+    deploy)."""
+    from importlib.metadata import entry_points
+
+    found = [ep for ep in entry_points(group=VALIDATORS) if ep.name == name]
+    if not found:
+        raise ConfigError(
+            f"no checkpoint validator {name!r} in the entry points of {VALIDATORS!r}: the "
+            "project is not installed (pip install -e . from the repository root), or "
+            "installed from an older checkout; eval.db needs it"
+        )
+    return found[0].load()

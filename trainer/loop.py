@@ -342,7 +342,7 @@ def apply_retention(cfg: TrainConfig, log=print) -> list[int]:
     run_dir: ckpt.Location = cfg.run_dir if ckpt.is_uri(cfg.run_dir) else Path(cfg.run_dir)
     scores = settled = None
     if cfg.eval.db:
-        from deploy.evaluate.db import EvalDB  # the eval service's verdicts, read only
+        from core.evaldb import EvalDB  # the eval service's verdicts, read only
 
         db = EvalDB(cfg.eval.db)
         try:

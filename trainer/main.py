@@ -91,8 +91,10 @@ def main(argv: list[str] | None = None) -> int:
 def train(cfg, local: bool = False, progress: bool = True) -> int:
     """One library call per command: train ``cfg``; 0 when it finished, 1 when it failed."""
     from core.store import ClipStore
+    from trainer.config import check_against_store
 
-    ClipStore.open(cfg.data.store)  # a wrong store path fails here, in one line, not in Ray
+    # A wrong store path or sequence name fails here, in one line, not in a Ray worker.
+    check_against_store(cfg, ClipStore.open(cfg.data.store))
     if local:
         from trainer.launch import write_run_config
         from trainer.loop import LocalContext, run

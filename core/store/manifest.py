@@ -29,6 +29,7 @@ class ShardInfo:
     num_rows: int
     num_bytes: int
     sha256: str
+    rows_crc32: list[int] | None = None  # per row, of everything but the image (format.py)
 
     @property
     def dense(self) -> bool:

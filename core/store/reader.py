@@ -19,7 +19,7 @@ import pyarrow.fs as pafs
 
 from core.errors import ChecksumError, ClipRangeError, FormatVersionError, StoreError
 from core.store.codec import decode_image
-from core.store.format import FORMAT_VERSION, MANIFEST_NAME, SCHEMA
+from core.store.format import FORMAT_VERSION, MANIFEST_NAME, SCHEMA, row_checksums
 from core.store.manifest import Manifest, SequenceMeta, ShardInfo
 from core.store.slices import parse_sequence
 
@@ -289,6 +289,17 @@ class ClipStore:
                 f"{path}: shard holds {batch.num_rows} rows of schema {batch.schema.names}; "
                 f"manifest says {shard.num_rows} rows of {SCHEMA.names}"
             )
+        if shard.rows_crc32 is not None:  # stores written before these checksums have none
+            got = row_checksums(batch)
+            bad = [i for i, (a, b) in enumerate(zip(got, shard.rows_crc32, strict=True)) if a != b]
+            if bad:
+                raise ChecksumError(
+                    f"{path}: frame {shard.first_frame + bad[0] if shard.dense else '?'} (row "
+                    f"{bad[0]}{f' and {len(bad) - 1} more' if len(bad) > 1 else ''}): its pose, "
+                    "timestamp or frame number differ from what was written at ingest: the "
+                    "shard's bytes changed on disk. Run `ingest verify` on the store and "
+                    "ingest the sequence again"
+                )
         return batch
 
     def _small_column(self, sequence: str, name: str) -> np.ndarray:

@@ -27,6 +27,7 @@ from core.store.format import (
     SHARD_DIR,
     SHARD_TEMPLATE,
     TMP_SUFFIX,
+    row_checksums,
 )
 from core.store.manifest import Manifest, SequenceMeta, ShardInfo, write_manifest
 
@@ -108,6 +109,7 @@ def write_shard(
         num_rows=n,
         num_bytes=hashing.size,
         sha256=hashing.digest.hexdigest(),
+        rows_crc32=row_checksums(batch),
     )
     if finish:
         finish_shard(root, info)
@@ -183,6 +185,7 @@ def shard_info_from_file(root: str | Path, rel: str, sequence: str) -> ShardInfo
         num_rows=table.num_rows,
         num_bytes=len(data),
         sha256=hashlib.sha256(data).hexdigest(),
+        rows_crc32=row_checksums(table.combine_chunks().to_batches()[0]),
     )
 
 

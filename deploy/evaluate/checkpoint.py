@@ -15,7 +15,6 @@ scored with :func:`core.metrics.kitti_metrics` where the store has poses.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,22 +27,11 @@ from core.store import ClipStore
 from core.store.clips import resize_frame
 from core.store.slices import file_stem
 from core.trajectory_io import write_kitti_poses
+from deploy.evaluate.poses import SequenceScore
 from trainer import checkpoint as ckpt
 from trainer.config import TrainConfig, config_from_dict
 
 STATES = ("reset", "carry")
-
-
-@dataclass
-class CheckpointScore:
-    sequence: str
-    frames: int
-    path: str
-    result: metrics.KittiResult | None
-
-    def as_dict(self) -> dict:
-        base = {"sequence": self.sequence, "frames": self.frames, "trajectory": self.path}
-        return {**base, **(self.result.as_dict() if self.result else {})}
 
 
 def load_model(directory: ckpt.Location) -> tuple[torch.nn.Module, TrainConfig]:
@@ -85,7 +73,7 @@ def evaluate_checkpoint(
     out_dir: str | Path,
     align: str = "none",
     state: str = "reset",
-) -> list[CheckpointScore]:
+) -> list[SequenceScore]:
     """Trajectories of ``sequences`` (default: the run's validation sequences) from the store
     at ``store_uri`` (None: the run's own), written under ``out_dir``, with their KITTI metrics."""
     model, cfg = load_model(directory)
@@ -101,5 +89,5 @@ def evaluate_checkpoint(
         path = out / f"{file_stem(name)}.txt"
         write_kitti_poses(path, traj)
         result = metrics.kitti_metrics(gt, traj, align) if have_gt else None
-        scores.append(CheckpointScore(name, len(traj), str(path), result))
+        scores.append(SequenceScore(name, result, len(traj), path=str(path)))
     return scores

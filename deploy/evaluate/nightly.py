@@ -28,6 +28,7 @@ the baselines, the figures) on the first registered store.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 import tomllib
@@ -35,8 +36,8 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
-from core.errors import PoseConvGRUError
-from deploy.evaluate.db import EvalDB, finite_or_none
+from core.errors import PoseConvGRUError, unknown_keys
+from core.evaldb import EvalDB, finite_or_none
 from trainer import checkpoint as ckpt
 
 EXIT_REGRESSION = 3
@@ -70,15 +71,38 @@ class NightlyConfig:
             raw = tomllib.loads(Path(path).read_text(encoding="utf-8"))
         except (OSError, tomllib.TOMLDecodeError) as exc:
             raise NightlyConfigError(f"{path}: cannot read the nightly config ({exc})") from None
+        fields = {f.name for f in dataclasses.fields(NightlyConfig)}
+        msg = unknown_keys(raw, fields)
+        if msg:  # a misspelt key (treshold) must not pass as "use the default"
+            raise NightlyConfigError(f"{path}: {msg}")
         for key in ("db", "out", "runs", "stores"):
             if key not in raw:
                 raise NightlyConfigError(f"{path}: missing '{key}' (see evaluate nightly --help)")
-        for i, r in enumerate(raw["runs"]):
-            if not {"name", "run_dir"} <= set(r):
-                raise NightlyConfigError(f"{path}: runs[{i}] needs name and run_dir")
-        for i, s in enumerate(raw["stores"]):
-            if not {"name", "store"} <= set(s):
-                raise NightlyConfigError(f"{path}: stores[{i}] needs name and store")
+        tables = {
+            "runs": ({"name", "run_dir"}, set()),
+            "stores": ({"name", "store"}, {"sequences"}),
+        }
+        for key, (need, optional) in tables.items():
+            if not isinstance(raw[key], list) or not all(isinstance(t, dict) for t in raw[key]):
+                raise NightlyConfigError(f"{path}: '{key}' must be a list of tables ([[{key}]])")
+            for i, t in enumerate(raw[key]):
+                msg = unknown_keys(t, need | optional, f" in {key}[{i}]")
+                if msg:
+                    raise NightlyConfigError(f"{path}: {msg}")
+                if not need <= set(t):
+                    raise NightlyConfigError(
+                        f"{path}: {key}[{i}] needs {' and '.join(sorted(need))}"
+                    )
+        threshold = raw.get("threshold", 0.05)
+        if (
+            isinstance(threshold, bool)
+            or not isinstance(threshold, (int, float))
+            or not (0 < threshold < 10)
+        ):
+            raise NightlyConfigError(
+                f"{path}: threshold must be a number > 0 (a relative regression: 0.05 = 5 %), "
+                f"got {threshold!r}"
+            )
         bad = set(raw.get("metrics", [])) - {"t_rel", "r_rel", "ate"}
         if bad:
             raise NightlyConfigError(f"{path}: unknown metrics {sorted(bad)}; t_rel, r_rel, ate")

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core import metrics
+from core import metrics, text
 from core.errors import PoseFileError
 from core.trajectory_io import read_kitti_poses_indexed, read_tum
 
@@ -23,18 +23,24 @@ TUM_MATCH_S = 0.01
 
 @dataclass
 class SequenceScore:
+    """The KITTI metric of one estimated trajectory: from a pose file (``evaluate poses``:
+    ``estimated`` frames of ``frames``) or predicted by a checkpoint (``evaluate checkpoint``,
+    the eval service: ``path`` of the trajectory written). ``result`` None: the sequence has no
+    ground truth to score against."""
+
     sequence: str
-    result: metrics.KittiResult
+    result: metrics.KittiResult | None
     frames: int
-    estimated: int
+    estimated: int | None = None
+    path: str | None = None
 
     def as_dict(self) -> dict:
-        return {
-            "sequence": self.sequence,
-            "frames": self.frames,
-            "estimated_frames": self.estimated,
-            **self.result.as_dict(),
-        }
+        out = {"sequence": self.sequence, "frames": self.frames}
+        if self.estimated is not None:
+            out["estimated_frames"] = self.estimated
+        if self.path is not None:
+            out["trajectory"] = self.path
+        return {**out, **(self.result.as_dict() if self.result else {})}
 
 
 def _is_tum(path: Path) -> bool:
@@ -108,14 +114,22 @@ def evaluate_poses(gt: str | Path, est: str | Path, align: str = "none") -> list
 
 
 def table(scores: list[SequenceScore]) -> str:
-    rows = [["sequence", "frames", "t_rel %", "r_rel deg/100m", "ATE m", "segments", "align"]]
+    """The scores as a text table; an estimate that lacks frames says so under it (segments
+    that touch a missing frame are not scored, so its t_rel covers the rest only)."""
+    rows = [["sequence", "estimated/frames", "t_rel %", "r_rel deg/100m", "ATE m", "segments",
+             "align"]]  # fmt: skip
     for s in scores:
         r = s.result
         rows.append(
-            [s.sequence, str(s.frames), f"{r.t_rel:.4f}", f"{r.r_rel:.4f}", f"{r.ate:.3f}",
-             str(r.segments), r.align if r.align != "scale" else f"scale x{r.scale:.4f}"]
+            [s.sequence, f"{s.estimated}/{s.frames}", f"{r.t_rel:.4f}", f"{r.r_rel:.4f}",
+             f"{r.ate:.3f}", str(r.segments),
+             r.align if r.align != "scale" else f"scale x{r.scale:.4f}"]
         )  # fmt: skip
-    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
-    lines.insert(1, "  ".join("-" * w for w in widths))
+    lines = [text.table(rows)]
+    for s in scores:
+        if s.estimated < s.frames:
+            lines.append(
+                f"{s.sequence}: the estimate lacks {s.frames - s.estimated} of {s.frames} frames;"
+                " segments touching them are not scored"
+            )
     return "\n".join(lines)

@@ -25,11 +25,11 @@ import numpy as np
 
 from core import metrics
 from core.errors import ClipRangeError, StoreError
+from core.evaldb import EvalDB
 from core.store import ClipStore
 from core.store.slices import file_stem
 from core.trajectory_io import read_kitti_poses
 from deploy.evaluate.baselines import BASELINES, baseline_trajectory
-from deploy.evaluate.db import EvalDB
 from trainer import checkpoint as ckpt
 from trainer.config import config_from_dict
 

@@ -21,8 +21,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from deploy.evaluate.db import EvalDB
+from core.evaldb import EvalDB
 from trainer import checkpoint as ckpt
+
+# Before a checkpoint whose state.pt does not match its meta.json is recorded as failed, it is
+# looked at again after each of these waits (s): a copy in progress finishes in that time.
+ARRIVAL_WAITS_S = (1.0, 2.0, 4.0, 8.0)
 
 
 @dataclass
@@ -54,11 +58,26 @@ def score_checkpoint(
     epoch, sha = int(meta["epoch"]), str(meta["sha256"])
     if not db.claim(run, epoch, sha, ckpt.describe(listed_as)):
         return epoch, "skipped", None
-    try:
-        scores = evaluate_checkpoint(directory, store, sequences, out)
-    except ckpt.CheckpointError as exc:
-        db.fail(run, epoch, sha, str(exc))
-        return epoch, "failed", str(exc)
+    waits = iter(ARRIVAL_WAITS_S)
+    while True:
+        try:
+            scores = evaluate_checkpoint(directory, store, sequences, out)
+            break
+        except ckpt.IncompleteCheckpointError as exc:
+            # Still arriving (Ray may copy meta.json before state.pt) or damaged: a failed row
+            # is never retried, so wait and look again before recording one.
+            wait = next(waits, None)
+            if wait is None:
+                why = (
+                    f"{exc} (still so after {len(ARRIVAL_WAITS_S) + 1} tries over "
+                    f"{sum(ARRIVAL_WAITS_S):g} s)"
+                )
+                db.fail(run, epoch, sha, why)
+                return epoch, "failed", why
+            time.sleep(wait)
+        except ckpt.CheckpointError as exc:  # not ours, or refused by torch.load: final
+            db.fail(run, epoch, sha, str(exc))
+            return epoch, "failed", str(exc)
     if publish is not None:
         files = [Path(s.path).name for s in scores]
         ckpt.publish(out, publish, files)
