@@ -12,8 +12,10 @@ not grow with store size (shards are memory-mapped through a small LRU).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import resource
+import shutil
 import subprocess
 import sys
 import time
@@ -24,6 +26,7 @@ import numpy as np
 import pyarrow as pa
 
 from core.store import ClipDataset, ClipSampler, ClipSpec, ClipStore
+from core.store.format import row_checksums
 from core.store.writer import DEFAULT_FRAMES_PER_SHARD as FPS
 from ingest.from_kitti import ingest_kitti
 
@@ -86,6 +89,11 @@ def main() -> None:
     w, h = (int(v) for v in args.size.split("x"))
     src = common.synthetic_kitti(args.frames, 3, w, h)
     store_dir = common.OUT / f"store_{src.name}"
+    stale = (store_dir / "manifest.json").exists() and ClipStore.open(store_dir).manifest.shards[
+        0
+    ].rows_crc32 is None  # cached before the row checksums: re-ingest
+    if stale:
+        shutil.rmtree(store_dir)
     if not (store_dir / "manifest.json").exists():
         ingest_kitti(src, store_dir, progress=False)
     store = ClipStore.open(store_dir)
@@ -94,15 +102,26 @@ def main() -> None:
     encoded = sum(s.num_bytes for s in store.manifest.shards)
     frames_read = len(order) * T
     mean_frame_bytes = encoded / sum(store.num_frames(n) for n in store.sequences)
-    store_t, bare_t = [], []
+    store_t, bare_t, nocheck_t = [], [], []
+
+    def unchecked() -> ClipStore:  # the same store read without the row checksums
+        opened = ClipStore.open(store_dir)
+        m = dataclasses.replace(
+            opened.manifest,
+            shards=[dataclasses.replace(sh, rows_crc32=None) for sh in opened.manifest.shards],
+        )
+        return ClipStore(opened.uri, m)
+
     for r in range(args.rounds):  # alternate, so drifting machine load hits both alike
         store_t.append(run_store(ClipStore.open(store_dir), order)[0])
         bare_t.append(run_bare(store_dir, ds, order))
+        nocheck_t.append(run_store(unchecked(), order)[0])
         print(
-            f"round {r}: store {len(order) / store_t[-1]:.1f} clips/s, bare {len(order) / bare_t[-1]:.1f} clips/s",
+            f"round {r}: store {len(order) / store_t[-1]:.1f} clips/s, bare {len(order) / bare_t[-1]:.1f} clips/s, store without row checks {len(order) / nocheck_t[-1]:.1f}",
             flush=True,
         )
     s, b = common.median(store_t), common.median(bare_t)
+    nc = common.median(nocheck_t)
     mb = frames_read * mean_frame_bytes / 1e6
     print()
     print(
@@ -112,7 +131,19 @@ def main() -> None:
         ["reader", "clips/s", "MB/s (encoded)", "ratio"],
         ["bare pyarrow mmap + cv2", f"{len(order) / b:.1f}", f"{mb / b:.1f}", "1.00"],
         ["ClipDataset (store)", f"{len(order) / s:.1f}", f"{mb / s:.1f}", f"{b / s:.2f}"],
+        ["  the same, row checksums off", f"{len(order) / nc:.1f}", f"{mb / nc:.1f}",
+         f"{b / nc:.2f}"],
     ]))  # fmt: skip
+    # What the reader's row checksums (shard metadata against the manifest's CRC-32s, once per
+    # shard opened) cost inside the store side's time above.
+    batches = [store._read_shard(sh) for sh in store.manifest.shards]
+    t0 = time.perf_counter()
+    for batch in batches:
+        row_checksums(batch)
+    crc_s = time.perf_counter() - t0
+    opens = len(store.manifest.shards)  # at least once each per pass (LRU of 16: more)
+    print(f"\nrow checksums: {crc_s / opens * 1e3:.3f} ms per shard of {FPS} frames; "
+          f"{opens} shards = {crc_s / s:.2%} of the store side's time per pass")  # fmt: skip
     rss = {}
     for label, seqs in (("1 sequence", ["00"]), ("3 sequences", ["00", "01", "02"])):
         out = subprocess.run(
@@ -124,6 +155,8 @@ def main() -> None:
     print(common.table([["reading", "peak RSS (MiB)"]] + [[k, f"{v:.0f}"] for k, v in rss.items()]))
     growth = rss["3 sequences"] / rss["1 sequence"]
     print(f"peak RSS ratio 3x store / 1x store: {growth:.2f}")
+    print(f"bench: store_row_checks ratio={nc / s:.3f} target=0.98 "
+          f"{'pass' if nc / s >= 0.98 else 'FAIL'}")  # fmt: skip
     print(f"bench: store_read ratio={b / s:.2f} target=0.90 {'pass' if b / s >= 0.9 else 'FAIL'}")
     print(
         f"bench: store_rss_3x ratio={growth:.2f} target=1.10 {'pass' if growth <= 1.1 else 'FAIL'}"

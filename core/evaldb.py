@@ -10,7 +10,8 @@ Tables:
 
 Exactly once: a scorer *claims* a checkpoint with ``INSERT OR IGNORE`` on its primary key; SQLite
 serialises writers, so of two racing scorers one insert wins and the other sees ``rowcount``
-0 and moves on. A claim older than ``lease_s`` (its scorer died) may be taken over. Scores and
+0 and moves on. A claim older than ``lease_s`` (its scorer died) may be taken over, and at once
+when its scorer was a process of this host that no longer exists. Scores and
 the ``done`` status are written in one transaction.
 """
 
@@ -40,6 +41,20 @@ CREATE TABLE IF NOT EXISTS scores (
 
 def worker_id() -> str:
     return f"{socket.gethostname()}:{os.getpid()}"
+
+
+def _dead_here(worker: str) -> bool:
+    """True when ``worker`` (a :func:`worker_id`) names a process of this host that is gone."""
+    host, _, pid = worker.rpartition(":")
+    if host != socket.gethostname() or not pid.isdigit() or int(pid) == os.getpid():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:  # alive, another user's
+        return False
+    return False
 
 
 class EvalDB:
@@ -79,6 +94,22 @@ class EvalDB:
         )
         if cur.rowcount == 1:
             return True
+        row = self.con.execute(
+            "SELECT worker FROM checkpoints WHERE run = ? AND epoch = ? AND sha256 = ? AND "
+            "status = 'claimed'",
+            (run, epoch, sha256),
+        ).fetchone()
+        if row is not None and _dead_here(row[0]):
+            # Its scorer was killed on this machine (kill -9, OOM): no need to wait out the
+            # lease. Only the claim of that very worker is taken, so two scorers racing for it
+            # still resolve to one.
+            cur = self.con.execute(
+                "UPDATE checkpoints SET worker = ?, claimed_at = ? WHERE run = ? AND epoch = ? "
+                "AND sha256 = ? AND status = 'claimed' AND worker = ?",
+                (me, now, run, epoch, sha256, row[0]),
+            )
+            if cur.rowcount == 1:
+                return True
         cur = self.con.execute(
             "UPDATE checkpoints SET worker = ?, claimed_at = ? WHERE run = ? AND epoch = ? AND "
             "sha256 = ? AND status = 'claimed' AND claimed_at < ?",

@@ -32,11 +32,18 @@ ROTATION_TOLERANCE = INPUT_TOLERANCE  # 1e-3
 
 @contextmanager
 def _open(source: PathOrFile, mode: str) -> Iterator[tuple[IO[str], str]]:
-    if isinstance(source, (str, os.PathLike)):
-        with open(source, mode, encoding="utf-8") as f:
-            yield f, str(source)
-    else:
-        yield source, getattr(source, "name", "<stream>")
+    name = str(source) if isinstance(source, (str, os.PathLike)) else None
+    try:
+        if name is not None:
+            with open(source, mode, encoding="utf-8") as f:
+                yield f, name
+        else:
+            yield source, getattr(source, "name", "<stream>")
+    except UnicodeDecodeError as exc:  # a binary file given as a trajectory
+        raise PoseFileError(
+            f"{name or getattr(source, 'name', '<stream>')}: not a text pose file (byte "
+            f"{exc.start} is not UTF-8); expected a KITTI or TUM trajectory"
+        ) from None
 
 
 def _check_finite(values, name: str, lineno: int) -> None:

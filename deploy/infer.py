@@ -29,10 +29,12 @@ Outputs in ``out_dir`` (named after the sequence, e.g. ``05``)::
 from __future__ import annotations
 
 import json
+import os
 import queue
 import threading
 import time
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -182,8 +184,12 @@ def infer(
     for pos, why in skipped:
         log(f"skipped frame {pos}: {why}")
     kitti_path, tum_path = out / f"{name}.txt", out / f"{name}.tum"
-    write_kitti_poses(kitti_path, est[have], None if have.all() else np.flatnonzero(have))
-    write_tum(tum_path, stamps[have] / 1e9, est[have])
+    # Each output is written beside and renamed: a run killed while writing leaves no short
+    # trajectory that reads as a whole one (a cut KITTI file is still a valid KITTI file).
+    with _atomic(kitti_path) as tmp:
+        write_kitti_poses(tmp, est[have], None if have.all() else np.flatnonzero(have))
+    with _atomic(tum_path) as tmp:
+        write_tum(tmp, stamps[have] / 1e9, est[have])
     outputs = {"kitti": str(kitti_path), "tum": str(tum_path), **outputs}
     result = InferResult(name, n, int(have.sum()), skipped, outputs, seconds, notes=src.notes)
     if src.has_gt and have.sum() >= 2:
@@ -206,6 +212,18 @@ def infer(
         "metrics": result.metrics.as_dict() if result.metrics else None,
     }
     path = out / "summary.json"
-    path.write_text(json.dumps(summary, indent=1, default=float) + "\n")
+    with _atomic(path) as tmp:  # last: its presence says the run finished
+        tmp.write_text(json.dumps(summary, indent=1, default=float) + "\n")
     result.outputs["summary"] = str(path)
     return result
+
+
+@contextmanager
+def _atomic(path: Path):
+    """A temporary path beside ``path``, renamed onto it when the block ends without error."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)

@@ -116,3 +116,14 @@ def test_a_nan_row_is_an_error_and_missing_frames_are_in_the_table(tmp_path, cap
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "270/271" in out and "lacks 1 of 271 frames" in out
+
+
+def test_a_binary_or_empty_file_is_a_named_error(tmp_path, capsys):
+    (tmp_path / "b.txt").write_bytes(bytes(range(128, 256)) * 4)
+    (tmp_path / "e.txt").write_text("")
+    write_kitti_poses(tmp_path / "gt.txt", make_poses(20))
+    for est, message in (("b.txt", "b.txt: not a text pose file (byte 0"),
+                         ("e.txt", "no finite pose")):  # fmt: skip
+        args = ["poses", "--gt", str(tmp_path / "gt.txt"), "--est", str(tmp_path / est)]
+        assert main(args) == 1
+        assert message in capsys.readouterr().err

@@ -137,6 +137,18 @@ def test_damaged_log_fails_by_default_and_salvages(tmp_path, capsys):
     np.testing.assert_array_equal(store.image("cut", 3), smooth_frames(30)[3])
 
 
+def test_a_non_finite_pose_is_an_error_naming_topic_and_log_time(tmp_path, capsys):
+    poses = make_poses(12, seed=3)
+    poses[4, 0, 3] = np.nan
+    log = tmp_path / "nan.mcap"
+    write_camera_log(log, smooth_frames(12), stamps(12), poses=poses)
+    assert main(["mcap", str(log), "--out", str(tmp_path / "s"), "-q"]) == 1
+    err = capsys.readouterr().err
+    t4 = stamps(12)[4]
+    assert f"nan.mcap: pose message on /camera/pose at log time {t4} ns" in err
+    assert "is not finite" in err and not (tmp_path / "s" / "manifest.json").exists()
+
+
 def test_real_logs_without_cameras(capsys):
     folder = SHARED_DATA / "mcap"
     if not folder.is_dir():

@@ -122,8 +122,13 @@ def test_corrupt_checkpoint_is_refused_and_resume_falls_back(tmp_path):
     meta = json.loads((evil / "meta.json").read_text())
     meta["sha256"], meta["bytes"] = ckpt.sha256_of(evil / "state.pt")
     (evil / "meta.json").write_text(json.dumps(meta))
-    with pytest.raises(ckpt.CheckpointError, match="weights_only"):
+    with pytest.raises(
+        ckpt.CheckpointError, match=r"refused.*shutil.rmtree.*Nothing of it was run"
+    ) as e:
         ckpt.load(evil)
+    # torch's own advice ("Re-running torch.load with weights_only set to False will likely
+    # succeed") must not reach a user holding a file of unknown origin.
+    assert "will likely succeed" not in str(e.value) and "safe_globals" not in str(e.value)
 
 
 def test_init_from_onlycnn_loads_the_encoder_only(tmp_path):

@@ -313,9 +313,7 @@ def _verified_load(path: Path, where: str, meta: dict, map_location) -> dict[str
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # pickle/zip errors, or an object weights_only refuses
-        raise CheckpointError(
-            f"{where}: torch.load(weights_only=True) refused it ({type(exc).__name__}: {exc})"
-        ) from None
+        raise CheckpointError(f"{where}: {refusal(exc)}") from None
 
 
 def listed(run_dir: Location) -> list[Location]:
@@ -428,3 +426,18 @@ def prune(
             continue
         gone.append(epoch)
     return gone
+
+
+def refusal(exc: Exception) -> str:
+    """Why ``torch.load(weights_only=True)`` refused a file, without torch's advice to retry
+    with ``weights_only=False``: that runs whatever code the file holds, the one thing not to
+    do with a checkpoint of unknown origin. Keeps torch's reason (the blocked global)."""
+    advice = ("weights_only", "safe_globals", "documentation of torch.load", "trust")
+    sentences = re.split(r"(?<=[.!?])\s+|\n+", str(exc))
+    reason = [t.strip() for t in sentences if t.strip() and not any(a in t for a in advice)]
+    detail = "; ".join(reason) or type(exc).__name__
+    return (
+        f"refused: it holds more than tensors and plain values ({detail}). Nothing of it was "
+        "run. It is not a checkpoint this project wrote; do not load it with pickle "
+        "(weights_only=False) unless you know who made it"
+    )

@@ -46,10 +46,16 @@ class SequenceScore:
 def _is_tum(path: Path) -> bool:
     if path.suffix == ".tum":
         return True
-    with open(path, encoding="utf-8") as f:
-        for line in f:
-            if line.strip() and not line.startswith("#"):
-                return len(line.split()) == 8
+    try:
+        with open(path, encoding="utf-8") as f:
+            for line in f:
+                if line.strip() and not line.startswith("#"):
+                    return len(line.split()) == 8
+    except UnicodeDecodeError as exc:
+        raise PoseFileError(
+            f"{path}: not a text pose file (byte {exc.start} is not UTF-8); expected a KITTI or "
+            "TUM trajectory"
+        ) from None
     return False
 
 
