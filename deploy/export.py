@@ -10,7 +10,9 @@ differ by more than ``tolerance`` (the tests check 1e-4 on random and synthetic-
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
+import io
 import warnings
 from pathlib import Path
 
@@ -47,18 +49,31 @@ def _write_torchscript(step: StepModule, example, path: Path) -> None:
 
 
 def _write_onnx(step: StepModule, example, path: Path) -> None:
+    """The step as ONNX through the exporter torch recommends (``dynamo=True``: torch.export,
+    then onnxscript); one file (``external_data=False``: the paper's network is ~0.8 GB, under
+    protobuf's 2 GB). ``export_model`` checks it against eager PyTorch like every package."""
+    import logging
+
     ins, outs = _names(len(example) - 2)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            step,
-            example,
-            str(path),
-            input_names=ins,
-            output_names=outs,
-            opset_version=ONNX_OPSET,
-            dynamo=False,
-        )
+    quiet = logging.getLogger("torch.onnx")
+    level = quiet.level
+    quiet.setLevel(logging.ERROR)  # "torchvision is not installed" notes from the registry
+    try:
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")
+            torch.onnx.export(
+                step,
+                example,
+                str(path),
+                input_names=ins,
+                output_names=outs,
+                opset_version=ONNX_OPSET,
+                dynamo=True,
+                external_data=False,
+                verbose=False,
+            )
+    finally:
+        quiet.setLevel(level)
 
 
 def export_model(

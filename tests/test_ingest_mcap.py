@@ -149,6 +149,14 @@ def test_a_non_finite_pose_is_an_error_naming_topic_and_log_time(tmp_path, capsy
     assert "is not finite" in err and not (tmp_path / "s" / "manifest.json").exists()
 
 
+@pytest.mark.parametrize("content", [b"", b"hello\n", b"\x89PNG\r\n\x1a\n" + bytes(64)])
+def test_an_empty_or_foreign_file_is_not_an_mcap(tmp_path, capsys, content):
+    (tmp_path / "x.mcap").write_bytes(content)
+    assert main(["mcap", str(tmp_path / "x.mcap"), "--out", str(tmp_path / "s"), "-q"]) == 1
+    assert "x.mcap: not an MCAP file" in capsys.readouterr().err
+    assert not (tmp_path / "s" / "manifest.json").exists()
+
+
 def test_real_logs_without_cameras(capsys):
     folder = SHARED_DATA / "mcap"
     if not folder.is_dir():

@@ -40,3 +40,32 @@ def test_the_trainer_finds_the_eval_service_by_entry_point():
     from trainer.launch import validator
 
     assert validator("kitti") is validate_checkpoint
+
+
+def test_every_third_party_import_is_a_declared_dependency():
+    """What the code and the tests import is in pyproject.toml (tests: in the dev extra too),
+    so a fresh `pip install -e .[dev]` runs them; pyyaml and pillow were missing once."""
+    import re
+    import sys
+    import tomllib
+    from importlib.metadata import packages_distributions
+
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+
+    def names(reqs):
+        return {re.split(r"[<>=!~\[ ;]", r, maxsplit=1)[0].lower().replace("_", "-") for r in reqs}
+
+    runtime = names(project["dependencies"])
+    dev = runtime | names(project["optional-dependencies"]["dev"])
+    dists = packages_distributions()
+    ours = {"core", "ingest", "trainer", "deploy"} | {  # and the helpers tests import by path
+        p.stem for folder in ("tests", "bench") for p in (ROOT / folder).glob("*.py")
+    }
+    for folder, declared in (("core", runtime), ("ingest", runtime), ("trainer", runtime),
+                             ("deploy", runtime), ("tests", dev)):  # fmt: skip
+        for path in (ROOT / folder).rglob("*.py"):
+            for mod in _imports(path) - ours - set(sys.stdlib_module_names) - {"__future__"}:
+                found = {d.lower().replace("_", "-") for d in dists.get(mod, [])}
+                assert found & declared, (
+                    f"{path.relative_to(ROOT)} imports {mod} ({found or 'not installed'}), not declared"
+                )
