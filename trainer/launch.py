@@ -73,8 +73,6 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
     have = ray.cluster_resources().get("CPU", 0.0)
     if not os.environ.get("RAY_ADDRESS") and need > have:
         # A private instance cannot grow: Ray Train would wait for the CPUs forever.
-        from trainer.config import ConfigError
-
         raise ConfigError(
             f"{s.num_workers} worker(s) x scaling.cpus_per_worker = {s.cpus_per_worker} need "
             f"{need:g} CPUs; this machine's Ray instance has {have:g}: lower --workers or "
