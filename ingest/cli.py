@@ -43,7 +43,9 @@ def _add_kitti(sub) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("src", type=Path, help="KITTI odometry root (holds sequences/ and poses/)")
-    p.add_argument("--out", type=Path, required=True, help="store directory to write or extend")
+    p.add_argument(
+        "--out", type=_local_dir, required=True, help="store directory to write or extend"
+    )
     p.add_argument("--sequences", nargs="+", help="sequence names (default: all), e.g. 00 01")
     p.add_argument("--resize", help="store frames at WIDTHxHEIGHT, e.g. 640x192")
     p.add_argument("--encoding", choices=["png", "jpeg", "raw"], default="png")
@@ -106,7 +108,7 @@ def _add_mcap(sub) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("logs", nargs="+", type=Path, help="MCAP file(s)")
-    p.add_argument("--out", type=Path, help="store directory to write or extend")
+    p.add_argument("--out", type=_local_dir, help="store directory to write or extend")
     p.add_argument("--list-topics", action="store_true", help="list each log's topics and exit")
     p.add_argument("--camera-topic", help="image topic (default: the only one)")
     p.add_argument("--pose-topic", help="pose topic (PoseInFrame, PoseStamped, Odometry)")
@@ -232,7 +234,7 @@ def _add_synth(sub) -> None:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--out", type=Path, required=True, help="KITTI-layout folder to write")
+    p.add_argument("--out", type=_local_dir, required=True, help="KITTI-layout folder to write")
     p.add_argument("--sequences", type=int, default=1, help="number of generated sequences")
     p.add_argument("--frames", type=int, default=200, help="frames per sequence")
     p.add_argument("--size", default="640x192", help="WIDTHxHEIGHT of the frames")
@@ -296,6 +298,18 @@ def _run_synth(args) -> None:
             progress=bar,
             done=lambda path: tqdm.write(f"wrote {path}"),
         )
+
+
+def _local_dir(value: str) -> Path:
+    """--out: a local folder. A URI is refused here, before Path() folds "s3://b/s" into a
+    local folder named "s3:" and the command reports a store it did not upload."""
+    if "://" in value:
+        raise argparse.ArgumentTypeError(
+            f"{value}: ingest writes local folders only (reading a store from a URI works); "
+            "write it locally, then upload the folder (e.g. aws s3 sync shards/ s3://bucket/"
+            "store) and train with --store s3://bucket/store"
+        )
+    return Path(value)
 
 
 def _split(values: list[str] | None) -> list[str] | None:

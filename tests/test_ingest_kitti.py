@@ -148,3 +148,18 @@ def test_cli_usage(capsys):
 
 def test_errors_share_one_base():
     assert issubclass(IngestError, PoseConvGRUError) and issubclass(PoseFileError, PoseConvGRUError)
+
+
+def test_a_uri_out_is_refused_not_written_as_a_local_folder(tmp_path, capsys, monkeypatch):
+    """`--out s3://bucket/store` once wrote a folder named "s3:" here and reported success."""
+    from core.errors import StoreError
+    from core.store import StoreWriter
+
+    src = make_kitti(tmp_path / "kitti", {"00": 4})
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as e:
+        main(["kitti", str(src), "--out", "s3://bucket/store", "-q"])
+    assert e.value.code == 2 and "ingest writes local folders only" in capsys.readouterr().err
+    assert not (tmp_path / "s3:").exists()
+    with pytest.raises(StoreError, match="local folders only"):
+        StoreWriter("s3://bucket/store")

@@ -224,6 +224,13 @@ class StoreWriter:
     ):
         if frames_per_shard < 1:
             raise StoreError(f"frames_per_shard must be >= 1, got {frames_per_shard}")
+        if "://" in str(root) or str(root).startswith(("s3:", "gs:", "hdfs:")):
+            # Path() would fold "s3://b/s" into a local folder "s3:/b/s" and report success.
+            raise StoreError(
+                f"{root}: stores are written to local folders only (reading one from a URI "
+                "works); write it locally, then upload the folder (e.g. aws s3 sync) and "
+                "train with --store s3://..."
+            )
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.frames_per_shard = frames_per_shard
