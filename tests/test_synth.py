@@ -269,13 +269,13 @@ def test_mcap_log_matches_the_kitti_sequence(tmp_path):
 def test_batched_painter_paints_the_per_face_loops_pixels(moving, monkeypatch):
     import synth_reference
 
-    from ingest.synth import render
+    from ingest.synth import raster
 
     poses, world, _ = moving
     r = Renderer(world, 320, 96)
     frames = list(enumerate(poses[::3]))
     new = [r.render(p, frame_index=i) for i, p in frames]
-    monkeypatch.setattr(render, "draw_scenery", synth_reference.draw_scenery)
+    monkeypatch.setattr(raster, "paint_faces", synth_reference.paint_faces)
     old = [r.render(p, frame_index=i) for i, p in frames]
     for a, b in zip(new, old, strict=True):
         np.testing.assert_array_equal(a, b)

@@ -9,6 +9,8 @@ blended through an anti-aliased polygon mask.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import cv2
 import numpy as np
 
@@ -66,6 +68,22 @@ def visible_objects(sc: Scenery, R_cw: np.ndarray, cam: np.ndarray, K: np.ndarra
     return idx[order], dist[idx][order]
 
 
+@dataclass
+class Faces:
+    """The visible faces of one frame, projected: what painting needs, per face ``i`` (index
+    into ``faces``, the scenery's face ids, far to near)."""
+
+    faces: np.ndarray  # (F,) scenery face ids
+    polys: list  # (k, 2) clipped screen polygon of a face crossing the near plane, else None
+    uv: np.ndarray  # (F, 4, 2) screen corners (pixels) of the faces wholly in front
+    box0: np.ndarray  # (F, 2) int top-left pixel of the face's screen box
+    size: np.ndarray  # (F, 2) int box width, height (a face with a side <= 0 is off screen)
+    Hi: np.ndarray  # (F, 3, 3) pixels -> level-0 texels
+    level: np.ndarray  # (F,) mip level before clamping to the chain
+    cols: np.ndarray  # (F, 3) shading x (1 - fog)
+    haze: np.ndarray  # (F, 3) fog x haze colour
+
+
 def draw_scenery(img, sc: Scenery, library, means, tiles, R_cw, cam, K, shade_fn, fog_fn, haze):
     """Paint the scenery into ``img`` ((H, W, 3) float32 RGB in [0, 1]) in place.
 
@@ -75,10 +93,18 @@ def draw_scenery(img, sc: Scenery, library, means, tiles, R_cw, cam, K, shade_fn
     ``shade_fn(normals)`` the lighting factor of faces, ``fog_fn(dist)`` the fraction of the
     ``haze`` colour (RGB) mixed in at a distance.
     """
-    h, w = img.shape[:2]
+    f = project_faces(img.shape[:2], sc, tiles, R_cw, cam, K, shade_fn, fog_fn, haze)
+    if f is not None:
+        paint_faces(img, sc, library, means, f)
+
+
+def project_faces(shape, sc: Scenery, tiles, R_cw, cam, K, shade_fn, fog_fn, haze) -> Faces | None:
+    """Cull, clip and project the scenery for an image of ``shape`` (H, W); None: nothing
+    in view. Arguments as :func:`draw_scenery`'s."""
+    h, w = shape
     objs, dist = visible_objects(sc, R_cw, cam, K, (w, h))
     if len(objs) == 0:
-        return
+        return None
     counts = sc.start[objs + 1] - sc.start[objs]
     faces = np.repeat(sc.start[objs] - np.cumsum(np.r_[0, counts[:-1]]), counts) + np.arange(
         counts.sum()
@@ -92,11 +118,10 @@ def draw_scenery(img, sc: Scenery, library, means, tiles, R_cw, cam, K, shade_fn
     keep = zmax > NEAR_M
     faces, fdist, Xc, zmin = faces[keep], fdist[keep], Xc[keep], zmin[keep]
     if len(faces) == 0:
-        return
+        return None
     # Unit square -> pixels, then level-0 texels of the repeated tile -> pixels, inverted.
     H = K[None] @ _square_to_quad(Xc)
-    tex_f, var_f = sc.texture[faces], sc.variant[faces]
-    tile = tiles[tex_f, var_f]
+    tile = tiles[sc.texture[faces], sc.variant[faces]]
     span = sc.repeat[faces] * tile  # texels across the face (u, v)
     H[:, :, 0] /= span[:, 0:1]
     H[:, :, 1] /= span[:, 1:2]
@@ -114,7 +139,6 @@ def draw_scenery(img, sc: Scenery, library, means, tiles, R_cw, cam, K, shade_fn
     box0 = np.maximum(np.floor(lo), 0).astype(int)
     box1 = np.minimum(np.ceil(hi).astype(int) + 1, [w, h])
     size = box1 - box0
-    ok = np.all(size > 0, axis=1)
     # Texels per pixel at the box centre picks the mip level (no shimmer on far faces):
     # the Jacobian of q -> (Hi q)_xy / (Hi q)_z is (A - m c^T) / w.
     q = np.concatenate([0.5 * (box0 + box1), np.ones((len(faces), 1))], axis=1)
@@ -128,12 +152,22 @@ def draw_scenery(img, sc: Scenery, library, means, tiles, R_cw, cam, K, shade_fn
     fog = fog_fn(fdist)
     cols = shade[:, None] * (1.0 - fog[:, None]) * np.ones(3, np.float32)
     haze_part = fog[:, None] * haze
-    # Painter's algorithm, batched: a Python loop per face was this renderer's cost (~450 faces a
-    # frame). Faces whose boxes do not overlap can be blended in either order, so each face goes
-    # one layer above the highest earlier face its box overlaps, and each layer is blended in
-    # one vectorised step. Per pixel the faces still blend in the same order, with the same float
-    # operations as face by face: the image is bit for bit the one the per-face loop painted.
-    idx = np.flatnonzero(ok)
+    return Faces(faces, polys, uv_all, box0, size, Hi, level_f, cols, haze_part)
+
+
+def paint_faces(img, sc: Scenery, library, means, f: Faces) -> None:
+    """Blend the projected faces into ``img``, far to near (the painter's algorithm).
+
+    Batched: a Python loop per face was this renderer's cost (~450 faces a frame). Faces whose
+    boxes do not overlap can be blended in either order, so each face goes one layer above the
+    highest earlier face its box overlaps, and each layer is blended in one vectorised step.
+    Per pixel the faces still blend in the same order, with the same float operations as face
+    by face: the image is bit for bit the one the per-face loop painted
+    (``tests/synth_reference.py``).
+    """
+    h, w = img.shape[:2]
+    faces, polys, uv_all, box0, size = f.faces, f.polys, f.uv, f.box0, f.size
+    idx = np.flatnonzero(np.all(size > 0, axis=1))
     if len(idx) == 0:
         return
     boxes = np.concatenate([box0, size], axis=1)[idx]
@@ -153,12 +187,13 @@ def draw_scenery(img, sc: Scenery, library, means, tiles, R_cw, cam, K, shade_fn
     warped = np.zeros(len(idx), bool)
     scale = 1 << SUBPIXEL_BITS
     pts_all = np.rint((uv_all - box0[:, None, :]) * scale).astype(np.int32)
+    tex_f, var_f = sc.texture[faces], sc.variant[faces]
     tex, var = tex_f.tolist(), var_f.tolist()
     shift = np.zeros((len(faces), 3, 3))
     shift[:, 0, 0] = shift[:, 1, 1] = shift[:, 2, 2] = 1.0
     shift[:, :2, 2] = box0
-    M_all = Hi @ shift  # ROI pixels -> level-0 texels
-    levels = level_f.tolist()
+    M_all = f.Hi @ shift  # ROI pixels -> level-0 texels
+    levels = f.level.tolist()
     for j, (i, (x0, y0, rw, rh), a) in enumerate(
         zip(idx.tolist(), boxes.tolist(), start.tolist(), strict=False)
     ):
@@ -195,7 +230,7 @@ def draw_scenery(img, sc: Scenery, library, means, tiles, R_cw, cam, K, shade_fn
     fi = idx[face]
     plain = ~warped[face]
     patch[plain] = means[tex_f, var_f][fi[plain]]
-    col = patch * cols[fi] + haze_part[fi]
+    col = patch * f.cols[fi] + f.haze[fi]
     alpha = _ALPHA[mask]
     flat_img = img.reshape(-1, 3)
     bounds = np.flatnonzero(np.diff(layer)) + 1
