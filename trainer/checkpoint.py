@@ -188,20 +188,24 @@ def sha256_of(path: str | Path) -> tuple[str, int]:
     return h.hexdigest(), n
 
 
-def verify_file(path: str | Path, record: dict, record_name: str, error=None) -> None:
+def verify_file(
+    path: str | Path, record: dict, record_name: str, error=None, where: str | None = None
+) -> None:
     """``path``'s size and sha256 against ``record["bytes"]`` and ``record["sha256"]`` (a
     checkpoint's meta.json, a model package's manifest): ``error`` (default
-    :class:`IncompleteCheckpointError`) naming the file and what differs otherwise. The one
-    check of a written file against what its writer recorded, for checkpoints and packages."""
+    :class:`IncompleteCheckpointError`) naming the file (as ``where``, default ``path``: a
+    download is named by its source) and what differs otherwise. The one check of a written
+    file against what its writer recorded, for checkpoints and packages."""
     error = error or IncompleteCheckpointError
+    where = where or str(path)
     digest, size = sha256_of(path)
     if size != record["bytes"]:
         raise error(
-            f"{path}: {size} bytes, but {record_name} says {record['bytes']} (it was written "
+            f"{where}: {size} bytes, but {record_name} says {record['bytes']} (it was written "
             "with that many): truncated or still being copied"
         )
     if digest != record["sha256"]:
-        raise error(f"{path}: sha256 does not match {record_name}: the file is corrupt")
+        raise error(f"{where}: sha256 does not match {record_name}: the file is corrupt")
 
 
 def _save_local(d: Path, state: dict[str, Any], metrics: dict | None) -> Path:
@@ -306,10 +310,7 @@ def load(directory: Location, map_location: str | torch.device = "cpu") -> dict[
 
 
 def _verified_load(path: Path, where: str, meta: dict, map_location) -> dict[str, Any]:
-    try:
-        verify_file(path, meta, META)
-    except IncompleteCheckpointError as exc:  # named as the checkpoint is (a URI's download)
-        raise IncompleteCheckpointError(str(exc).replace(str(path), where, 1)) from None
+    verify_file(path, meta, META, where=where)
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # pickle/zip errors, or an object weights_only refuses
