@@ -26,12 +26,13 @@ CAMERA = "image_2"  # KITTI's left colour camera: the folder the frames go to
 MIN_CHUNK = 50  # frames: a sequence is split across workers no finer (each part builds the world)
 
 
-def _tick(progress: Any, n_done: int) -> None:
-    """Report one more frame: ``progress.update(1)`` (tqdm-like) or ``progress(n_done)``."""
+def _tick(progress: Any, n_done: int, n_new: int = 1) -> None:
+    """Report ``n_new`` more frames, ``n_done`` in all: ``progress.update(n_new)`` (tqdm-like)
+    or ``progress(n_done)``."""
     if progress is None:
         return
     if hasattr(progress, "update"):
-        progress.update(1)
+        progress.update(n_new)
     else:
         progress(n_done)
 
@@ -267,11 +268,7 @@ def generate_many(
         if fmt == "mcap":
             frames[j][lo] = out
         n_done += hi - lo
-        if progress is not None:
-            if hasattr(progress, "update"):
-                progress.update(hi - lo)
-            else:
-                progress(n_done)
+        _tick(progress, n_done, hi - lo)
         remaining[j] -= 1
         if remaining[j] == 0:
             finish(j)
