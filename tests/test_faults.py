@@ -39,14 +39,28 @@ TRIALS = 5
 RESULTS: list[dict] = []
 
 
+def _start(args: list[str], cwd: Path) -> subprocess.Popen:
+    """``python -m ...args`` in ``cwd``, in a session of its own (killed as a group)."""
+    return subprocess.Popen(
+        [sys.executable, "-m", *args], cwd=cwd, env={**os.environ, "PYTHONPATH": str(ROOT)},
+        start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )  # fmt: skip
+
+
+def _camera_log(path: Path, n: int, size: int | tuple[int, int], seed: int, **kw) -> None:
+    """An MCAP camera log of ``n`` random frames with poses at 10 Hz."""
+    from ingest.mcap.writer import write_camera_log
+
+    w, h = (size, size) if isinstance(size, int) else size
+    stamps = 1_700_000_000_000_000_000 + np.arange(n) * 100_000_000
+    write_camera_log(path, make_images(n, w, h, seed=seed), stamps,
+                     poses=make_poses(n, seed=seed), **kw)  # fmt: skip
+
+
 def _run(args: list[str], cwd: Path, kill_after: float | None = None) -> tuple[int, bool]:
     """Run ``python -m ...args``; with ``kill_after``, SIGKILL it then (unless it ended first).
     Returns (exit status, whether it was killed)."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    p = subprocess.Popen(
-        [sys.executable, "-m", *args], cwd=cwd, env=env, start_new_session=True,
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-    )  # fmt: skip
+    p = _start(args, cwd)
     if kill_after is None:
         _, err = p.communicate(timeout=600)
         assert p.returncode == 0, err.decode()[-2000:]
@@ -93,11 +107,9 @@ def sweep(name: str, setup, command, content, looks_complete_ok, seed: int) -> N
 
 def _reference(args: list[str], cwd: Path) -> tuple[float, float]:
     """Run to the end; (wall seconds, seconds until the first file under ``cwd`` changed)."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
     before, first = _files(cwd), None
     t0 = time.perf_counter()
-    p = subprocess.Popen([sys.executable, "-m", *args], cwd=cwd, env=env,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    p = _start(args, cwd)
     while p.poll() is None:
         if first is None and _files(cwd) != before:
             first = time.perf_counter() - t0
@@ -167,14 +179,9 @@ def test_ingest_kitti_killed_at_random_points():
 
 @pytest.mark.parametrize("workers", [1, 2])
 def test_ingest_mcap_killed_at_random_points(workers):
-    from ingest.mcap.writer import write_camera_log
-
     def setup(d):
         d.mkdir(parents=True)
-        n = 120
-        stamps = 1_700_000_000_000_000_000 + np.arange(n) * 100_000_000
-        write_camera_log(d / "log.mcap", make_images(n, 96, 48, seed=2), stamps,
-                         poses=make_poses(n, seed=2), chunk_size=30_000)  # fmt: skip
+        _camera_log(d / "log.mcap", 120, (96, 48), seed=2, chunk_size=30_000)
 
     sweep(
         f"ingest mcap ({workers} worker{'s' if workers > 1 else ''})",
@@ -289,12 +296,7 @@ def _package(d: Path) -> None:
         last = ckpt.listed(src / "t" / "run")[0]
         _run(["deploy.cli", "export", str(last), "--format", "onnx", "--out", str(src / "pkg")],
              src)  # fmt: skip
-        from ingest.mcap.writer import write_camera_log
-
-        n = 150
-        stamps = 1_700_000_000_000_000_000 + np.arange(n) * 100_000_000
-        write_camera_log(src / "drive.mcap", make_images(n, 72, 72, seed=5), stamps,
-                         poses=make_poses(n, seed=5))  # fmt: skip
+        _camera_log(src / "drive.mcap", 150, 72, seed=5)
     d.mkdir(parents=True)
     shutil.copytree(src / "pkg", d / "pkg")
     shutil.copy(src / "drive.mcap", d / "drive.mcap")
@@ -311,10 +313,8 @@ def _outputs(d: Path) -> dict:
 
 def _no_short_outputs(d: Path) -> None:
     out = d / "out"
-    for p in out.glob("*.txt") if out.exists() else []:  # a trajectory there is whole
-        assert len(p.read_text().splitlines()) == 150, f"{p} is cut short"
-    for p in out.glob("*.tum") if out.exists() else []:
-        assert len(p.read_text().splitlines()) == 150, f"{p} is cut short"
+    for p in [*out.glob("*.txt"), *out.glob("*.tum")] if out.exists() else []:
+        assert len(p.read_text().splitlines()) == 150, f"{p} is cut short"  # whole or absent
     for p in out.glob("*.mcap") if out.exists() else []:  # written as .tmp, renamed when whole
         from mcap.reader import make_reader
 
