@@ -100,7 +100,8 @@ class NightlyConfig:
             or not (0 < threshold < 10)
         ):
             raise NightlyConfigError(
-                f"{path}: threshold must be a number > 0 (a relative regression: 0.05 = 5 %), "
+                f"{path}: threshold must be a number > 0 and < 10 (a relative regression: "
+                "0.05 = 5 %), "
                 f"got {threshold!r}"
             )
         bad = set(raw.get("metrics", [])) - {"t_rel", "r_rel", "ate"}
