@@ -60,7 +60,15 @@ def _cover(inside: np.ndarray, footprint: np.ndarray) -> np.ndarray:
 class Renderer:
     """Renders a :class:`World` from camera poses at a fixed resolution."""
 
-    def __init__(self, world: World, width: int, height: int):
+    def __init__(
+        self,
+        world: World,
+        width: int,
+        height: int,
+        intrinsics: tuple[float, float, float, float] | None = None,
+    ):
+        """``intrinsics``: (fx, fy, cx, cy) in pixels at ``width`` x ``height``; None is the KITTI
+        camera resized to that size (:func:`kitti_intrinsics`)."""
         if int(width) < MIN_SIZE or int(height) < MIN_SIZE:
             raise IngestError(
                 f"Renderer: image size {width}x{height} is too small (at least "
@@ -68,10 +76,12 @@ class Renderer:
             )
         self.world = world
         self.width, self.height = int(width), int(height)
-        self.intrinsics = kitti_intrinsics(self.width, self.height)
+        if intrinsics is None:
+            intrinsics = kitti_intrinsics(self.width, self.height)
+        self.intrinsics = tuple(float(v) for v in intrinsics)
         fx, fy, cx, cy = self.intrinsics
         self.K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-        self.projection = kitti_projection(self.width, self.height)  # K @ [I | 0]
+        self.projection = np.hstack([self.K, np.zeros((3, 1))])  # K @ [I | 0], as calib.txt
         u, v = np.meshgrid(np.arange(self.width), np.arange(self.height))
         self._rays = np.stack(
             [(u.ravel() - cx) / fx, (v.ravel() - cy) / fy, np.ones(u.size)], axis=0
