@@ -22,6 +22,15 @@ alignment and ATE see. Monocular methods need ``scale`` or ``sim3``.
 
 **ATE**: RMSE of position differences after alignment (m). **RPE** per frame pair: translation
 (m) and rotation (deg) of ``inv(inv(P_i) P_{i+1}) @ (inv(G_i) G_{i+1})``.
+
+**Scale, said plainly.** One camera cannot observe metric scale: a monocular model's step
+lengths come from priors it learned (how far a car moves between frames, how large things
+are). So every result also carries the *scale view*, whatever ``align`` was: ``scale_fit``, the
+least-squares factor of the ``"scale"`` alignment (``> 1``: the estimate is too short), and
+``t_rel_scale_aligned`` / ``ate_scale_aligned`` after it. A large t_rel with a small
+scale-aligned t_rel is an error of scale; both large, an error of shape. Rotation errors do not
+depend on scale (r_rel is the same either way). :func:`pair_errors` gives the same split per
+frame pair, for sequences too short for any 100 m segment.
 """
 
 from __future__ import annotations
@@ -48,6 +57,7 @@ class Segments:
     t_err: np.ndarray  # (S,) translation error per metre
     r_err: np.ndarray  # (S,) rotation error, radians per metre
     speed: np.ndarray  # (S,) m/s
+    t_err_scaled: np.ndarray | None = None  # (S,) t_err with the estimate's positions x scale
 
     def __len__(self) -> int:
         return int(self.first.shape[0])
@@ -56,7 +66,12 @@ class Segments:
 @dataclass
 class KittiResult:
     """The KITTI numbers of one sequence. ``t_rel`` %, ``r_rel`` deg / 100 m (NaN without
-    segments); ``by_length`` / ``by_speed``: {L or speed: (t %, r deg/100 m, segments)}."""
+    segments), ``ate`` m, all after ``align``; ``scale``: the factor that alignment applied (1
+    for none / se3); ``by_length`` / ``by_speed``: {L or speed: (t %, r deg/100 m, segments)}.
+
+    The scale view (module docstring), whatever ``align`` was: ``scale_fit`` the least-squares
+    factor on positions (gt / est; NaN when the estimate does not move), ``t_rel_scale_aligned``
+    (%) and ``ate_scale_aligned`` (m) with the estimate's positions multiplied by it."""
 
     t_rel: float
     r_rel: float
@@ -66,6 +81,9 @@ class KittiResult:
     scale: float
     by_length: dict[float, tuple[float, float, int]] = field(default_factory=dict)
     by_speed: dict[float, tuple[float, float, int]] = field(default_factory=dict)
+    scale_fit: float = float("nan")
+    t_rel_scale_aligned: float = float("nan")
+    ate_scale_aligned: float = float("nan")
 
     def as_dict(self) -> dict:
         return {
@@ -75,6 +93,9 @@ class KittiResult:
             "segments": self.segments,
             "align": self.align,
             "scale": self.scale,
+            "scale_fit": self.scale_fit,
+            "t_rel_scale_aligned": self.t_rel_scale_aligned,
+            "ate_scale_aligned": self.ate_scale_aligned,
             "by_length": {f"{k:g}": list(v) for k, v in self.by_length.items()},
             "by_speed": {f"{k:g}": list(v) for k, v in self.by_speed.items()},
         }
@@ -138,7 +159,7 @@ def kitti_segments(gt, est, lengths=LENGTHS, step: int = STEP) -> Segments:
     return _segments(gt, est, _have(est), lengths, step)
 
 
-def _segments(gt, est, have, lengths, step: int) -> Segments:
+def _segments(gt, est, have, lengths, step: int, scale: float | None = None) -> Segments:
     n = len(gt)
     dist = path_lengths(gt)
     lengths = np.asarray(lengths, dtype=np.float64)
@@ -152,7 +173,7 @@ def _segments(gt, est, have, lengths, step: int) -> Segments:
     F, L, last = firsts[rows], lengths[cols], last[ok]
     if len(F) == 0:
         z = np.zeros(0)
-        return Segments(F, z, z, z, z)
+        return Segments(F, z, z, z, z, None if scale is None else z)
     # Up to 8 segments share a first frame: invert each used first frame once and gather.
     used = ok.any(axis=1)
     inv_gt = np.zeros((len(firsts), 4, 4))
@@ -163,7 +184,13 @@ def _segments(gt, est, have, lengths, step: int) -> Segments:
     d_est = inv_est[rows] @ est[last]
     t, r = _errors(_inv(d_est) @ d_gt)
     speed = L / (FRAME_PERIOD_S * (last - F + 1))
-    return Segments(F, L, t / L, r / L, speed)
+    scaled = None
+    if scale is not None:
+        # |E_t| = |t_gt - t_est| (E = inv(d_est) d_gt, a rotation of that difference), and
+        # scaling the estimate's positions scales its relative translations: no second pass.
+        d = d_gt[:, :3, 3] - scale * d_est[:, :3, 3]
+        scaled = np.sqrt(np.einsum("ij,ij->i", d, d)) / L
+    return Segments(F, L, t / L, r / L, speed, scaled)
 
 
 def umeyama(
@@ -250,13 +277,26 @@ def _grouped(values, keys, centres, width) -> dict[float, tuple[float, float, in
     return out
 
 
-def _rebased_ate(gt, est, have) -> float:
-    """:func:`ate` after :func:`align`'s re-basing with ``how="none"``, on positions only."""
+def _rebased_positions(gt, est, have) -> tuple[np.ndarray, np.ndarray]:
+    """(gt, est) positions of the frames with an estimate after :func:`align`'s re-basing with
+    ``how="none"``: (M, 3) each, without composing whole matrices."""
     i0 = int(np.argmax(have))
     Gi, Pi = _inv(gt[i0]), _inv(est[i0])
-    d = gt[:, :3, 3] @ Gi[:3, :3].T - est[:, :3, 3] @ Pi[:3, :3].T
-    d += Gi[:3, 3] - Pi[:3, 3]
-    return float(np.sqrt(np.einsum("ij,ij->i", d, d)[have].mean()))
+    g = gt[have, :3, 3] @ Gi[:3, :3].T + Gi[:3, 3]
+    p = est[have, :3, 3] @ Pi[:3, :3].T + Pi[:3, 3]
+    return g, p
+
+
+def _rms(d: np.ndarray) -> float:
+    return float(np.sqrt(np.einsum("ij,ij->i", d, d).mean()))
+
+
+def scale_fit(g: np.ndarray, p: np.ndarray) -> float:
+    """The least-squares factor ``sum(g . p) / sum(p . p)`` taking estimated positions ``p``
+    onto ground-truth positions ``g`` (M, 3), as the ``"scale"`` alignment applies it; NaN
+    when the estimate does not move (no factor makes it)."""
+    denom = float((p * p).sum())
+    return float((g * p).sum() / denom) if denom > 0 else float("nan")
 
 
 def kitti_metrics(gt, est, how: str = "none") -> KittiResult:
@@ -269,17 +309,24 @@ def kitti_metrics(gt, est, how: str = "none") -> KittiResult:
         if not have.any():
             raise GeometryError("the estimate has no finite pose")
         scale = 1.0
-        ate_m = _rebased_ate(g, e, have)
+        gp, ep = _rebased_positions(g, e, have)
+        ate_m = _rms(gp - ep)
+        fit = scale_fit(gp, ep)
+        seg = _segments(g, e, have, LENGTHS, STEP, 1.0 if fit != fit else fit)
+        view = (fit, _mean_pct(seg.t_err_scaled), _rms(gp - (1.0 if fit != fit else fit) * ep))
     else:
         g, e, scale = align(gt, est, how)
         have = _have(e)
         ate_m = ate(g, e)
-    seg = _segments(g, e, have, LENGTHS, STEP)
-    if len(seg):
-        t_rel = float(seg.t_err.mean() * 100)
-        r_rel = float(np.degrees(seg.r_err.mean()) * 100)
-    else:
-        t_rel = r_rel = float("nan")
+        seg = _segments(g, e, have, LENGTHS, STEP)
+        if how == "scale":
+            view = (scale if float((e[have, :3, 3] ** 2).sum()) > 0 else float("nan"),
+                    _mean_pct(seg.t_err), ate_m)  # fmt: skip
+        else:  # the scale view is of the unaligned estimate: score it that way too
+            r = kitti_metrics(gt, est, "none")
+            view = (r.scale_fit, r.t_rel_scale_aligned, r.ate_scale_aligned)
+    t_rel = _mean_pct(seg.t_err)
+    r_rel = float(np.degrees(seg.r_err.mean()) * 100) if len(seg) else float("nan")
     return KittiResult(
         t_rel=t_rel,
         r_rel=r_rel,
@@ -289,4 +336,55 @@ def kitti_metrics(gt, est, how: str = "none") -> KittiResult:
         scale=scale,
         by_length=_grouped((seg.t_err, seg.r_err), seg.length, LENGTHS, 1.0),
         by_speed=_grouped((seg.t_err, seg.r_err), seg.speed, SPEEDS, 2.0),
+        scale_fit=view[0],
+        t_rel_scale_aligned=view[1],
+        ate_scale_aligned=view[2],
     )
+
+
+def _mean_pct(t_err: np.ndarray) -> float:
+    """Mean translation error per metre as t_rel (%); NaN without segments."""
+    return float(t_err.mean() * 100) if len(t_err) else float("nan")
+
+
+MIN_STEP_M = 1e-6
+"""A ground-truth step shorter than this (m) has no scale ratio: the camera stood still."""
+
+
+@dataclass
+class PairErrors:
+    """Errors of each consecutive frame pair ``i -> i+1`` (``N - 1`` rows; NaN where either
+    frame has no estimate): ``t_err`` m, the norm of the difference of the relative
+    translations (``|t_gt - t_est|``, as :func:`rpe`); ``r_err`` deg, the angle of the
+    relative-rotation difference (``inv(R_est) R_gt``); ``scale_ratio`` = ``|t_est| / |t_gt|``
+    (1: the right step length; NaN where the camera stood still); ``step`` = ``|t_gt|`` m."""
+
+    t_err: np.ndarray
+    r_err: np.ndarray
+    scale_ratio: np.ndarray
+    step: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.t_err.shape[0])
+
+
+def step_lengths(poses) -> np.ndarray:
+    """(N-1,) length of each relative translation ``inv(P_i) P_{i+1}`` (m; NaN where a pose is
+    missing)."""
+    P = np.asarray(poses, dtype=np.float64)
+    if len(P) < 2:
+        return np.zeros(0)
+    # |t| of inv(P_i) P_{i+1} is the distance between the positions (a rotation does not
+    # change a length), so no inverses are needed
+    return np.linalg.norm(P[1:, :3, 3] - P[:-1, :3, 3], axis=1)
+
+
+def pair_errors(gt, est) -> PairErrors:
+    """Per-pair translation, rotation and scale errors of ``est`` against ``gt`` (see
+    :class:`PairErrors`); the measure for sequences too short for the segment metric."""
+    t, r = rpe(gt, est)
+    step = step_lengths(gt)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = step_lengths(est) / step
+    ratio[~(step >= MIN_STEP_M)] = np.nan
+    return PairErrors(t, r, ratio, step)

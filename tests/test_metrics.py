@@ -122,3 +122,114 @@ def test_segment_counts_and_speed_of_a_long_sequence():
     r = metrics.kitti_metrics(gt, gt)
     assert r.t_rel < 1e-12 and set(r.by_length) == set(metrics.LENGTHS)
     assert r.by_speed and all(v[2] >= 3 for v in r.by_speed.values())
+
+
+def _noisy(gt: np.ndarray, seed: int) -> np.ndarray:
+    """``gt`` with seeded rotation and translation noise in every relative pose."""
+    from core.geometry import compose, relative_poses
+
+    rng = np.random.default_rng(seed)
+    rel = relative_poses(gt)
+    noise = pose6_to_matrix(np.concatenate(
+        [0.05 * rng.standard_normal((len(rel), 3)), 0.002 * rng.standard_normal((len(rel), 3))], 1
+    ))  # fmt: skip
+    return compose(rel @ noise, gt[0])
+
+
+def test_scale_view_separates_a_scale_error_from_a_shape_error():
+    from factories import make_poses
+
+    gt = make_poses(600, seed=3)
+    shape = _noisy(gt, seed=4)  # right scale, wrong shape
+    short = shape.copy()
+    short[:, :3, 3] *= 0.5  # the same shape, every step half as long
+    a, b = metrics.kitti_metrics(gt, shape), metrics.kitti_metrics(gt, short)
+    assert b.t_rel > 5 * a.t_rel  # at metric scale the short one is far worse ...
+    # ... but its scale-aligned t_rel is the same shape error, and the fit says "x2"
+    assert b.t_rel_scale_aligned == pytest.approx(a.t_rel_scale_aligned, rel=1e-9)
+    assert b.scale_fit == pytest.approx(2 * a.scale_fit, rel=1e-12)
+    assert a.scale_fit == pytest.approx(1.0, abs=0.05)
+    assert b.r_rel == pytest.approx(a.r_rel, rel=1e-12)  # rotation does not see scale
+    # the cheap view equals what --align scale computes the long way
+    s = metrics.kitti_metrics(gt, short, "scale")
+    assert b.t_rel_scale_aligned == pytest.approx(s.t_rel, rel=1e-9)
+    assert b.ate_scale_aligned == pytest.approx(s.ate, rel=1e-9)
+    assert s.scale_fit == pytest.approx(s.scale) and s.t_rel_scale_aligned == s.t_rel
+    for how in ("se3", "sim3"):  # the view is of the unaligned estimate, whatever align was
+        r = metrics.kitti_metrics(gt, short, how)
+        assert r.scale_fit == b.scale_fit and r.t_rel_scale_aligned == b.t_rel_scale_aligned
+    d = b.as_dict()
+    assert d["scale_fit"] == b.scale_fit and d["t_rel_scale_aligned"] == b.t_rel_scale_aligned
+
+
+def test_scale_view_of_an_estimate_that_does_not_move():
+    gt = straight(300)
+    zero = np.tile(np.eye(4), (300, 1, 1))
+    r = metrics.kitti_metrics(gt, zero)
+    assert np.isnan(r.scale_fit)  # no factor makes it move
+    assert r.t_rel_scale_aligned == pytest.approx(r.t_rel) and r.t_rel > 99
+    assert np.isnan(metrics.kitti_metrics(gt, zero, "scale").scale_fit)
+
+
+def test_pair_errors_on_known_motions():
+    gt = straight(6, step=2.0)
+    est = gt.copy()
+    est[:, :3, 3] *= 0.75  # a pure scale error: every step 1.5 m instead of 2
+    e = metrics.pair_errors(gt, est)
+    assert len(e) == 5
+    np.testing.assert_allclose(e.t_err, 0.5, rtol=1e-12)
+    np.testing.assert_allclose(e.scale_ratio, 0.75, rtol=1e-12)
+    np.testing.assert_allclose(e.step, 2.0)
+    assert np.all(e.r_err == 0)  # no rotation error from a scale error
+    # a yaw of 0.01 rad per pair on the right step: rotation error, ratio 1
+    rel = pose6_to_matrix(np.array([0, 0, 2.0, 0, 0.01, 0]))
+    turn = [np.eye(4)]
+    for _ in range(5):
+        turn.append(turn[-1] @ rel)
+    e = metrics.pair_errors(gt, np.stack(turn))
+    np.testing.assert_allclose(e.r_err, np.degrees(0.01), rtol=1e-9)
+    np.testing.assert_allclose(e.scale_ratio, 1.0, rtol=1e-12)
+    np.testing.assert_allclose(e.t_err, 0.0, atol=1e-12)  # same relative translation
+    # a sideways step of the right length: ratio 1, translation error |(1, 0, 0) - (0, 0, 2)|
+    side = gt.copy()
+    side[:, 0, 3], side[:, 2, 3] = np.arange(6) * 2.0, 0.0
+    e = metrics.pair_errors(gt, side)
+    np.testing.assert_allclose(e.t_err, np.sqrt(8.0), rtol=1e-12)
+    np.testing.assert_allclose(e.scale_ratio, 1.0)
+    # standing still: no ratio; a missing frame: NaN in both pairs that touch it
+    still = np.tile(np.eye(4), (4, 1, 1))
+    assert np.isnan(metrics.pair_errors(still, still).scale_ratio).all()
+    est[2] = np.nan
+    e = metrics.pair_errors(gt, est)
+    assert np.isnan(e.t_err[[1, 2]]).all() and np.isfinite(e.t_err[[0, 3, 4]]).all()
+
+
+def test_pair_table_and_baselines():
+    from core.pair_table import pair_summary, pair_table
+    from deploy.evaluate.baselines import pair_baselines
+
+    gt = straight(5, step=1.5)
+    gt[3:, 0, 3] += 0.5  # one sideways jump: constant step gets that pair wrong
+    est = gt.copy()
+    est[:, :3, 3] *= 2.0
+    base = pair_baselines(gt)
+    assert list(base) == ["zero motion", "constant step"]
+    np.testing.assert_allclose(base["zero motion"], np.tile(gt[0], (5, 1, 1)))
+    mean = metrics.step_lengths(gt).mean()
+    np.testing.assert_allclose(np.diff(base["constant step"][:, 2, 3]), mean)  # along +z
+    errors = {"model": metrics.pair_errors(gt, est)}
+    errors |= {k: metrics.pair_errors(gt, v) for k, v in base.items()}
+    np.testing.assert_allclose(errors["zero motion"].t_err, errors["zero motion"].step)
+    assert (errors["zero motion"].scale_ratio == 0).all()
+    text = pair_table(errors)
+    lines = text.splitlines()
+    assert lines[0].split()[:4] == ["pair", "gt", "step", "m"]
+    assert "model scale est/gt" in lines[0] and "constant step t err m" in lines[0]
+    assert lines[2].startswith("0-1") and "2.000" in lines[2]  # the model's ratio
+    assert any(ln.startswith("zero motion") and " max " in ln for ln in lines)
+    assert len(lines) == 2 + 4 + 1 + 2 + 9  # 4 pair rows, a gap, the summary
+    assert "0-1" not in pair_table(errors, max_rows=3)  # long: the summary only
+    s = pair_summary(errors)
+    assert s["trajectories"]["model"]["median"]["scale_ratio"] == pytest.approx(2.0)
+    assert s["pairs"][0]["pair"] == [0, 1] and s["pairs"][0]["model"]["scale_ratio"] == 2.0
+    assert "pairs" not in pair_summary(errors, max_rows=3)

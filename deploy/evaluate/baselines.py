@@ -11,6 +11,10 @@ y down, z forward), composed and scored like a model's trajectory:
   ``cv2.recoverPose`` for R and the unit-length t, with the translation scaled to the ground
   truth's step length per pair, as monocular evaluations do (scale is unobservable from one
   camera). Where tracking fails (too few inliers) it repeats the previous step.
+
+For a sequence with nothing to train on (``deploy infer`` on a short log), :func:`pair_baselines`
+gives zero motion and ``constant_step``: constant velocity straight along the camera's forward
+axis (+z) with the ground truth's own mean step length (an oracle for scale, not for shape).
 """
 
 from __future__ import annotations
@@ -18,7 +22,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from core import geometry
+from core import geometry, metrics
 from core.store import ClipStore
 
 BASELINES = ("zero_motion", "constant_velocity", "classical_vo")
@@ -47,6 +51,26 @@ def constant_velocity(n: int, step6: np.ndarray) -> np.ndarray:
     return np.tile(
         geometry.pose6_to_matrix(np.asarray(step6, dtype=np.float64)), (max(n - 1, 0), 1, 1)
     )
+
+
+def constant_step(gt: np.ndarray) -> np.ndarray:
+    """(N-1, 4, 4): every pair moves ``mean |t_gt|`` metres along +z (forward), no rotation; the
+    mean is over the pairs with both poses (0 without any)."""
+    steps = metrics.step_lengths(gt)
+    steps = steps[np.isfinite(steps)]
+    mean = float(steps.mean()) if len(steps) else 0.0
+    return constant_velocity(len(gt), np.array([0.0, 0.0, mean, 0.0, 0.0, 0.0]))
+
+
+def pair_baselines(gt: np.ndarray) -> dict[str, np.ndarray]:
+    """Zero motion and constant step as (N, 4, 4) trajectories from the first ground-truth
+    pose, named as the per-pair table shows them."""
+    gt = np.asarray(gt, dtype=np.float64)
+    start = gt[0] if np.isfinite(gt[0]).all() else None
+    return {
+        "zero motion": geometry.compose(zero_motion(len(gt)), start),
+        "constant step": geometry.compose(constant_step(gt), start),
+    }
 
 
 def _intrinsics(store: ClipStore, name: str, width: int, height: int) -> np.ndarray:

@@ -1,0 +1,77 @@
+"""The per-pair error table: model and baselines side by side, pair by pair or summarised.
+
+For sequences too short for the KITTI segment metric (no 100 m segment, so no t_rel): each
+trajectory's :class:`core.metrics.PairErrors` (translation error m, rotation error deg, scale
+ratio ``|t_est| / |t_gt|``) in one table, with the baselines beside the model so a number
+means something. Up to ``max_rows`` pairs are listed one per row; a summary (median, mean,
+max over the pairs with an estimate) always follows.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from core import text
+from core.metrics import PairErrors
+
+MAX_ROWS = 30
+"""Sequences with at most this many pairs are listed pair by pair."""
+
+STATS = ("median", "mean", "max")
+_STAT = {"median": np.nanmedian, "mean": np.nanmean, "max": np.nanmax}
+_FIELDS = (("t_err", "t_m"), ("r_err", "r_deg"), ("scale_ratio", "scale_ratio"))
+
+
+def _stat(kind: str, v: np.ndarray) -> float:
+    with warnings.catch_warnings():  # all NaN (no estimated pair): NaN, said as "-"
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return float(_STAT[kind](v)) if len(v) else float("nan")
+
+
+def _cell(v: float, digits: int) -> str:
+    return "-" if v != v else f"{v:.{digits}f}"
+
+
+def pair_summary(errors: dict[str, PairErrors], max_rows: int = MAX_ROWS) -> dict:
+    """JSON-ready: per trajectory {stat: {t_m, r_deg, scale_ratio}}, and the per-pair rows
+    (``pairs``) when there are at most ``max_rows`` pairs."""
+    out: dict = {"trajectories": {}}
+    for name, e in errors.items():
+        out["trajectories"][name] = {
+            s: {key: _stat(s, getattr(e, f)) for f, key in _FIELDS} for s in STATS
+        }
+    first = next(iter(errors.values()), None)
+    if first is not None and len(first) <= max_rows:
+        out["pairs"] = [
+            {"pair": [i, i + 1], "gt_step_m": float(first.step[i]),
+             **{name: {key: float(getattr(e, f)[i]) for f, key in _FIELDS}
+                for name, e in errors.items()}}
+            for i in range(len(first))
+        ]  # fmt: skip
+    return out
+
+
+def pair_table(errors: dict[str, PairErrors], max_rows: int = MAX_ROWS) -> str:
+    """The table as text (``core.text.table``): per-pair rows for up to ``max_rows`` pairs,
+    then the summary rows. ``errors``: trajectory name -> its pair errors, model first."""
+    first = next(iter(errors.values()))
+    parts = []
+    if len(first) <= max_rows:
+        head = ["pair", "gt step m"]
+        for name in errors:
+            head += [f"{name} t err m", f"{name} r err deg", f"{name} scale est/gt"]
+        rows = [head]
+        for i in range(len(first)):
+            row = [f"{i}-{i + 1}", _cell(first.step[i], 3)]
+            for e in errors.values():
+                row += [_cell(e.t_err[i], 3), _cell(e.r_err[i], 3), _cell(e.scale_ratio[i], 3)]
+            rows.append(row)
+        parts.append(text.table(rows))
+    rows = [["trajectory", "over pairs", "t err m", "r err deg", "scale est/gt"]]
+    for name, e in errors.items():
+        for s in STATS:
+            rows.append([name, s] + [_cell(_stat(s, getattr(e, f)), 3) for f, _ in _FIELDS])
+    parts.append(text.table(rows))
+    return "\n\n".join(parts)
