@@ -5,8 +5,16 @@ Tables:
 * ``checkpoints(run, epoch, sha256, path, status, worker, claimed_at, finished_at, error)``:
   one row per checkpoint *content* (sha256 of its state.pt, from meta.json). ``status`` is
   ``claimed`` (a scorer is on it), ``done`` or ``failed`` (it did not load; never retried).
-* ``scores(run, epoch, sha256, sequence, t_rel, r_rel, ate, segments, metrics, time)``: the KITTI
-  numbers of one checkpoint on one sequence (``metrics``: the full JSON incl. by length/speed).
+* ``scores(run, epoch, sha256, sequence, t_rel, r_rel, ate, segments, metrics, time,
+  t_rel_scale_aligned, scale_fit)``: the KITTI numbers of one checkpoint on one sequence
+  (``metrics``: the full JSON incl. by length/speed). ``t_rel`` is at metric scale (no
+  alignment); ``t_rel_scale_aligned`` after the least-squares scale ``scale_fit`` (gt / est), so
+  a reader sees whether the error is in the shape or in the scale (``core.metrics``).
+
+Migrations: ``PRAGMA user_version`` is the schema version (:data:`SCHEMA_VERSION`). Opening an
+older database adds what it lacks (version 1: the two scale columns, NULL in older rows: their
+checkpoints were scored before the scale view existed; reports show "-") in one transaction, so
+two services opening it at once migrate it once.
 
 Exactly once: a scorer *claims* a checkpoint with ``INSERT OR IGNORE`` on its primary key; SQLite
 serialises writers, so of two racing scorers one insert wins and the other sees ``rowcount``
@@ -34,9 +42,49 @@ CREATE TABLE IF NOT EXISTS checkpoints (
 CREATE TABLE IF NOT EXISTS scores (
     run TEXT NOT NULL, epoch INTEGER NOT NULL, sha256 TEXT NOT NULL, sequence TEXT NOT NULL,
     t_rel REAL, r_rel REAL, ate REAL, segments INTEGER, metrics TEXT, time REAL,
+    t_rel_scale_aligned REAL, scale_fit REAL,
     PRIMARY KEY (run, epoch, sha256, sequence)
 );
 """
+
+SCHEMA_VERSION = 1
+"""0: the first schema; 1: ``scores.t_rel_scale_aligned`` and ``scores.scale_fit``."""
+
+ADDED_COLUMNS = {"scores": (("t_rel_scale_aligned", "REAL"), ("scale_fit", "REAL"))}
+"""Columns added since version 0, per table: what :func:`migrate` gives an older database."""
+
+SCORE_COLUMNS = ("run", "epoch", "sha256", "sequence", "t_rel", "r_rel", "ate", "segments",
+                 "metrics", "time", "t_rel_scale_aligned", "scale_fit")  # fmt: skip
+
+
+def columns(con: sqlite3.Connection, table: str) -> list[str]:
+    return [row[1] for row in con.execute(f"PRAGMA table_info({table})")]
+
+
+def add_columns(con: sqlite3.Connection, table: str, cols) -> list[str]:
+    """``ALTER TABLE ADD COLUMN`` for each (name, type) ``table`` lacks; the ones added. Call it
+    inside a write transaction: then a second process waits and finds them there."""
+    have = set(columns(con, table))
+    added = [name for name, _ in cols if name not in have]
+    for name, kind in cols:
+        if name in added:
+            con.execute(f"ALTER TABLE {table} ADD COLUMN {name} {kind}")
+    return added
+
+
+def migrate(con: sqlite3.Connection) -> int:
+    """Bring a database to :data:`SCHEMA_VERSION` (see the module docstring); the version it
+    had."""
+    (found,) = con.execute("PRAGMA user_version").fetchone()
+    if found >= SCHEMA_VERSION:
+        return found
+    with con:
+        con.execute("BEGIN IMMEDIATE")  # one migrator at a time; the next sees it done
+        (found,) = con.execute("PRAGMA user_version").fetchone()
+        if found < SCHEMA_VERSION:
+            add_columns(con, "scores", ADDED_COLUMNS["scores"])
+            con.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+    return found
 
 
 def worker_id() -> str:
@@ -66,6 +114,7 @@ class EvalDB:
         self.con = sqlite3.connect(self.path, timeout=30.0, isolation_level=None)
         self._wal()
         self.con.executescript(SCHEMA)
+        migrate(self.con)
 
     def _wal(self, within_s: float = 30.0) -> None:
         # Switching a new database to WAL takes an exclusive lock that SQLite's busy timeout
@@ -124,10 +173,12 @@ class EvalDB:
             self.con.execute("BEGIN IMMEDIATE")
             for r in rows:
                 self.con.execute(
-                    "INSERT OR REPLACE INTO scores VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                    f"INSERT OR REPLACE INTO scores ({', '.join(SCORE_COLUMNS)}) VALUES "
+                    f"({', '.join('?' * len(SCORE_COLUMNS))})",
                     (run, epoch, sha256, r["sequence"], finite_or_none(r.get("t_rel")),
                      finite_or_none(r.get("r_rel")), finite_or_none(r.get("ate")), r.get("segments"),
-                     json.dumps(r), now),
+                     json.dumps(r), now, finite_or_none(r.get("t_rel_scale_aligned")),
+                     finite_or_none(r.get("scale_fit"))),
                 )  # fmt: skip
             self.con.execute(
                 "UPDATE checkpoints SET status = 'done', finished_at = ? WHERE run = ? AND "
@@ -154,11 +205,13 @@ class EvalDB:
         ]
 
     def scores(self, run: str | None = None) -> list[dict]:
-        q = "SELECT run, epoch, sha256, sequence, t_rel, r_rel, ate, segments, time FROM scores"
+        """Every score row (without the metrics JSON), by run, epoch and sequence."""
+        cols = ("run", "epoch", "sha256", "sequence", "t_rel", "r_rel", "ate", "segments", "time",
+                "t_rel_scale_aligned", "scale_fit")  # fmt: skip
+        q = f"SELECT {', '.join(cols)} FROM scores"
         args: tuple = ()
         if run is not None:
             q, args = q + " WHERE run = ?", (run,)
-        cols = ("run", "epoch", "sha256", "sequence", "t_rel", "r_rel", "ate", "segments", "time")
         return [
             dict(zip(cols, row, strict=True))
             for row in self.con.execute(q + " ORDER BY run, epoch, sequence", args)
@@ -185,7 +238,10 @@ class EvalDB:
         return scores, settled
 
     def best_epoch(self, run: str) -> tuple[int, float] | None:
-        """(epoch, mean t_rel over its sequences) of the run's best scored checkpoint."""
+        """(epoch, mean t_rel over its sequences) of the run's best scored checkpoint. On the
+        metric-scale t_rel, not the scale-aligned one: deployed, the model's trajectory is used
+        as it comes out, with no ground truth to fit a scale to, so its scale is part of what is
+        selected for."""
         row = self.con.execute(
             "SELECT epoch, AVG(t_rel) AS t FROM scores WHERE run = ? AND t_rel IS NOT NULL "
             "GROUP BY epoch, sha256 ORDER BY t ASC, epoch ASC LIMIT 1",

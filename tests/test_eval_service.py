@@ -84,3 +84,51 @@ def test_a_checkpoint_still_arriving_is_waited_for_not_failed(tmp_path, monkeypa
     finally:
         done.join()
     assert r.scored == [0] and r.failed == []
+
+
+OLD_SCHEMA = """
+CREATE TABLE checkpoints (
+    run TEXT NOT NULL, epoch INTEGER NOT NULL, sha256 TEXT NOT NULL, path TEXT NOT NULL,
+    status TEXT NOT NULL CHECK (status IN ('claimed', 'done', 'failed')),
+    worker TEXT, claimed_at REAL, finished_at REAL, error TEXT,
+    PRIMARY KEY (run, epoch, sha256)
+);
+CREATE TABLE scores (
+    run TEXT NOT NULL, epoch INTEGER NOT NULL, sha256 TEXT NOT NULL, sequence TEXT NOT NULL,
+    t_rel REAL, r_rel REAL, ate REAL, segments INTEGER, metrics TEXT, time REAL,
+    PRIMARY KEY (run, epoch, sha256, sequence)
+);
+"""
+
+
+def test_an_old_database_gains_the_scale_columns(tmp_path):
+    import sqlite3
+
+    from core import evaldb
+
+    path = tmp_path / "old.sqlite"
+    con = sqlite3.connect(path)
+    con.executescript(OLD_SCHEMA)  # what the eval service wrote before the scale view
+    con.execute("INSERT INTO checkpoints VALUES ('run', 0, 'aa', 'p', 'done', 'w', 1, 2, NULL)")
+    con.execute(
+        "INSERT INTO scores VALUES ('run', 0, 'aa', 'v', 7.5, 3.0, 1.2, 4, ?, 5.0)",
+        (json.dumps({"sequence": "v", "t_rel": 7.5}),),
+    )
+    con.commit()
+    con.close()
+    db = EvalDB(path)
+    assert db.con.execute("PRAGMA user_version").fetchone()[0] == evaldb.SCHEMA_VERSION
+    (old,) = db.scores("run")
+    assert old["t_rel"] == 7.5 and old["t_rel_scale_aligned"] is None and old["scale_fit"] is None
+    assert db.claim("run", 1, "bb", "p")
+    db.record("run", 1, "bb", [{"sequence": "v", "t_rel": 9.0, "r_rel": 2.0, "ate": 1.0,
+                                "segments": 4, "t_rel_scale_aligned": 4.0, "scale_fit": 1.6}])  # fmt: skip
+    new = db.scores("run")[1]
+    assert (new["t_rel"], new["t_rel_scale_aligned"], new["scale_fit"]) == (9.0, 4.0, 1.6)
+    assert db.best_epoch("run") == (0, 7.5)  # selection stays on the metric-scale t_rel
+    db.close()
+    again = EvalDB(path)  # migrated once: opening it again changes nothing
+    assert evaldb.migrate(again.con) == evaldb.SCHEMA_VERSION
+    assert evaldb.columns(again.con, "scores").count("scale_fit") == 1
+    assert len(again.scores("run")) == 2
+    again.close()

@@ -21,10 +21,15 @@ def test_two_nights_and_a_regression(tmp_path, capsys):
         f'[[stores]]\nname = "synthetic"\nstore = "{store}"\nsequences = ["v"]\n'
     )
     assert main(["nightly", "--config", str(config)]) == 0
-    assert "no earlier night" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "no earlier night" in out and "scale-aligned" in out and "scale fit x" in out
     second = run_nightly(config, log=lambda s: None)
     assert second.compared_with is not None and not second.regressions  # same checkpoint
-    assert (tmp_path / "nightly" / second.night / "summary.md").is_file()
+    md = (tmp_path / "nightly" / second.night / "summary.md").read_text()
+    assert "| t_rel % | t_rel % (scale-aligned) | scale fit |" in md
+    (row,) = second.rows
+    assert row["t_rel_scale_aligned"] > 0 and row["scale_fit"] > 0  # the model moves
+    assert f"{row['t_rel_scale_aligned']:.3f} | {row['scale_fit']:.3f}" in md
     page = (tmp_path / "nightly" / second.night / "tiny" / "report" / "report.html").read_text()
     assert (
         "constant velocity" in page and "trajectory_validation_v.png" in page
@@ -87,3 +92,29 @@ def test_a_misspelt_nightly_key_is_named_with_its_likely_meaning(tmp_path):
         NightlyConfig.load(tmp_path / "n.toml")
     (tmp_path / "n.toml").write_text(base)
     assert NightlyConfig.load(tmp_path / "n.toml").threshold == 0.05
+
+
+def test_an_old_nightly_table_gains_the_scale_columns(tmp_path):
+    import sqlite3
+
+    from core.evaldb import EvalDB, columns
+    from deploy.evaluate.nightly import nightly_table
+
+    path = tmp_path / "eval.sqlite"
+    con = sqlite3.connect(path)
+    con.executescript(
+        "CREATE TABLE nightly (night TEXT NOT NULL, run TEXT NOT NULL, epoch INTEGER NOT NULL, "
+        "sha256 TEXT NOT NULL, store TEXT NOT NULL, sequence TEXT NOT NULL, t_rel REAL, "
+        "r_rel REAL, ate REAL, segments INTEGER, time REAL, "
+        "PRIMARY KEY (night, run, store, sequence));"
+        "INSERT INTO nightly VALUES ('n1', 'r', 0, 'aa', 's', 'v', 5.0, 1.0, 2.0, 3, 0.0);"
+    )
+    con.commit()
+    con.close()
+    db = EvalDB(path)
+    nightly_table(db)
+    nightly_table(db)  # a second night: nothing more to add
+    assert columns(db.con, "nightly")[-2:] == ["t_rel_scale_aligned", "scale_fit"]
+    row = db.con.execute("SELECT t_rel, t_rel_scale_aligned, scale_fit FROM nightly").fetchone()
+    assert row == (5.0, None, None)
+    db.close()

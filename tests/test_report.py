@@ -28,6 +28,40 @@ def report(tmp_path_factory):
     return rundir / "report"
 
 
+def _rows(html_part: str) -> list[list[str]]:
+    import re
+
+    return [
+        re.findall(r"<td>(.*?)</td>", tr) for tr in re.findall(r"<tr[^>]*>(.*?)</tr>", html_part)
+    ]
+
+
+def test_every_table_shows_the_scale_view(report):
+    """Metric t_rel, scale-aligned t_rel and the fitted scale side by side, in each table."""
+    from core.evaldb import EvalDB
+
+    page = (report / "report.html").read_text()
+    head = "<th>t_rel %</th><th>t_rel % (scale-aligned)</th><th>scale fit</th>"
+    assert page.count(head) == 3  # validation per epoch, validation baselines, test
+    assert "One camera cannot measure scale" in page
+    val = page[
+        page.index("Validation: KITTI metrics per epoch") : page.index("<h2>Validation baselines")
+    ]
+    db = EvalDB(report.parent.parent / "eval.sqlite")
+    scores = db.scores("run")
+    db.close()
+    got = [r for r in _rows(val) if r]
+    assert len(got) == len(scores) == 2
+    for cells, row in zip(got, scores, strict=True):
+        assert cells[:5] == [str(row["epoch"]), "v", f"{row['t_rel']:.3f}",
+                             f"{row['t_rel_scale_aligned']:.3f}", f"{row['scale_fit']:.3f}"]  # fmt: skip
+    base = page[page.index("<h2>Validation baselines") : page.index("<h2>Test")]
+    zero = next(r for r in _rows(base) if r and r[0] == "zero motion")
+    assert zero[4] == "-" and zero[3] == zero[2] != "-"  # no scale makes it move: t_rel as is
+    cv = next(r for r in _rows(base) if r and r[0] == "constant velocity")
+    assert float(cv[4]) > 0
+
+
 def test_page_holds_metrics_baselines_and_figures(report):
     page = (report / "report.html").read_text()
     assert "Validation: KITTI metrics per epoch" in page and "class='best'" in page

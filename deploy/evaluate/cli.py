@@ -13,6 +13,7 @@ from pathlib import Path
 
 from core.errors import PoseConvGRUError
 from core.metrics import ALIGNMENTS
+from core.text import number, t_rel_words
 
 EPILOG = """\
 examples:
@@ -46,7 +47,8 @@ def _add_poses(sub) -> None:
         "--align",
         choices=ALIGNMENTS,
         default="none",
-        help="align the estimate first: none, scale (least squares), se3, sim3 (Umeyama)",
+        help="align the estimate first: none, scale (least squares), se3, sim3 (Umeyama); the "
+        "table always shows t_rel after scale alignment and the fitted scale beside it",
     )
     p.add_argument("--json", action="store_true", help="one JSON object per sequence, a line each")
     p.set_defaults(run=_run_poses)
@@ -100,8 +102,9 @@ def _run_checkpoint(args) -> int:
         else:
             r = s.result
             print(
-                f"{s.sequence}: t_rel {r.t_rel:.3f} %  r_rel {r.r_rel:.3f} deg/100m  "
-                f"ATE {r.ate:.3f} m  ({r.segments} segments) -> {s.path}"
+                f"{s.sequence}: {t_rel_words(r.t_rel, r.t_rel_scale_aligned, r.scale_fit, 3)}  "
+                f"r_rel {r.r_rel:.3f} deg/100m  ATE {r.ate:.3f} m  ({r.segments} segments) "
+                f"-> {s.path}"
             )
     return 0
 
@@ -152,9 +155,10 @@ def _run_nightly(args) -> int:
 
     r = run_nightly(args.config)
     for row in r.rows:
+        words = t_rel_words(row["t_rel"], row["t_rel_scale_aligned"], row["scale_fit"], 3)
         print(
             f"{row['run']} epoch {row['epoch']} {row['store']}/{row['sequence']}: "
-            f"t_rel {row['t_rel']} %  r_rel {row['r_rel']} deg/100m"
+            f"{words}  r_rel {number(row['r_rel'])} deg/100m"
         )
     print(f"compared with: {r.compared_with or 'no earlier night'}")
     for line in r.regressions:

@@ -6,7 +6,8 @@ Config (TOML)::
     db = "/var/lib/poseconvgru/eval.sqlite"      # the eval database (shared with the service)
     out = "/var/lib/poseconvgru/nightly"         # NIGHT/ folders: trajectories, summary
     threshold = 0.05                             # relative worsening that counts as regression
-    metrics = ["t_rel", "r_rel"]                 # tracked (lower is better)
+    metrics = ["t_rel", "r_rel"]                 # tracked (lower is better); also ate,
+                                                 # t_rel_scale_aligned
 
     [[runs]]
     name = "paper"
@@ -18,7 +19,9 @@ Config (TOML)::
     sequences = ["03", "04", "05", "06", "07", "10"]
 
 Each night's numbers go into the ``nightly`` table of the database (night, run, epoch, sha256,
-store, sequence, t_rel, r_rel, ate, segments). A tracked metric regresses when it is worse than
+store, sequence, t_rel, r_rel, ate, segments, t_rel_scale_aligned, scale_fit: t_rel at metric
+scale and after the least-squares scale fit, and that fit, gt / est; the two columns are added
+to an older table when the night opens it). A tracked metric regresses when it is worse than
 the previous night's value or the best value so far by more than ``threshold`` (relative);
 every regression is named (run, store, sequence, metric, values) and the command exits 3.
 ``OUT/NIGHT/summary.json`` and ``summary.md`` hold the night's table, and
@@ -37,7 +40,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from core.errors import PoseConvGRUError, unknown_keys
-from core.evaldb import EvalDB, finite_or_none
+from core.evaldb import EvalDB, add_columns, finite_or_none
 from trainer import checkpoint as ckpt
 
 EXIT_REGRESSION = 3
@@ -46,10 +49,17 @@ NIGHTLY_SCHEMA = """
 CREATE TABLE IF NOT EXISTS nightly (
     night TEXT NOT NULL, run TEXT NOT NULL, epoch INTEGER NOT NULL, sha256 TEXT NOT NULL,
     store TEXT NOT NULL, sequence TEXT NOT NULL, t_rel REAL, r_rel REAL, ate REAL,
-    segments INTEGER, time REAL,
+    segments INTEGER, time REAL, t_rel_scale_aligned REAL, scale_fit REAL,
     PRIMARY KEY (night, run, store, sequence)
 );
 """
+
+NIGHTLY_ADDED = (("t_rel_scale_aligned", "REAL"), ("scale_fit", "REAL"))
+"""Columns the ``nightly`` table gained after its first version (the scale view)."""
+
+NIGHTLY_COLUMNS = ("night", "run", "epoch", "sha256", "store", "sequence", "t_rel", "r_rel",
+                   "ate", "segments", "time", "t_rel_scale_aligned", "scale_fit")  # fmt: skip
+TRACKABLE = ("t_rel", "r_rel", "ate", "t_rel_scale_aligned")
 
 
 class NightlyConfigError(PoseConvGRUError):
@@ -104,9 +114,11 @@ class NightlyConfig:
                 "0.05 = 5 %), "
                 f"got {threshold!r}"
             )
-        bad = set(raw.get("metrics", [])) - {"t_rel", "r_rel", "ate"}
+        bad = set(raw.get("metrics", [])) - set(TRACKABLE)
         if bad:
-            raise NightlyConfigError(f"{path}: unknown metrics {sorted(bad)}; t_rel, r_rel, ate")
+            raise NightlyConfigError(
+                f"{path}: unknown metrics {sorted(bad)}; {', '.join(TRACKABLE)}"
+            )
         return NightlyConfig(**raw)
 
 
@@ -118,6 +130,14 @@ class NightResult:
     compared_with: str | None
 
 
+def nightly_table(db: EvalDB) -> None:
+    """Create the ``nightly`` table, or give an older one the columns it lacks."""
+    db.con.executescript(NIGHTLY_SCHEMA)
+    with db.con:  # in one write transaction: of two nights opening it, one adds them
+        db.con.execute("BEGIN IMMEDIATE")
+        add_columns(db.con, "nightly", NIGHTLY_ADDED)
+
+
 def run_nightly(config: str | Path, night: str | None = None, log=print) -> NightResult:
     """One night: see the module docstring. ``night`` defaults to the current UTC time."""
     from deploy.evaluate.checkpoint import evaluate_checkpoint
@@ -126,7 +146,7 @@ def run_nightly(config: str | Path, night: str | None = None, log=print) -> Nigh
     # UTC to the microsecond: names sort in time order, and two runs never share one
     night = night or datetime.now(UTC).strftime("%Y-%m-%dT%H-%M-%S.%fZ")
     db = EvalDB(cfg.db)
-    db.con.executescript(NIGHTLY_SCHEMA)
+    nightly_table(db)
     previous = db.con.execute(
         "SELECT MAX(night) FROM nightly WHERE night < ?", (night,)
     ).fetchone()[0]
@@ -150,6 +170,8 @@ def run_nightly(config: str | Path, night: str | None = None, log=print) -> Nigh
                     "sha256": meta["sha256"], "store": st["name"], "sequence": s.sequence,
                     "t_rel": finite_or_none(r.t_rel), "r_rel": finite_or_none(r.r_rel), "ate": finite_or_none(r.ate),
                     "segments": r.segments,
+                    "t_rel_scale_aligned": finite_or_none(r.t_rel_scale_aligned),
+                    "scale_fit": finite_or_none(r.scale_fit),
                 }  # fmt: skip
                 regressions += _compare(db, row, previous, cfg)
                 rows.append(row)
@@ -157,11 +179,10 @@ def run_nightly(config: str | Path, night: str | None = None, log=print) -> Nigh
         db.con.execute("BEGIN IMMEDIATE")
         for row in rows:
             db.con.execute(
-                "INSERT OR REPLACE INTO nightly VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (row["night"], row["run"], row["epoch"], row["sha256"], row["store"],
-                 row["sequence"], row["t_rel"], row["r_rel"], row["ate"], row["segments"],
-                 time.time()),
-            )  # fmt: skip
+                f"INSERT OR REPLACE INTO nightly ({', '.join(NIGHTLY_COLUMNS)}) VALUES "
+                f"({', '.join('?' * len(NIGHTLY_COLUMNS))})",
+                tuple(time.time() if c == "time" else row[c] for c in NIGHTLY_COLUMNS),
+            )
     db.close()
     _write_summary(out_root, night, rows, regressions, previous)
     # Each run's report (metrics per epoch, baselines, figures) beside the night's summary.
@@ -215,14 +236,18 @@ def _write_summary(out: Path, night, rows, regressions, previous) -> None:
         "",
     ]
     lines += [
-        "| run | epoch | store | sequence | t_rel % | r_rel deg/100m | ATE m |",
-        "|---|---|---|---|---|---|---|",
+        "| run | epoch | store | sequence | t_rel % | t_rel % (scale-aligned) | scale fit | "
+        "r_rel deg/100m | ATE m |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['run']} | {r['epoch']} | {r['store']} | {r['sequence']} | {_fmt(r['t_rel'])} | "
+            f"{_fmt(r['t_rel_scale_aligned'])} | {_fmt(r['scale_fit'])} | "
             f"{_fmt(r['r_rel'])} | {_fmt(r['ate'])} |"
         )
+    lines += ["", "t_rel is at metric scale; the scale-aligned one after the least-squares "
+              "scale fit (gt / est): a gap between them is an error of scale, not of shape."]  # fmt: skip
     lines += ["", "## Regressions", ""] + ([f"- {x}" for x in regressions] or ["none"])
     (out / "summary.md").write_text("\n".join(lines) + "\n")
 

@@ -121,15 +121,18 @@ def evaluate_poses(gt: str | Path, est: str | Path, align: str = "none") -> list
 
 def table(scores: list[SequenceScore]) -> str:
     """The scores as a text table; an estimate that lacks frames says so under it (segments
-    that touch a missing frame are not scored, so its t_rel covers the rest only)."""
+    that touch a missing frame are not scored, so its t_rel covers the rest only). The last two
+    columns are the scale view (``core.metrics``), whatever the alignment: t_rel after the
+    least-squares scale, and that scale (gt / est)."""
     rows = [["sequence", "estimated/frames", "t_rel %", "r_rel deg/100m", "ATE m", "segments",
-             "align"]]  # fmt: skip
+             "align", "t_rel % (scale-aligned)", "scale fit"]]  # fmt: skip
     for s in scores:
         r = s.result
         rows.append(
             [s.sequence, f"{s.estimated}/{s.frames}", f"{r.t_rel:.4f}", f"{r.r_rel:.4f}",
              f"{r.ate:.3f}", str(r.segments),
-             r.align if r.align != "scale" else f"scale x{r.scale:.4f}"]
+             r.align if r.align != "scale" else f"scale x{r.scale:.4f}",
+             text.number(r.t_rel_scale_aligned, 4), text.number(r.scale_fit, 4)]
         )  # fmt: skip
     lines = [text.table(rows)]
     for s in scores:

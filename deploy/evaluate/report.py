@@ -3,7 +3,11 @@
 ``OUT/report.html`` (no server needed; open the file) holds:
 
 * validation: the KITTI metrics per epoch and sequence from the eval database, the best epoch
-  (selected on validation only) marked, and which epochs' checkpoints are still on disk;
+  (selected on validation only, on the metric-scale t_rel) marked, and which epochs'
+  checkpoints are still on disk;
+* everywhere a t_rel is shown, the scale view beside it: t_rel after the least-squares scale
+  alignment and the fitted scale (gt / est), so a reader tells an error of scale (the two
+  t_rel far apart, the fit far from 1) from one of shape (both large);
 * test: the selected epoch scored here on the run's ``data.test_sequences`` (never used to
   choose anything), labelled as test;
 * the same metrics for the baselines (zero motion, constant velocity, classical mono VO) on the
@@ -220,12 +224,26 @@ def _loss_png(path: Path, metrics_path: Path) -> str | None:
     return path.name
 
 
+SCALE_HEADERS = "<th>t_rel %</th><th>t_rel % (scale-aligned)</th><th>scale fit</th>"
+"""The three t_rel columns every table of the page has (the scale view, ``core.metrics``)."""
+
+SCALE_NOTE = (
+    "<p class='note'>t_rel % is at metric scale, as the model's trajectory comes out; "
+    "t_rel % (scale-aligned) after multiplying the estimate's positions by the least-squares "
+    "scale fit (gt / est: above 1, the estimate is too short). One camera cannot measure scale: "
+    "a monocular model's step lengths are a learned prior, so a large t_rel with a small "
+    "scale-aligned one is an error of scale, both large an error of shape. r_rel does not "
+    "depend on scale.</p>"
+)
+
+
 def _table(rows, first: str) -> str:
     e = html.escape
-    out = [f"<table><tr><th>{e(first)}</th><th>sequence</th><th>t_rel %</th><th>r_rel deg/100m</th><th>ATE m</th></tr>"]  # fmt: skip
+    out = [f"<table><tr><th>{e(first)}</th><th>sequence</th>{SCALE_HEADERS}<th>r_rel deg/100m</th><th>ATE m</th></tr>"]  # fmt: skip
     for kind, name, r in rows:
         out.append(
             f"<tr><td>{e(kind.replace('_', ' '))}</td><td>{e(name)}</td><td>{_cell(r.t_rel)}</td>"
+            f"<td>{_cell(r.t_rel_scale_aligned)}</td><td>{_cell(r.scale_fit)}</td>"
             f"<td>{_cell(r.r_rel)}</td><td>{_cell(r.ate)}</td></tr>"
         )
     return "\n".join(out) + "</table>"
@@ -235,22 +253,34 @@ def _cell(v) -> str:
     return "-" if v is None or v != v else f"{v:.3f}"
 
 
+def _nan(v) -> float:
+    """A database value for a plot: NULL (scored before the scale view, or no fit) -> NaN."""
+    return float("nan") if v is None else float(v)
+
+
 def _validation_png(path: Path, rows: list[dict]) -> str | None:
-    """The validation curve: t_rel and r_rel per epoch and sequence (the eval service's)."""
+    """The validation curve per epoch and sequence (the eval service's): t_rel at metric scale
+    (solid) and scale-aligned (dashed), r_rel, and the fitted scale (gt / est; 1 = right)."""
     seqs = sorted({r["sequence"] for r in rows if r["t_rel"] is not None})
     if not seqs:
         return None
     plt = _plt()
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
     for name in seqs:
-        pts = sorted((r["epoch"], r["t_rel"], r["r_rel"]) for r in rows if r["sequence"] == name and r["t_rel"] is not None)  # fmt: skip
-        axes[0].plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=name)
-        axes[1].plot([p[0] for p in pts], [p[2] for p in pts], "o-", label=name)
-    axes[0].set_ylabel("t_rel (%)")
+        pts = sorted((r["epoch"], r["t_rel"], r["r_rel"], _nan(r.get("t_rel_scale_aligned")), _nan(r.get("scale_fit"))) for r in rows if r["sequence"] == name and r["t_rel"] is not None)  # fmt: skip
+        x = [p[0] for p in pts]
+        (line,) = axes[0].plot(x, [p[1] for p in pts], "o-", label=name)
+        axes[0].plot(x, [p[3] for p in pts], "o--", color=line.get_color(), label=f"{name} (scale-aligned)")  # fmt: skip
+        axes[1].plot(x, [p[2] for p in pts], "o-", color=line.get_color(), label=name)
+        axes[2].plot(x, [p[4] for p in pts], "o-", color=line.get_color(), label=name)
+    axes[0].set_ylabel("t_rel (%): solid metric, dashed scale-aligned")
     axes[1].set_ylabel("r_rel (deg/100 m)")
+    axes[2].set_ylabel("scale fit (gt / est)")
+    axes[2].axhline(1.0, color="black", lw=0.8, ls=":")
     for ax in axes:
         ax.set_xlabel("epoch")
-        ax.set_ylim(bottom=0)
+    axes[0].set_ylim(bottom=0)
+    axes[1].set_ylim(bottom=0)
     axes[0].legend(fontsize=8, title="validation")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
@@ -267,19 +297,21 @@ def _html(
         f"<title>PoseConvGRU run {e(run)}</title>",
         "<style>body{font-family:sans-serif;margin:2em;max-width:1100px}table{border-collapse:"
         "collapse;margin:1em 0}td,th{border:1px solid #ccc;padding:4px 8px;text-align:right}"
-        "tr.best{background:#e6f4e6;font-weight:bold}img{max-width:100%;margin:0.5em 0}</style>",
+        "tr.best{background:#e6f4e6;font-weight:bold}p.note{color:#444;max-width:900px}img{max-width:100%;margin:0.5em 0}</style>",
         f"</head><body><h1>Run {e(run)}</h1>",
     ]
     out.append(
         f"<p>Best epoch by mean validation t_rel (model selection uses validation only): <b>{best[0]}</b> ({best[1]:.3f} %), checkpoint {ckpt.dir_name(best[0])}.</p>" if best else "<p>No scored epoch yet.</p>"
     )  # fmt: skip
+    out.append(SCALE_NOTE)
     out.append("<h2>Validation: KITTI metrics per epoch</h2><table><tr><th>epoch</th><th>sequence</th>"
-               "<th>t_rel %</th><th>r_rel deg/100m</th><th>ATE m</th><th>segments</th><th>checkpoint</th></tr>")  # fmt: skip
+               f"{SCALE_HEADERS}<th>r_rel deg/100m</th><th>ATE m</th><th>segments</th><th>checkpoint</th></tr>")  # fmt: skip
     for r in rows:
         cls = " class='best'" if best and r["epoch"] == best[0] else ""
         kept = "kept" if r["epoch"] in on_disk else "pruned"
         out.append(
             f"<tr{cls}><td>{r['epoch']}</td><td>{e(r['sequence'])}</td><td>{_cell(r['t_rel'])}</td>"
+            f"<td>{_cell(r.get('t_rel_scale_aligned'))}</td><td>{_cell(r.get('scale_fit'))}</td>"
             f"<td>{_cell(r['r_rel'])}</td><td>{_cell(r['ate'])}</td><td>{r['segments']}</td><td>{kept}</td></tr>"
         )
     out.append("</table>")

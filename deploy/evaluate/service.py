@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from core.evaldb import EvalDB
+from core.text import t_rel_words
 from trainer import checkpoint as ckpt
 
 # Before a checkpoint whose state.pt does not match its meta.json is recorded as failed, it is
@@ -131,7 +132,9 @@ def score_once(
         else:
             report.scored.append(epoch)
             line = ", ".join(
-                f"{s.sequence} t_rel {s.result.t_rel:.2f} %" for s in detail if s.result is not None
+                f"{s.sequence} {t_rel_words(r.t_rel, r.t_rel_scale_aligned, r.scale_fit)}"
+                for s in detail
+                if (r := s.result) is not None
             )
             log(f"evaluate serve: {run} epoch {epoch}: {line or 'no sequence with ground truth'}")
     report.best = db.best_epoch(run)
@@ -174,10 +177,15 @@ def validate_checkpoint(
     scored = [s.result for s in scores if s.result is not None and s.result.segments]
     if not scored:
         return {}
-    return {
+    out = {
         "val_t_rel": sum(r.t_rel for r in scored) / len(scored),
         "val_r_rel": sum(r.r_rel for r in scored) / len(scored),
+        "val_t_rel_scale_aligned": sum(r.t_rel_scale_aligned for r in scored) / len(scored),
     }
+    fits = [r.scale_fit for r in scored if r.scale_fit == r.scale_fit]  # NaN: it stood still
+    if fits:
+        out["val_scale_fit"] = sum(fits) / len(fits)
+    return out
 
 
 def serve(
