@@ -3,8 +3,9 @@
 For sequences too short for the KITTI segment metric (no 100 m segment, so no t_rel): each
 trajectory's :class:`core.metrics.PairErrors` (translation error m, rotation error deg, scale
 ratio ``|t_est| / |t_gt|``) in one table, with the baselines beside the model so a number
-means something. Up to ``max_rows`` pairs are listed one per row; a summary (median, mean,
-max over the pairs with an estimate) always follows.
+means something. Up to ``max_rows`` pairs are listed, a line per trajectory under each pair; a
+summary (median, mean, max over the pairs with an estimate) always follows. ``scale est/gt``
+is the ratio of step lengths: 1 the right scale, 0.5 steps half as long as the true ones.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 from core import text
 from core.metrics import PairErrors
 
-MAX_ROWS = 30
+MAX_ROWS = 20
 """Sequences with at most this many pairs are listed pair by pair."""
 
 STATS = ("median", "mean", "max")
@@ -59,15 +60,13 @@ def pair_table(errors: dict[str, PairErrors], max_rows: int = MAX_ROWS) -> str:
     first = next(iter(errors.values()))
     parts = []
     if len(first) <= max_rows:
-        head = ["pair", "gt step m"]
-        for name in errors:
-            head += [f"{name} t err m", f"{name} r err deg", f"{name} scale est/gt"]
-        rows = [head]
+        # One line per trajectory under each pair (not one column group per trajectory): the
+        # table stays as narrow as the summary, whose columns it shares.
+        rows = [["pair", "gt step m", "trajectory", "t err m", "r err deg", "scale est/gt"]]
         for i in range(len(first)):
-            row = [f"{i}-{i + 1}", _cell(first.step[i], 3)]
-            for e in errors.values():
-                row += [_cell(e.t_err[i], 3), _cell(e.r_err[i], 3), _cell(e.scale_ratio[i], 3)]
-            rows.append(row)
+            for k, (name, e) in enumerate(errors.items()):
+                lead = [f"{i}-{i + 1}", _cell(first.step[i], 3)] if k == 0 else ["", ""]
+                rows.append(lead + [name] + [_cell(getattr(e, f)[i], 3) for f, _ in _FIELDS])
         parts.append(text.table(rows))
     rows = [["trajectory", "over pairs", "t err m", "r err deg", "scale est/gt"]]
     for name, e in errors.items():

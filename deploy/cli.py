@@ -19,6 +19,8 @@ examples:
   deploy export runs/gru/epoch_0089 --format torchscript --out models/gru-ts
   deploy infer models/gru-onnx drive.mcap --out vo/ --mcap-out      # open vo/drive.mcap in Foxglove
   deploy infer models/gru-onnx kitti/sequences/05 --out vo/          # vo/05.txt, vo/05.tum + metrics
+  deploy infer models/gru-onnx kitti/sequences/00 --camera image_0 --out vo/   # grayscale frames
+  deploy infer models/gru-onnx kitti/sequences/00/image_0 --out vo/            # the same
   deploy infer models/gru-ts shards/ --sequence 05 --out vo/ --state carry
   deploy infer runs/gru/epoch_0089 drive.mcap --out vo/               # a checkpoint runs eagerly
 
@@ -66,7 +68,12 @@ def _add_infer(sub) -> None:
         "(reset every training-clip length by default), compose the trajectory and write it as "
         "KITTI and TUM files, optionally as an MCAP for Foxglove (--mcap-out: camera topic, "
         "/vo/pose, /tf, /vo/path). Undecodable frames are reported and skipped. When the "
-        "source has ground truth, the KITTI metrics are printed.",
+        "source has ground truth, the KITTI metrics are printed: t_rel at metric scale, after "
+        "scale alignment, and the fitted scale (a monocular model's scale is a learned prior); "
+        "for a sequence too short for KITTI's 100 m segments, a per-pair table instead "
+        "(translation error m, rotation error deg, scale ratio |t_est|/|t_gt|) beside zero "
+        "motion and a constant step of the true mean length. Grayscale KITTI frames (image_0, "
+        "image_1) are fed as RGB with the channel repeated.",
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -74,6 +81,12 @@ def _add_infer(sub) -> None:
     p.add_argument("source", help="KITTI sequence folder, *.mcap log, or clip store (path or URI)")
     p.add_argument("--out", type=Path, required=True, help="folder for the outputs")
     p.add_argument("--sequence", help="store or KITTI root: the sequence to run on")
+    p.add_argument(
+        "--camera",
+        help="KITTI: the camera folder (default image_2, or the only one the sequence has); "
+        "image_0 / image_1 are grayscale: each frame's channel is repeated into R, G and B, as "
+        "the model takes RGB",
+    )
     p.add_argument("--camera-topic", help="MCAP: the image topic (default: the only one)")
     p.add_argument("--pose-topic", help="MCAP: ground-truth pose topic (default: the only one)")
     p.add_argument(
@@ -96,6 +109,8 @@ def _add_infer(sub) -> None:
 
 
 def _run_infer(args) -> int:
+    from core.pair_table import pair_table
+    from core.text import number, t_rel_words
     from deploy.infer import infer
 
     if args.state == "carry" and args.reset_every:
@@ -109,6 +124,7 @@ def _run_infer(args) -> int:
         args.source,
         args.out,
         sequence=args.sequence,
+        camera=args.camera,
         camera_topic=args.camera_topic,
         pose_topic=args.pose_topic,
         reset_every=reset,
@@ -127,11 +143,17 @@ def _run_infer(args) -> int:
         m = r.metrics
         if m.segments:
             print(
-                f"{r.sequence}: t_rel {m.t_rel:.2f} %  r_rel {m.r_rel:.2f} deg/100m  "
-                f"ATE {m.ate:.2f} m  ({m.segments} segments, KITTI metric, no alignment)"
+                f"{r.sequence}: {t_rel_words(m.t_rel, m.t_rel_scale_aligned, m.scale_fit)}  "
+                f"r_rel {m.r_rel:.2f} deg/100m  ATE {m.ate:.2f} m  ({m.segments} segments, "
+                "KITTI metric; t_rel at metric scale)"
             )
         else:
-            print(f"{r.sequence}: ATE {m.ate:.2f} m (too short for KITTI's 100-800 m segments)")
+            print(
+                f"{r.sequence}: ATE {m.ate:.2f} m (scale-aligned {number(m.ate_scale_aligned, 2)}"
+                f" m, scale fit x{number(m.scale_fit)}); too short for KITTI's 100-800 m "
+                "segments, so per frame pair:"
+            )
+            print(pair_table(r.pairs))
     for kind, path in r.outputs.items():
         print(f"  {kind:8s} {path}")
     return 0

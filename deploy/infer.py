@@ -23,7 +23,15 @@ Outputs in ``out_dir`` (named after the sequence, e.g. ``05``)::
                       when some frames were skipped: the convention `evaluate poses` reads)
     NAME.tum          TUM file: seconds (the frame stamps), tx ty tz qx qy qz qw
     NAME.mcap         with --mcap-out: camera topic + /vo/pose, /tf, /vo/path (deploy.mcap_out)
-    summary.json      frames, skipped (with reasons), model, frames/s, KITTI metrics if GT
+    summary.json      frames, skipped (with reasons), model, frames/s; with ground truth: the
+                      KITTI metrics (t_rel at metric scale, t_rel after scale alignment and the
+                      fitted scale: ``core.metrics``) and ``pair_errors``, the per-pair table of
+                      the model beside zero motion and constant step (``core.pair_table``; its
+                      rows pair by pair for short sequences)
+
+A sequence too short for any 100 m segment has no t_rel: the per-pair table (translation error
+m, rotation error deg, scale ratio |t_est| / |t_gt|) is what says how the model did; the CLI
+prints it then.
 """
 
 from __future__ import annotations
@@ -41,6 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from core import geometry, metrics
+from core.pair_table import pair_summary
 from core.store.clips import resize_frame
 from core.trajectory_io import write_kitti_poses, write_tum
 from deploy.runtime import open_model
@@ -57,6 +66,8 @@ class InferResult:
     seconds: float
     metrics: metrics.KittiResult | None = None
     notes: list[str] = field(default_factory=list)
+    pairs: dict[str, metrics.PairErrors] | None = None
+    """With ground truth: the per-pair errors of ``model``, ``zero motion``, ``constant step``."""
 
     @property
     def fps(self) -> float:
@@ -112,6 +123,7 @@ def infer(
     out_dir: str | Path,
     *,
     sequence: str | None = None,
+    camera: str | None = None,
     camera_topic: str | None = None,
     pose_topic: str | None = None,
     reset_every: int | None = None,
@@ -126,7 +138,9 @@ def infer(
 
     opened = open_model(model, threads=threads)
     runner = opened.runner
-    src = open_source(source, sequence=sequence, camera_topic=camera_topic, pose_topic=pose_topic)
+    src = open_source(
+        source, sequence=sequence, camera_topic=camera_topic, pose_topic=pose_topic, camera=camera
+    )
     every = opened.reset_every if reset_every is None else int(reset_every)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -194,6 +208,7 @@ def infer(
     result = InferResult(name, n, int(have.sum()), skipped, outputs, seconds, notes=src.notes)
     if src.has_gt and have.sum() >= 2:
         result.metrics = metrics.kitti_metrics(src.gt, est, "none")
+        result.pairs = pair_errors_with_baselines(src.gt, est)
     summary = {
         "sequence": name,
         "source": str(source),
@@ -210,12 +225,24 @@ def infer(
         "outputs": outputs,
         "notes": src.notes,
         "metrics": result.metrics.as_dict() if result.metrics else None,
+        "pair_errors": pair_summary(result.pairs) if result.pairs else None,
     }
     path = out / "summary.json"
     with _atomic(path) as tmp:  # last: its presence says the run finished
         tmp.write_text(json.dumps(summary, indent=1, default=float) + "\n")
     result.outputs["summary"] = str(path)
     return result
+
+
+def pair_errors_with_baselines(gt: np.ndarray, est: np.ndarray) -> dict[str, metrics.PairErrors]:
+    """The per-pair errors of the estimate (``model``) and of the baselines that need no
+    training data (``deploy.evaluate.baselines.pair_baselines``), in the table's order."""
+    from deploy.evaluate.baselines import pair_baselines
+
+    out = {"model": metrics.pair_errors(gt, est)}
+    for name, traj in pair_baselines(gt).items():
+        out[name] = metrics.pair_errors(gt, traj)
+    return out
 
 
 @contextmanager

@@ -5,6 +5,11 @@ few bytes per frame) and then streams its frames in order, decoding one at a tim
 stays flat for any log length. A frame whose image cannot be read or decoded comes out with
 ``rgb=None`` and ``error`` naming file / topic and log time; the caller reports and skips it.
 
+KITTI cameras: ``image_2`` (colour) by default, or the only camera folder a sequence has, or
+``camera``; the path may also be the camera folder itself (``sequences/00/image_0``). Frames of
+KITTI's grayscale cameras (``image_0`` / ``image_1``, 8-bit single channel) are decoded with the
+channel repeated into R, G and B, as the model takes RGB; the source's ``notes`` say so.
+
 Ground truth (``gt``: camera-to-world 4x4, KITTI camera axes, metres) comes from the KITTI
 ``poses/NN.txt`` two levels above the sequence folder, the MCAP's pose topic (interpolated to
 each frame stamp, as ``ingest mcap`` does) or the store's pose column; NaN where unknown.
@@ -68,33 +73,48 @@ def open_source(
     sequence: str | None = None,
     camera_topic: str | None = None,
     pose_topic: str | None = None,
-    camera: str = "image_2",
+    camera: str | None = None,
 ) -> Source:
     """Open ``path`` by what it is: ``*.mcap`` -> MCAP log; a directory with ``manifest.json`` ->
     store (``sequence`` names the sequence, required when it holds several); a directory with
-    ``image_2/`` (or ``camera``) -> KITTI sequence folder; a KITTI root -> its ``sequence``."""
+    a camera folder (``camera``, default image_2 or the only one there) -> KITTI sequence
+    folder; a KITTI camera folder itself (``.../sequences/NN/image_0``); a KITTI root -> its
+    ``sequence``."""
     p = Path(path)
     if p.suffix == ".mcap":
         return _mcap(p, camera_topic, pose_topic)
     if "://" in str(path) or (p / "manifest.json").is_file():
         return _store(str(path), sequence)
-    if (p / camera).is_dir():
-        return _kitti(p.parent.parent, p.name, camera)
+    if p.name.startswith("image_") and (p.parent / "times.txt").is_file():
+        if camera not in (None, p.name):
+            raise SourceError(f"{p}: the {p.name} camera folder, but --camera {camera} was given")
+        return _kitti(p.parent.parent.parent, p.parent.name, p.name)
+    if (p / (cam := camera or _kitti_camera(p))).is_dir():
+        return _kitti(p.parent.parent, p.name, cam)
     if (p / "sequences").is_dir():
         if not sequence:
             raise SourceError(f"{p}: a KITTI root; name the sequence with --sequence NN")
-        return _kitti(p, sequence, camera)
+        return _kitti(p, sequence, camera or _kitti_camera(p / "sequences" / sequence))
     if not p.exists():
         raise SourceError(f"{p}: no such file or directory")
     raise SourceError(
         f"{p}: not an MCAP log (*.mcap), a clip store (manifest.json) or a KITTI sequence folder "
-        f"({camera}/*.png)"
+        f"({cam}/*.png)"
     )
+
+
+def _kitti_camera(seq: Path) -> str:
+    """The camera of a KITTI sequence folder when none is named: image_2 (left colour) if it is
+    there, else the only camera folder it has (a ``data_odometry_gray`` download: image_0)."""
+    from ingest.kitti import CAMERAS
+
+    found = [c for c in CAMERAS if (seq / c).is_dir()]
+    return "image_2" if "image_2" in found or len(found) != 1 else found[0]
 
 
 def _kitti(root: Path, name: str, camera: str) -> Source:
     from ingest.errors import IngestError
-    from ingest.kitti import open_sequence, read_frame
+    from ingest.kitti import is_grayscale_png, open_sequence, read_frame
 
     try:
         seq = open_sequence(root, name, camera)
@@ -102,6 +122,17 @@ def _kitti(root: Path, name: str, camera: str) -> Source:
         raise SourceError(str(exc)) from None
     gt = seq.poses if seq.poses is not None else np.full((len(seq), 4, 4), np.nan)
     stamps = np.round(seq.times_s * 1e9).astype(np.int64)
+    notes = []
+    try:
+        with open(seq.image_paths[0], "rb") as f:
+            gray = is_grayscale_png(f.read(64))
+    except OSError:
+        gray = False  # the frame loop reports an unreadable frame, naming it
+    if gray:
+        notes.append(
+            f"{camera}: grayscale frames; each is repeated into R, G and B (the model takes RGB "
+            "input: a model trained on colour sees gray frames it was not trained on)"
+        )
 
     def frames() -> Iterator[Frame]:
         for i, path in enumerate(seq.image_paths):
@@ -112,7 +143,9 @@ def _kitti(root: Path, name: str, camera: str) -> Source:
                 continue
             yield Frame(i, i, int(stamps[i]), rgb)
 
-    return Source("kitti", str(root / "sequences" / name), name, len(seq), gt, _frames=frames)
+    return Source(
+        "kitti", str(root / "sequences" / name), name, len(seq), gt, notes=notes, _frames=frames
+    )
 
 
 def _mcap(path: Path, camera_topic: str | None, pose_topic: str | None) -> Source:

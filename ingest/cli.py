@@ -49,7 +49,12 @@ def _add_kitti(sub) -> None:
     p.add_argument("--sequences", nargs="+", help="sequence names (default: all), e.g. 00 01")
     p.add_argument("--resize", help="store frames at WIDTHxHEIGHT, e.g. 640x192")
     p.add_argument("--encoding", choices=["png", "jpeg", "raw"], default="png")
-    p.add_argument("--camera", default="image_2", help="camera folder (default image_2)")
+    p.add_argument(
+        "--camera",
+        default="image_2",
+        help="camera folder (default image_2; image_0 / image_1 are KITTI's grayscale cameras: "
+        "their frames are stored as RGB, the channel repeated, with the P0 / P1 calibration)",
+    )
     _add_engine_options(p)
     p.set_defaults(run=_run_kitti)
 

@@ -2,6 +2,8 @@
 
 PNG frames kept at their size are stored byte for byte (after a decode that proves they are
 readable); ``--resize`` or another ``--encoding`` decodes, resizes (area filter) and re-encodes.
+Grayscale frames (``--camera image_0``) are stored as RGB, the channel repeated (the store and
+the network take RGB); ``source_channels`` in the sequence's meta says they were gray.
 """
 
 from __future__ import annotations
@@ -18,7 +20,13 @@ from core.store.codec import encode_image
 from core.store.writer import DEFAULT_FRAMES_PER_SHARD, empty_rows
 from ingest.engine import IngestReport, SequencePlan, run_ingest
 from ingest.errors import IngestError
-from ingest.kitti import KittiSequence, list_sequences, open_sequence, read_frame
+from ingest.kitti import (
+    KittiSequence,
+    is_grayscale_png,
+    list_sequences,
+    open_sequence,
+    read_frame,
+)
 
 __all__ = ["IngestReport", "KittiSource", "ingest_kitti", "parse_size"]
 
@@ -73,7 +81,7 @@ class KittiSource:
         return plans
 
     def _plan(self, seq: KittiSequence) -> SequencePlan:
-        _, first = read_frame(seq.image_paths[0], rgb=False)
+        data, first = read_frame(seq.image_paths[0], rgb=False)
         height, width = first.shape[:2]
         out_w, out_h = self.resize or (width, height)
         fx, fy, cx, cy = scale_intrinsics(*seq.intrinsics(), out_w / width, out_h / height)
@@ -86,7 +94,11 @@ class KittiSource:
             fy=fy,
             cx=cx,
             cy=cy,
-            extra={"format": "kitti-odometry", "source_size": [width, height]},
+            extra={
+                "format": "kitti-odometry",
+                "source_size": [width, height],
+                "source_channels": 1 if is_grayscale_png(data) else 3,
+            },  # fmt: skip
         )
         return SequencePlan(
             name=seq.name,
@@ -124,7 +136,11 @@ class KittiSource:
             if width is None:
                 height, width = img.shape[:2]
             blob = data
-            if not passthrough:
+            if passthrough and is_grayscale_png(data):
+                # The store holds RGB frames (docs/store-format.md): a grayscale camera's PNG
+                # (image_0 / image_1) is stored with its channel repeated, not as it came.
+                blob = encode_image(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), "png")
+            elif not passthrough:
                 if self.resize is not None:
                     img = cv2.resize(img, self.resize, interpolation=cv2.INTER_AREA)
                 blob = encode_image(img, self.encoding)

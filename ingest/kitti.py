@@ -3,12 +3,17 @@
 Layout (as distributed by cvlibs.net, ``data_odometry_color`` + ``data_odometry_poses``)::
 
     ROOT/sequences/NN/image_2/000000.png ...   left colour camera, one PNG per frame
+    ROOT/sequences/NN/image_0/000000.png ...   left grayscale camera (data_odometry_gray:
+                                               1241x376, 8-bit single channel), row "P0:"
     ROOT/sequences/NN/times.txt                one timestamp per frame, seconds from sequence start
     ROOT/sequences/NN/calib.txt                "P0: 12 numbers" ... "P3:", "Tr:" (3x4, row-major)
     ROOT/poses/NN.txt                          KITTI pose file (sequences 00-10 only)
 
 Poses are camera-to-world 3x4 matrices (KITTI convention: x right, y down, z forward, metres).
 Sequences 11-21 ship without poses; they are read with ``poses = None``.
+
+Frames are always decoded to 3 channels: a grayscale frame (``image_0`` / ``image_1``) has its
+one channel repeated into R, G and B, since the network takes RGB input.
 """
 
 from __future__ import annotations
@@ -123,9 +128,20 @@ def open_sequence(root: str | Path, name: str, camera: str = "image_2") -> Kitti
     return KittiSequence(name, image_paths, times, poses, calib[key], camera)
 
 
+PNG_GRAY_TYPES = (0, 4)
+"""PNG colour types of a grayscale image (without / with alpha), from the IHDR chunk."""
+
+
+def is_grayscale_png(data: bytes) -> bool:
+    """Whether PNG bytes hold a single-channel (gray) image: the colour type byte of the IHDR
+    chunk, which PNG requires first (signature 8 bytes, length 4, "IHDR" 4, size 8, depth 1)."""
+    return len(data) > 25 and data[12:16] == b"IHDR" and data[25] in PNG_GRAY_TYPES
+
+
 def read_frame(path: Path, rgb: bool = True) -> tuple[bytes, np.ndarray]:
     """(the file's bytes, the decoded (H, W, 3) uint8 image) of one frame: RGB, or
-    OpenCV's BGR with ``rgb=False`` (enough to prove the file decodes)."""
+    OpenCV's BGR with ``rgb=False`` (enough to prove the file decodes). A grayscale PNG comes
+    out with its channel repeated three times (OpenCV's ``IMREAD_COLOR``)."""
     try:
         data = path.read_bytes()
     except OSError as exc:

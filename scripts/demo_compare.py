@@ -7,7 +7,9 @@ training or validation list); EST.txt is what `deploy infer` wrote for the log. 
 predicts no motion, constant velocity repeats the mean step of the training sequences, classical
 VO is two-frame geometry (KLT + essential matrix, ground-truth scale per pair) on the same frames
 (deploy.evaluate.baselines). Every trajectory starts at the first ground-truth pose and is scored
-without alignment (KITTI metric).
+without alignment (KITTI metric); t_rel after scale alignment and the fitted scale (gt / est)
+are printed beside it, so an error of scale shows apart from one of shape. The gate stays on the
+metric-scale numbers: deployed, nothing rescales the model's output.
 
 The gate (exit 0, else 1): the model's t_rel at most half of constant velocity's, and its r_rel
 below both zero motion's and constant velocity's. Classical VO is printed to show where a learned
@@ -24,6 +26,7 @@ import numpy as np
 
 from core import metrics
 from core.store import ClipStore
+from core.text import number
 from core.trajectory_io import read_kitti_poses_indexed
 from deploy.evaluate.baselines import baseline_trajectory
 
@@ -51,9 +54,19 @@ def main(argv: list[str] | None = None) -> int:
     scores = {k: metrics.kitti_metrics(gt, v) for k, v in trajs.items()}
     n = len(gt)
     print(f"\nheld-out log {a.sequence} ({n} frames, never trained or validated on):")
-    print(f"  {'':28s} {'t_rel %':>9s} {'r_rel deg/100m':>15s} {'ATE m':>8s}")
+    print(
+        f"  {'':28s} {'t_rel %':>9s} {'t_rel % (scale-aligned)':>24s} {'scale fit':>10s} "
+        f"{'r_rel deg/100m':>15s} {'ATE m':>8s}"
+    )
     for k, r in scores.items():
-        print(f"  {k:28s} {r.t_rel:9.2f} {r.r_rel:15.2f} {r.ate:8.2f}")
+        print(
+            f"  {k:28s} {r.t_rel:9.2f} {r.t_rel_scale_aligned:24.2f} {number(r.scale_fit):>10s} "
+            f"{r.r_rel:15.2f} {r.ate:8.2f}"
+        )
+    print(
+        "  (t_rel at metric scale, as gated; scale-aligned after the least-squares scale fit "
+        "gt / est: a monocular model's scale is a learned prior)"
+    )
     model = scores["PoseConvGRU (deploy infer)"]
     zero, cv = scores["zero motion"], scores["constant velocity"]
     checks = {
@@ -78,7 +91,13 @@ def main(argv: list[str] | None = None) -> int:
                     "sequence": a.sequence,
                     "frames": n,
                     "scores": {
-                        k: {"t_rel": r.t_rel, "r_rel": r.r_rel, "ate": r.ate}
+                        k: {
+                            "t_rel": r.t_rel,
+                            "r_rel": r.r_rel,
+                            "ate": r.ate,
+                            "t_rel_scale_aligned": r.t_rel_scale_aligned,
+                            "scale_fit": r.scale_fit,
+                        }
                         for k, r in scores.items()
                     },  # fmt: skip
                     "checks": checks,

@@ -58,6 +58,57 @@ def make_kitti(
     return root
 
 
+KITTI_00_CALIB = {  # sequence 00's calib.txt rows as KITTI ships them (1241x376 frames)
+    "P0": [718.856, 0, 607.1928, 0, 0, 718.856, 185.2157, 0, 0, 0, 1, 0],
+    "P1": [718.856, 0, 607.1928, -386.1448, 0, 718.856, 185.2157, 0, 0, 0, 1, 0],
+    "P2": [718.856, 0, 607.1928, 45.38225, 0, 718.856, 185.2157, -0.1130887, 0, 0, 1, 0.003779761],
+    "P3": [718.856, 0, 607.1928, -337.2877, 0, 718.856, 185.2157, 2.369057, 0, 0, 1, 0.004915215],
+}
+
+
+def kitti_poses_or_synthetic(n: int, seed: int = 0) -> np.ndarray:
+    """The first ``n`` poses of real KITTI 00 from ../shared/data (car motion at 10 Hz), or a
+    synthetic car-like drive when that folder is missing."""
+    from core.trajectory_io import read_kitti_poses
+
+    path = SHARED_DATA / "kitti_poses" / "00.txt"
+    if path.is_file():
+        with open(path, encoding="utf-8") as f:
+            rows = [next(f) for _ in range(n)]
+        import io
+
+        return read_kitti_poses(io.StringIO("".join(rows)))
+    return make_poses(n, seed=seed)
+
+
+def make_kitti_gray(
+    root: Path, name: str = "00", n: int = 5, width: int = 1241, height: int = 376,
+    camera: str = "image_0", poses: np.ndarray | None = None,
+) -> tuple[Path, list[np.ndarray]]:  # fmt: skip
+    """A KITTI folder as ``data_odometry_gray`` lays it out: 8-bit single-channel PNGs in
+    ``sequences/NAME/image_0`` (written with cv2), KITTI 00's calib.txt (P0 ... P3, Tr),
+    times.txt, ``poses/NAME.txt``. Returns (the sequence folder, the (H, W) gray frames)."""
+    import cv2
+
+    seq = Path(root) / "sequences" / name
+    (seq / camera).mkdir(parents=True, exist_ok=True)
+    frames = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in make_moving_images(n, width, height)]
+    for i, f in enumerate(frames):
+        assert cv2.imwrite(str(seq / camera / f"{i:06d}.png"), f)
+    lines = [f"{k}: " + " ".join(f"{v:.12e}" for v in row) for k, row in KITTI_00_CALIB.items()]
+    lines.append("Tr: " + " ".join(f"{v:.12e}" for v in np.eye(4)[:3].reshape(12)))
+    (seq / "calib.txt").write_text("\n".join(lines) + "\n")
+    np.savetxt(seq / "times.txt", np.arange(n) * 0.103, fmt="%.6e")
+    (Path(root) / "poses").mkdir(parents=True, exist_ok=True)
+    from core.trajectory_io import write_kitti_poses
+
+    write_kitti_poses(
+        Path(root) / "poses" / f"{name}.txt",
+        kitti_poses_or_synthetic(n) if poses is None else poses,
+    )
+    return seq, frames
+
+
 def make_store(
     root: Path,
     sequences: dict[str, int] | None = None,

@@ -186,6 +186,63 @@ def test_infer_kitti_folder_skips_an_undecodable_frame(tmp_path, exported, capsy
     assert cv2.imdecode(np.frombuffer(img.data, np.uint8), cv2.IMREAD_COLOR).shape == (H, W, 3)
 
 
+def test_infer_on_kitti_grayscale_frames_with_the_per_pair_table(tmp_path, exported, capsys):
+    """data_odometry_gray's layout (image_0, 1241x376 8-bit PNGs, P0): the frames run as RGB
+    with the channel repeated, exactly as their 3-channel copies in image_2 do."""
+    import shutil
+
+    from factories import make_kitti_gray
+
+    from core import metrics
+
+    _, _, packages = exported
+    model = str(packages["onnx"])
+    seq, gray = make_kitti_gray(tmp_path / "gray", n=4)  # KITTI's full size: 3 frame pairs
+    assert gray[0].shape == (376, 1241) and cv2.imread(str(seq / "image_0" / "000000.png"), cv2.IMREAD_UNCHANGED).ndim == 2  # fmt: skip
+    colour = tmp_path / "colour"
+    shutil.copytree(tmp_path / "gray", colour)
+    shutil.rmtree(colour / "sequences" / "00" / "image_0")
+    (colour / "sequences" / "00" / "image_2").mkdir()
+    for i, g in enumerate(gray):
+        cv2.imwrite(str(colour / "sequences" / "00" / "image_2" / f"{i:06d}.png"), cv2.merge([g, g, g]))  # fmt: skip
+    assert main(["infer", model, str(colour / "sequences" / "00"), "--out", str(tmp_path / "ref"), "-q"]) == 0  # fmt: skip
+    ref = read_kitti_poses(tmp_path / "ref" / "00.txt")
+    capsys.readouterr()
+    for i, args in enumerate(
+        ([str(seq), "--camera", "image_0"], [str(seq / "image_0")], [str(seq)])
+    ):
+        out = tmp_path / f"vo{i}"
+        assert main(["infer", model, *args, "--out", str(out), "-q"]) == 0
+        np.testing.assert_allclose(read_kitti_poses(out / "00.txt"), ref, atol=1e-9)
+    text = capsys.readouterr().out
+    assert "note: image_0: grayscale frames; each is repeated into R, G and B" in text
+    assert "too short for KITTI's 100-800 m segments, so per frame pair:" in text
+    import re
+
+    assert re.search(r"^pair +gt step m +trajectory +t err m +r err deg +scale est/gt", text, re.M)
+    assert re.search(r"^2-3 +[0-9.]+ +model ", text, re.M)
+    assert re.search(r"^ +constant step +[0-9.]+", text, re.M)
+    assert re.search(r"^zero motion +median ", text, re.M)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["metrics"]["segments"] == 0 and "scale_fit" in summary["metrics"]
+    gt = read_kitti_poses(tmp_path / "gray" / "poses" / "00.txt")
+    want = metrics.pair_errors(gt, ref)
+    pairs = summary["pair_errors"]["pairs"]
+    assert [p["pair"] for p in pairs] == [[0, 1], [1, 2], [2, 3]]
+    np.testing.assert_allclose([p["model"]["t_m"] for p in pairs], want.t_err, rtol=1e-6)
+    np.testing.assert_allclose([p["model"]["scale_ratio"] for p in pairs], want.scale_ratio, rtol=1e-6)  # fmt: skip
+    assert all(p["zero motion"]["scale_ratio"] == 0 for p in pairs)
+    model_median = summary["pair_errors"]["trajectories"]["model"]["median"]
+    assert model_median["r_deg"] == pytest.approx(float(np.median(want.r_err)), rel=1e-6)
+    # a camera folder with another --camera, and a calib.txt without the P0 row: named
+    assert main(["infer", model, str(seq / "image_0"), "--camera", "image_2", "--out", str(out)]) == 1  # fmt: skip
+    assert "the image_0 camera folder, but --camera image_2 was given" in capsys.readouterr().err
+    calib = seq / "calib.txt"
+    calib.write_text("".join(ln + "\n" for ln in calib.read_text().splitlines() if not ln.startswith("P0")))  # fmt: skip
+    assert main(["infer", model, str(seq), "--out", str(out), "-q"]) == 1
+    assert f"{calib}: no 'P0:' row for camera image_0" in capsys.readouterr().err
+
+
 def _mcap_log(path, n, bad=()):
     """A foxglove MCAP: JPEG frames on /camera/image (``bad`` ones truncated), poses on
     /camera/pose driving 1 m per frame (so 120 frames give KITTI's 100 m segments)."""

@@ -163,3 +163,29 @@ def test_a_uri_out_is_refused_not_written_as_a_local_folder(tmp_path, capsys, mo
     assert not (tmp_path / "s3:").exists()
     with pytest.raises(StoreError, match="local folders only"):
         StoreWriter("s3://bucket/store")
+
+
+def test_a_grayscale_camera_ingests_as_rgb(tmp_path):
+    """KITTI's image_0: 8-bit single-channel PNGs and the P0 row; stored as RGB frames."""
+    import cv2
+    from factories import KITTI_00_CALIB, make_kitti_gray
+
+    from ingest.kitti import is_grayscale_png
+
+    seq, gray = make_kitti_gray(tmp_path / "kitti", n=3, width=124, height=38)
+    assert is_grayscale_png((seq / "image_0" / "000000.png").read_bytes())
+    assert main(["kitti", str(tmp_path / "kitti"), "--out", str(tmp_path / "store"),
+                 "--camera", "image_0", "--workers", "1", "--quiet"]) == 0  # fmt: skip
+    store = ClipStore.open(tmp_path / "store", verify=True)
+    for k, g in enumerate(gray):
+        img = store.image("00", k)
+        assert img.shape == (38, 124, 3)
+        np.testing.assert_array_equal(img, np.repeat(g[..., None], 3, axis=2))
+        blob = bytes(store.record("00", k).image)
+        assert not is_grayscale_png(blob)  # stored as RGB, not the gray file byte for byte
+        assert cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_UNCHANGED).ndim == 3
+    meta = store.meta("00")
+    P0 = KITTI_00_CALIB["P0"]
+    assert (meta.fx, meta.cx, meta.cy) == (P0[0], P0[2], P0[6])  # the P0 row (P2 differs)
+    assert meta.camera == "image_0" and meta.extra["source_channels"] == 1
+    assert len(store.poses("00")) == 3

@@ -223,11 +223,13 @@ def test_pair_table_and_baselines():
     assert (errors["zero motion"].scale_ratio == 0).all()
     text = pair_table(errors)
     lines = text.splitlines()
-    assert lines[0].split()[:4] == ["pair", "gt", "step", "m"]
-    assert "model scale est/gt" in lines[0] and "constant step t err m" in lines[0]
-    assert lines[2].startswith("0-1") and "2.000" in lines[2]  # the model's ratio
+    assert lines[0].split() == ["pair", "gt", "step", "m", "trajectory", "t", "err", "m", "r",
+                                "err", "deg", "scale", "est/gt"]  # fmt: skip
+    assert lines[2].split() == ["0-1", "1.500", "model", "1.500", "0.000", "2.000"]
+    assert lines[3].split() == ["zero", "motion", "1.500", "0.000", "0.000"]
+    assert lines[4].split()[:2] == ["constant", "step"]
     assert any(ln.startswith("zero motion") and " max " in ln for ln in lines)
-    assert len(lines) == 2 + 4 + 1 + 2 + 9  # 4 pair rows, a gap, the summary
+    assert len(lines) == 2 + 4 * 3 + 1 + 2 + 9  # 4 pairs x 3 lines, a gap, the summary
     assert "0-1" not in pair_table(errors, max_rows=3)  # long: the summary only
     s = pair_summary(errors)
     assert s["trajectories"]["model"]["median"]["scale_ratio"] == pytest.approx(2.0)
