@@ -186,6 +186,11 @@ def test_a_grayscale_camera_ingests_as_rgb(tmp_path):
         assert cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_UNCHANGED).ndim == 3
     meta = store.meta("00")
     P0 = KITTI_00_CALIB["P0"]
-    assert (meta.fx, meta.cx, meta.cy) == (P0[0], P0[2], P0[6])  # the P0 row (P2 differs)
+    assert (meta.fx, meta.cx, meta.cy) == (P0[0], P0[2], P0[6])
     assert meta.camera == "image_0" and meta.extra["source_channels"] == 1
     assert len(store.poses("00")) == 3
+    # KITTI's rectified cameras share fx, cx, cy: that the P0 row is the one read shows here
+    calib = seq / "calib.txt"
+    calib.write_text("".join(x + "\n" for x in calib.read_text().splitlines() if x[:2] != "P0"))
+    with pytest.raises(IngestError, match="no 'P0:' row for camera image_0"):
+        ingest_kitti(tmp_path / "kitti", tmp_path / "s2", camera="image_0", progress=False)
