@@ -34,6 +34,8 @@ def test_scores_each_checkpoint_once_and_marks_the_best(tmp_path):
     best = db.best_epoch("run")
     assert best[0] == min(rows, key=lambda r: r["t_rel"])["epoch"]
     assert any("best epoch" in s for s in said)
+    assert any(" v t_rel " in s and "% (scale-aligned " in s and "scale fit x" in s for s in said)
+    assert all(r["t_rel_scale_aligned"] > 0 and r["scale_fit"] is not None for r in rows)
     assert (rundir / "eval" / "epoch_0002" / "v.txt").is_file()
 
 

@@ -25,10 +25,17 @@ def test_kitti_folders_table_and_json(tmp_path, capsys):
     assert main(["poses", "--gt", str(tmp_path / "gt"), "--est", str(tmp_path / "est")]) == 0
     out = capsys.readouterr().out
     assert "t_rel %" in out and "05" in out
+    # at metric scale half-length steps are ~50 %; the scale view says it is all scale
+    head, _, row = out.splitlines()[:3]
+    assert head.split()[-5:] == ["t_rel", "%", "(scale-aligned)", "scale", "fit"]
+    cells = row.split()
+    t_rel, aligned, fit = float(cells[2]), float(cells[-2]), float(cells[-1])
+    assert t_rel > 40 and aligned < 1e-3 and fit == pytest.approx(2.0)
     assert main(["poses", "--gt", str(tmp_path / "gt"), "--est", str(tmp_path / "est"), "--json", "--align", "scale"]) == 0  # fmt: skip
     (row,) = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     assert {"sequence", "t_rel", "r_rel", "ate", "segments"} <= set(row)
     assert row["sequence"] == "05" and row["t_rel"] < 1e-4 and row["scale"] == pytest.approx(2.0)
+    assert row["scale_fit"] == pytest.approx(2.0) and row["t_rel_scale_aligned"] == row["t_rel"]
 
 
 def test_tum_files_match_by_time(tmp_path, capsys):
