@@ -69,9 +69,11 @@ print("\nKITTI metric per epoch on the validation sequence (scored while trainin
 fmt = lambda v: "n/a" if v is None else f"{v:.2f}"
 curve = []
 for r in db.scores("run"):
-    print(f"  epoch {r['epoch']}  {r['sequence']}: t_rel {fmt(r['t_rel'])} %  "
+    print(f"  epoch {r['epoch']}  {r['sequence']}: t_rel {fmt(r['t_rel'])} % "
+          f"(scale-aligned {fmt(r['t_rel_scale_aligned'])} %, scale fit x{fmt(r['scale_fit'])})  "
           f"r_rel {fmt(r['r_rel'])} deg/100m  ATE {fmt(r['ate'])} m", file=sys.stderr)
-    curve.append({k: r[k] for k in ("epoch", "sequence", "t_rel", "r_rel", "ate")})
+    curve.append({k: r[k] for k in ("epoch", "sequence", "t_rel", "r_rel", "ate",
+                                    "t_rel_scale_aligned", "scale_fit")})
 best = db.best_epoch("run")
 if best is None:  # no t_rel (a validation path shorter than 100 m): the last epoch
     best = (last["epoch"], None)

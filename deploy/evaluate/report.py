@@ -273,7 +273,9 @@ def _validation_png(path: Path, rows: list[dict]) -> str | None:
         axes[0].plot(x, [p[3] for p in pts], "o--", color=line.get_color(), label=f"{name} (scale-aligned)")  # fmt: skip
         axes[1].plot(x, [p[2] for p in pts], "o-", color=line.get_color(), label=name)
         axes[2].plot(x, [p[4] for p in pts], "o-", color=line.get_color(), label=name)
-    axes[0].set_ylabel("t_rel (%): solid metric, dashed scale-aligned")
+    axes[0].set_ylabel("t_rel (%)")
+    axes[0].set_title("solid: metric scale; dashed: scale-aligned", fontsize=9)
+    axes[2].set_title("1 = the right scale; > 1: estimate too short", fontsize=9)
     axes[1].set_ylabel("r_rel (deg/100 m)")
     axes[2].set_ylabel("scale fit (gt / est)")
     axes[2].axhline(1.0, color="black", lw=0.8, ls=":")
