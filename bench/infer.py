@@ -83,10 +83,16 @@ def _log(w: int, h: int, frames: int | None):
 
 
 def _decoded(log, size) -> list[np.ndarray]:
-    from core.store.clips import resize_frame
+    import cv2
+
     from deploy.sources import open_source
 
-    return [resize_frame(f.rgb, size) for f in open_source(log).frames() if f.rgb is not None]
+    # the network's throughput only needs frames of its size (the camera does not matter here)
+    return [
+        cv2.resize(f.rgb, size, interpolation=cv2.INTER_AREA)
+        for f in open_source(log).frames()
+        if f.rgb is not None
+    ]
 
 
 def bare_fps(runner, frames: list[np.ndarray], reset_every: int) -> float:

@@ -44,6 +44,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from core.camera import MATCH_PX, Pinhole
 from core.errors import ModelConfigError
 
 VARIANTS = ("PoseConvGRU", "onlyCNN", "PoseConvGRU-cons", "onlyCNN-cons")
@@ -127,6 +128,25 @@ class ModelConfig:
     image_width: int = 1280
     """Input frame width in pixels."""
 
+    fx: float | None = None
+    """The canonical camera (``core.camera``) every frame is resampled into before the network
+    sees it: horizontal focal length, pixels at ``image_width`` x ``image_height``. None (or a
+    config without the key, as every config before the canonical camera) means the paper's
+    practice: KITTI's camera (fx = fy = 718.856 px at 1241 x 376) resized to the input size,
+    ``718.856 * image_width / 1241`` (741.46 at 1280 x 384)."""
+
+    fy: float | None = None
+    """Canonical camera, vertical focal length, pixels; None: ``718.856 * image_height / 376``."""
+
+    cx: float | None = None
+    """Canonical camera, principal point column, pixels (pixel centres at integers). It must be
+    the image centre ``(image_width - 1) / 2`` (the default): only a centred camera is its own
+    mirror image, so only then is the horizontal-flip augmentation the mirrored scene seen by
+    the same camera (``core.camera.mirror_intrinsics``)."""
+
+    cy: float | None = None
+    """Canonical camera, principal point row, pixels; must be ``(image_height - 1) / 2``."""
+
     gru_layers: int = 3
     """Number of stacked ConvGRU cells (the paper uses 3)."""
 
@@ -160,7 +180,28 @@ class ModelConfig:
             value = getattr(self, name)
             if isinstance(value, (list, tuple)):
                 setattr(self, name, [float(v) for v in value])
+        self._fill_camera()
         self.validate()
+
+    def _fill_camera(self) -> None:
+        """Unset camera fields take the KITTI default at the input size (``Pinhole.kitti``)."""
+        if not all(
+            isinstance(getattr(self, n), int) and not isinstance(getattr(self, n), bool)
+            for n in ("image_width", "image_height")
+        ):
+            return  # validate() names the bad size
+        default = Pinhole.kitti(self.image_width, self.image_height)
+        for name in ("fx", "fy", "cx", "cy"):
+            value = getattr(self, name)
+            if value is None:
+                setattr(self, name, getattr(default, name))
+            elif isinstance(value, int) and not isinstance(value, bool):
+                setattr(self, name, float(value))
+
+    @property
+    def camera(self) -> Pinhole:
+        """The canonical camera: (fx, fy, cx, cy) at image_width x image_height."""
+        return Pinhole(self.fx, self.fy, self.cx, self.cy, self.image_width, self.image_height)
 
     def validate(self) -> None:
         """Raise :class:`ModelConfigError` naming the first field that is invalid."""
@@ -205,6 +246,7 @@ class ModelConfig:
             raise ModelConfigError(
                 f"model config field 'pose_std' must be > 0, got {self.pose_std}"
             )
+        self._validate_camera()
         minimum = min_input_size()
         for name in ("image_height", "image_width"):
             value = getattr(self, name)
@@ -212,6 +254,31 @@ class ModelConfig:
                 raise ModelConfigError(
                     f"model config field {name!r} is {value} pixels, too small for the encoder "
                     f"(six stride-2 convolutions and a 2x2 max-pool): the minimum is {minimum}"
+                )
+
+    def _validate_camera(self) -> None:
+        for name in ("fx", "fy", "cx", "cy"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, float) or not math.isfinite(value):
+                raise ModelConfigError(
+                    f"model config field {name!r} must be a finite number of pixels, got {value!r}"
+                )
+        for name in ("fx", "fy"):
+            if getattr(self, name) <= 0:
+                raise ModelConfigError(
+                    f"model config field {name!r} must be > 0 pixels, got {getattr(self, name)}"
+                )
+        for name, size, size_name in (
+            ("cx", self.image_width, "image_width"),
+            ("cy", self.image_height, "image_height"),
+        ):
+            centre = (size - 1) / 2
+            if abs(getattr(self, name) - centre) > MATCH_PX:
+                raise ModelConfigError(
+                    f"model config field {name!r} is {getattr(self, name)} px; the canonical "
+                    f"camera's principal point must be centred, ({size_name} - 1) / 2 = {centre} "
+                    f"(so a horizontal flip is the mirrored scene through the same camera). Set "
+                    f"it so, or leave fx, fy, cx, cy out for the KITTI camera at this size"
                 )
 
     # Derived sizes -------------------------------------------------------------------------

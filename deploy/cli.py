@@ -21,6 +21,7 @@ examples:
   deploy infer models/gru-onnx kitti/sequences/05 --out vo/          # vo/05.txt, vo/05.tum + metrics
   deploy infer models/gru-ts shards/ --sequence 05 --out vo/ --state carry
   deploy infer runs/gru/epoch_0089 drive.mcap --out vo/               # a checkpoint runs eagerly
+  deploy infer models/gru-onnx phone.mcap --out vo/ --fov 66          # a log without calibration
 
 exit codes: 0 ok, 1 bad input (message names the file), 2 usage error, 130 interrupted
 """
@@ -91,6 +92,13 @@ def _add_infer(sub) -> None:
         "--path-every", type=int, default=10, help="frames between /vo/path messages (default 10)"
     )
     p.add_argument("--threads", type=int, help="ONNX Runtime intra-op threads (default: all cores)")
+    p.add_argument(
+        "--fov",
+        type=float,
+        metavar="DEG",
+        help="horizontal field of view in degrees of a source without camera calibration "
+        "(square pixels, centred principal point); refused where the source has one",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_run_infer)
 
@@ -115,6 +123,7 @@ def _run_infer(args) -> int:
         mcap_out=args.mcap_out,
         path_every=args.path_every,
         threads=args.threads,
+        fov_deg=args.fov,
         progress=not args.quiet,
     )
     print(

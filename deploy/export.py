@@ -114,7 +114,15 @@ def export_model(
             "dtype": "uint8",
             "layout": "NHWC",
             "color": "RGB",
-            "resize": "cv2.INTER_AREA to width x height",
+            "camera": {
+                "model": "pinhole, no distortion; pixel centres at integer coordinates",
+                "fx": cfg.model.fx,
+                "fy": cfg.model.fy,
+                "cx": cfg.model.cx,
+                "cy": cfg.model.cy,
+            },
+            "resize": "resampled from the source's calibration into `camera` "
+            "(core.camera.resample: INTER_AREA shrink, bilinear, black outside the source)",
             "normalisation": "x / 255 - 0.5, inside the network",
         },
         "state": [

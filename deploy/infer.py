@@ -1,10 +1,12 @@
 """``deploy infer``: run a model over a camera log, frame by frame, and write its trajectory.
 
 The source (``deploy.sources``: KITTI sequence folder, MCAP log, store sequence) streams one
-decoded frame at a time; each frame is resized to the model's input (``resize_frame``, the rule
-training used) and stepped against the previous one (``deploy.runtime``), so memory is flat in
-the log length apart from the trajectory itself (16 doubles per frame). Decoding and resizing
-run one thread ahead of the network (:data:`PREFETCH` frames at most).
+decoded frame at a time; each frame is resampled from the source's calibration into the
+model's canonical camera (``core.camera.canonical_frame``, the rule training used; a source
+without calibration needs ``fov_deg``, ``--fov``) and stepped against the previous one
+(``deploy.runtime``), so memory is flat in the log length apart from the trajectory itself (16
+doubles per frame). Decoding and resampling run one thread ahead of the network
+(:data:`PREFETCH` frames at most).
 
 Recurrent state: the ConvGRU state is carried from pair to pair and reset to zeros every
 ``reset_every`` pairs. The default is the training clip's pair count (``data.clip_length - 1``,
@@ -41,10 +43,10 @@ from pathlib import Path
 import numpy as np
 
 from core import geometry, metrics
-from core.store.clips import resize_frame
+from core.camera import Pinhole, canonical_frame
 from core.trajectory_io import write_kitti_poses, write_tum
 from deploy.runtime import open_model
-from deploy.sources import open_source
+from deploy.sources import SourceError, open_source
 
 
 @dataclass
@@ -69,8 +71,8 @@ release the GIL, as ONNX Runtime and torch do, so they overlap the step (at most
 frames in memory)."""
 
 
-def _prefetched(frames: Iterator, size: tuple[int, int], depth: int = PREFETCH) -> Iterator:
-    """(frame, frame resized to ``size`` or None) from ``frames``, produced on a thread."""
+def _prefetched(frames: Iterator, to_model, depth: int = PREFETCH) -> Iterator:
+    """(frame, ``to_model(frame)`` or None) from ``frames``, produced on a thread."""
     q: queue.Queue = queue.Queue(maxsize=depth)
     stop = threading.Event()
     end = object()
@@ -87,7 +89,7 @@ def _prefetched(frames: Iterator, size: tuple[int, int], depth: int = PREFETCH) 
     def work() -> None:
         try:
             for f in frames:
-                img = resize_frame(f.rgb, size) if f.rgb is not None else None
+                img = to_model(f) if f.rgb is not None else None
                 if not put((f, img)):
                     return
         except BaseException as exc:  # re-raised in the consumer, with its traceback
@@ -118,16 +120,19 @@ def infer(
     mcap_out: bool = False,
     path_every: int = 10,
     threads: int | None = None,
+    fov_deg: float | None = None,
     progress: bool = True,
     log=print,
 ) -> InferResult:
-    """Run ``model`` (package or checkpoint directory) over ``source``; see the module docstring."""
+    """Run ``model`` (package or checkpoint directory) over ``source``; see the module docstring.
+    ``fov_deg``: the horizontal field of view (degrees) of a source without calibration."""
     from tqdm import tqdm
 
     opened = open_model(model, threads=threads)
     runner = opened.runner
     src = open_source(source, sequence=sequence, camera_topic=camera_topic, pose_topic=pose_topic)
     every = opened.reset_every if reset_every is None else int(reset_every)
+    to_model = _to_model(src, opened.camera, fov_deg)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     name = src.name
@@ -151,7 +156,7 @@ def infer(
     start = time.perf_counter()
     try:
         bar = tqdm(total=n, desc=f"infer {name}", unit="frame", disable=not progress)
-        for f, img in _prefetched(src.frames(), opened.input_size):
+        for f, img in _prefetched(src.frames(), to_model):
             bar.update(1)
             if writer is not None:
                 writer.image(f.stamp_ns, f.rgb, f.message)
@@ -216,6 +221,31 @@ def infer(
         tmp.write_text(json.dumps(summary, indent=1, default=float) + "\n")
     result.outputs["summary"] = str(path)
     return result
+
+
+def _to_model(src, camera: Pinhole, fov_deg: float | None):
+    """The function taking a source frame to the model's input: resampled from the source's
+    calibration, or from the ``fov_deg`` camera at the frame's size, into ``camera``."""
+    if src.intrinsics is not None and fov_deg is not None:
+        raise SourceError(
+            f"{src.path}: the source has its own camera calibration "
+            f"({src.intrinsics.describe()}); --fov is for sources without one: drop it"
+        )
+    if src.intrinsics is None and fov_deg is None:
+        raise SourceError(
+            f"{src.path}: sequence {src.name} has no camera calibration, so its frames cannot be "
+            "resampled into the model's camera; give the camera's horizontal field of view "
+            "with --fov DEG"
+        )
+    if fov_deg is not None:
+        Pinhole.from_fov(fov_deg, 2, 2)  # a bad value fails here, not on the decode thread
+
+    def to_model(f):
+        h, w = f.rgb.shape[:2]
+        cam = src.intrinsics or Pinhole.from_fov(fov_deg, w, h)
+        return canonical_frame(f.rgb, cam, camera, f"{src.path} frame {f.index}")
+
+    return to_model
 
 
 @contextmanager

@@ -6,8 +6,10 @@ A package is a directory::
     model.json              the manifest, written last: what a runtime needs to feed the network
 
 The manifest (``PACKAGE_FORMAT`` 1) holds the runtime and file name, the file's sha256 and size,
-the input contract (two uint8 RGB frames ``[1, H, W, 3]`` at the model's size, resized with
-``cv2.INTER_AREA``; the network normalises ``x / 255 - 0.5`` itself), the state tensors (name,
+the input contract (two uint8 RGB frames ``[1, H, W, 3]`` at the model's size, each resampled
+from its source's calibration into the model's canonical pinhole camera ``input.camera``: fx,
+fy, cx, cy in pixels at that size, ``core.camera.resample``; the network normalises
+``x / 255 - 0.5`` itself), the state tensors (name,
 shape, dtype; zeros start a sequence), the output (``pose`` ``[1, 6]``: dx, dy, dz metres and
 Euler rx, ry, rz radians of the current camera in the previous one's frame), ``reset_every`` (the
 pairs per training clip: the default state-reset period of streaming), the training config, the
@@ -25,6 +27,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
+from core.camera import Pinhole
 from core.errors import PoseConvGRUError
 from trainer.checkpoint import sha256_of, verify_file  # one check for checkpoints, packages
 
@@ -59,6 +62,17 @@ class ModelPackage:
         """(width, height) in pixels the frames must be resized to."""
         i = self.manifest["input"]
         return int(i["width"]), int(i["height"])
+
+    @property
+    def camera(self) -> Pinhole:
+        """The model's canonical camera, which frames are resampled into. A package written
+        before the camera was recorded gets the default a config without one gets (KITTI's
+        camera at the input size, principal point centred)."""
+        c = self.manifest["input"].get("camera")
+        w, h = self.input_size
+        if c is None:
+            return Pinhole.kitti(w, h)
+        return Pinhole(c["fx"], c["fy"], c["cx"], c["cy"], w, h)
 
     @property
     def state_shapes(self) -> list[tuple[int, ...]]:

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from core.camera import Pinhole
 from deploy.package import PackageError, model_version, read_package
 
 
@@ -112,6 +113,12 @@ class OpenedModel:
     """Where the model came from (package or checkpoint directory)."""
     version: str
     info: dict = field(default_factory=dict)
+    camera: Pinhole | None = None
+    """The model's canonical camera (at ``input_size``) every frame is resampled into."""
+
+    def __post_init__(self) -> None:
+        if self.camera is None:
+            self.camera = Pinhole.kitti(*self.input_size)
 
 
 def open_model(path: str | Path, threads: int | None = None) -> OpenedModel:
@@ -128,6 +135,7 @@ def open_model(path: str | Path, threads: int | None = None) -> OpenedModel:
             str(d),
             pkg.manifest["model_version"],
             pkg.manifest,
+            pkg.camera,
         )
     from trainer import checkpoint as ckpt
 
@@ -145,6 +153,7 @@ def open_model(path: str | Path, threads: int | None = None) -> OpenedModel:
             str(d),
             model_version(d, meta),
             {"config": cfg},
+            cfg.model.camera,
         )
     raise PackageError(
         f"{d}: neither a model package (no model.json) nor a checkpoint directory (no meta.json); "

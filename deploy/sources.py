@@ -8,6 +8,10 @@ stays flat for any log length. A frame whose image cannot be read or decoded com
 Ground truth (``gt``: camera-to-world 4x4, KITTI camera axes, metres) comes from the KITTI
 ``poses/NN.txt`` two levels above the sequence folder, the MCAP's pose topic (interpolated to
 each frame stamp, as ``ingest mcap`` does) or the store's pose column; NaN where unknown.
+
+Camera (``intrinsics``): the KITTI folder's calib.txt, the MCAP's calibration topic
+(CameraCalibration / CameraInfo) or the store's manifest; None where the source has none
+(``deploy infer --fov`` then supplies it).
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core.camera import CameraError, Pinhole
 from core.errors import PoseConvGRUError
 
 
@@ -51,6 +56,9 @@ class Source:
     camera_topic: str | None = None
     camera_schema: object | None = None
     """MCAP: (mcap Schema, message encoding) of the camera channel, to copy it through."""
+    intrinsics: Pinhole | None = None
+    """The source's camera (pixels at its stated size; frames of another size of the same
+    aspect get it scaled), or None when the source has no calibration."""
     notes: list[str] = field(default_factory=list)
     _frames: object = None
 
@@ -97,9 +105,16 @@ def _kitti(root: Path, name: str, camera: str) -> Source:
     from ingest.kitti import open_sequence, read_frame
 
     try:
-        seq = open_sequence(root, name, camera)
+        seq = open_sequence(root, name, camera, require_calib=False)  # None: infer asks --fov
     except IngestError as exc:
         raise SourceError(str(exc)) from None
+    intrinsics = None
+    if seq.intrinsics() is not None:
+        try:
+            first = read_frame(seq.image_paths[0], rgb=False)[1]
+            intrinsics = Pinhole(*seq.intrinsics(), first.shape[1], first.shape[0])
+        except (IngestError, CameraError) as exc:
+            raise SourceError(f"{root / 'sequences' / name}: {exc}") from None
     gt = seq.poses if seq.poses is not None else np.full((len(seq), 4, 4), np.nan)
     stamps = np.round(seq.times_s * 1e9).astype(np.int64)
 
@@ -112,7 +127,15 @@ def _kitti(root: Path, name: str, camera: str) -> Source:
                 continue
             yield Frame(i, i, int(stamps[i]), rgb)
 
-    return Source("kitti", str(root / "sequences" / name), name, len(seq), gt, _frames=frames)
+    return Source(
+        "kitti",
+        str(root / "sequences" / name),
+        name,
+        len(seq),
+        gt,
+        intrinsics=intrinsics,
+        _frames=frames,
+    )
 
 
 def _mcap(path: Path, camera_topic: str | None, pose_topic: str | None) -> Source:
@@ -137,6 +160,7 @@ def _mcap(path: Path, camera_topic: str | None, pose_topic: str | None) -> Sourc
         gt = np.full((n, 4, 4), np.nan)
     # (Schema, message encoding) of the camera channel, to copy it into --mcap-out unchanged
     camera_schema = next(iter(log.camera_channels.values()), None)
+    intrinsics = _mcap_camera(log) if log.intrinsics is not None else None
 
     def frames() -> Iterator[Frame]:
         for fp in read_frames(log, 0, n - 1, salvage=True):
@@ -151,9 +175,32 @@ def _mcap(path: Path, camera_topic: str | None, pose_topic: str | None) -> Sourc
         gt,
         camera_topic=log.camera_topic,
         camera_schema=camera_schema,
+        intrinsics=intrinsics,
         notes=list(log.damage),
         _frames=frames,
     )
+
+
+def _mcap_camera(log) -> Pinhole:
+    """The calibration of an MCAP log at its stated size (else the first decodable frame's)."""
+    from ingest.mcap.reader import read_frames
+
+    size = log.calibration_size
+    if size is None:
+        size = next(
+            (
+                (p.rgb.shape[1], p.rgb.shape[0])
+                for p in read_frames(log, 0, len(log) - 1, salvage=True)
+                if p.rgb is not None
+            ),
+            None,
+        )
+        if size is None:
+            raise SourceError(f"{log.path}: no image of {log.camera_topic} decodes")
+    try:
+        return Pinhole(*log.intrinsics, *size)
+    except CameraError as exc:
+        raise SourceError(f"{log.path}: calibration of {log.camera_topic}: {exc}") from None
 
 
 def _store(uri: str, sequence: str | None) -> Source:
@@ -183,5 +230,11 @@ def _store(uri: str, sequence: str | None) -> Source:
                 continue
             yield Frame(pos, int(ids[pos]), int(stamps[pos]), rgb)
 
+    from core.store.clips import sequence_camera
+
+    try:
+        intrinsics = sequence_camera(store, sequence)
+    except CameraError:
+        intrinsics = None  # infer names the sequence and asks for --fov
     gt = store.poses(sequence)
-    return Source("store", uri, sequence, len(ids), gt, _frames=frames)
+    return Source("store", uri, sequence, len(ids), gt, intrinsics=intrinsics, _frames=frames)

@@ -25,6 +25,7 @@ examples:
   ingest mcap drive.mcap --list-topics
   ingest mcap drive.mcap --out shards/ --camera-topic /camera/image --pose-topic /odom
   ingest mcap a.mcap b.mcap --out shards/ --poses gt.tum --salvage
+  ingest mcap phone.mcap --out shards/ --fov 66     # a log without a calibration topic
   ingest inspect shards/
   ingest verify shards/
 
@@ -50,8 +51,19 @@ def _add_kitti(sub) -> None:
     p.add_argument("--resize", help="store frames at WIDTHxHEIGHT, e.g. 640x192")
     p.add_argument("--encoding", choices=["png", "jpeg", "raw"], default="png")
     p.add_argument("--camera", default="image_2", help="camera folder (default image_2)")
+    _add_fov(p, "sequences without calib.txt")
     _add_engine_options(p)
     p.set_defaults(run=_run_kitti)
+
+
+def _add_fov(p, what: str) -> None:
+    p.add_argument(
+        "--fov",
+        type=float,
+        metavar="DEG",
+        help=f"horizontal field of view in degrees of the camera of {what} (square pixels, "
+        "centred principal point); refused where the source has its own calibration",
+    )
 
 
 def _engine_kwargs(args) -> dict:
@@ -92,6 +104,7 @@ def _run_kitti(args) -> None:
         resize=parse_size(args.resize) if args.resize else None,
         encoding=args.encoding,
         camera=args.camera,
+        fov_deg=args.fov,
         **_engine_kwargs(args),
     )
     print(report.summary())
@@ -136,6 +149,7 @@ def _add_mcap(sub) -> None:
         action="store_true",
         help="keep the frames around damage instead of failing; the report lists what was lost",
     )
+    _add_fov(p, "logs without a calibration topic (CameraCalibration / CameraInfo)")
     _add_engine_options(p)
     p.set_defaults(run=_run_mcap)
 
@@ -168,6 +182,7 @@ def _run_mcap(args) -> None:
         encoding=args.encoding,
         resize=parse_size(args.resize) if args.resize else None,
         salvage=args.salvage,
+        fov_deg=args.fov,
     )
     report = ingest_mcap(
         args.logs,

@@ -2,6 +2,12 @@
 
 PNG frames kept at their size are stored byte for byte (after a decode that proves they are
 readable); ``--resize`` or another ``--encoding`` decodes, resizes (area filter) and re-encodes.
+
+The camera's intrinsics (the chosen camera's row of calib.txt, scaled with ``--resize``) go to
+the manifest: training, evaluation and inference resample every frame from them into the
+model's camera. A sequence without calib.txt is refused unless ``--fov DEG`` gives the
+camera's horizontal field of view (square pixels, centred principal point); ``--fov`` is
+refused for a sequence that has calib.txt, whose calibration is the camera's own.
 """
 
 from __future__ import annotations
@@ -12,7 +18,7 @@ from pathlib import Path
 
 import cv2
 
-from core.geometry import scale_intrinsics
+from core.camera import CameraError, Pinhole
 from core.store import SequenceMeta
 from core.store.codec import encode_image
 from core.store.writer import DEFAULT_FRAMES_PER_SHARD, empty_rows
@@ -46,16 +52,26 @@ class KittiSource:
     camera: str = "image_2"
     resize: tuple[int, int] | None = None
     encoding: str = "png"
+    fov_deg: float | None = None
+    """Horizontal field of view (degrees) for sequences without calib.txt; see the module."""
 
     def __post_init__(self):
         self.root = Path(self.root).resolve()
+        if self.fov_deg is not None:
+            try:
+                Pinhole.from_fov(self.fov_deg, 2, 2)
+            except CameraError as exc:
+                raise IngestError(f"--fov: {exc}") from None
+
+    def _open(self, name: str) -> KittiSequence:
+        return open_sequence(self.root, name, self.camera, require_calib=self.fov_deg is None)
 
     def _sequence(self, name: str) -> KittiSequence:
         # Workers get a fresh unpickled source with every chunk; the process-wide cache keeps
         # them from re-listing the folder and re-parsing the pose file for each one.
         key = (str(self.root), name, self.camera)
         if key not in _OPENED:
-            _OPENED[key] = open_sequence(self.root, name, self.camera)
+            _OPENED[key] = self._open(name)
         return _OPENED[key]
 
     def plan(self) -> list[SequencePlan]:
@@ -66,9 +82,7 @@ class KittiSource:
             raise IngestError(f"{self.root}: no sequence(s) {missing}; found {available}")
         plans = []
         for n in names:  # opened afresh each run (the folder may have changed since the last)
-            _OPENED[(str(self.root), n, self.camera)] = seq = open_sequence(
-                self.root, n, self.camera
-            )
+            _OPENED[(str(self.root), n, self.camera)] = seq = self._open(n)
             plans.append(self._plan(seq))
         return plans
 
@@ -76,7 +90,8 @@ class KittiSource:
         _, first = read_frame(seq.image_paths[0], rgb=False)
         height, width = first.shape[:2]
         out_w, out_h = self.resize or (width, height)
-        fx, fy, cx, cy = scale_intrinsics(*seq.intrinsics(), out_w / width, out_h / height)
+        cam = self._camera(seq, width, height).scaled(out_w, out_h)
+        fx, fy, cx, cy = cam.intrinsics
         meta = SequenceMeta(
             source=str(self.root),
             camera=seq.camera,
@@ -86,7 +101,11 @@ class KittiSource:
             fy=fy,
             cx=cx,
             cy=cy,
-            extra={"format": "kitti-odometry", "source_size": [width, height]},
+            extra={
+                "format": "kitti-odometry",
+                "source_size": [width, height],
+                "intrinsics_from": "calib.txt" if self.fov_deg is None else f"--fov {self.fov_deg}",
+            },
         )
         return SequencePlan(
             name=seq.name,
@@ -96,12 +115,30 @@ class KittiSource:
             frames_with_poses=0 if seq.poses is None else len(seq),
         )
 
+    def _camera(self, seq: KittiSequence, width: int, height: int) -> Pinhole:
+        """The sequence's camera at its frames' size: calib.txt's, or the --fov one."""
+        calib = seq.intrinsics()
+        where = self.root / "sequences" / seq.name / "calib.txt"
+        if calib is not None and self.fov_deg is not None:
+            raise IngestError(
+                f"{where}: sequence {seq.name} has its own calibration (fx {calib[0]:g} px); "
+                "--fov is for sequences without calib.txt: drop it"
+            )
+        if calib is None:
+            return Pinhole.from_fov(self.fov_deg, width, height)
+        try:
+            return Pinhole(*calib, width, height)
+        except CameraError as exc:
+            raise IngestError(f"{where}: camera {seq.camera}: {exc}") from None
+
     def _fingerprint(self, seq: KittiSequence, size) -> str:
         """Input files (names, sizes, mtimes) + poses + times + the options shaping the output."""
         h = hashlib.sha256()
         h.update(
             repr((str(self.root), seq.name, self.camera, self.resize, self.encoding, size)).encode()
         )
+        if self.fov_deg is not None:  # only then: older fingerprints stay valid
+            h.update(f"fov={self.fov_deg!r}".encode())
         for p in seq.image_paths:
             st = p.stat()
             h.update(f"{p.name}:{st.st_size}:{st.st_mtime_ns};".encode())
@@ -146,6 +183,7 @@ def ingest_kitti(
     resize: tuple[int, int] | None = None,
     encoding: str = "png",
     camera: str = "image_2",
+    fov_deg: float | None = None,
     frames_per_shard: int = DEFAULT_FRAMES_PER_SHARD,
     overwrite: bool = False,
     progress: bool = True,
@@ -154,10 +192,11 @@ def ingest_kitti(
 ) -> IngestReport:
     """Ingest sequences of a KITTI odometry folder into the store at ``out``.
 
-    Every requested sequence is validated (frame, time and pose counts) before anything is
-    written. Interrupted runs resume; see :mod:`ingest.engine`.
+    Every requested sequence is validated (frame, time and pose counts, the calibration)
+    before anything is written. ``fov_deg``: see the module docstring. Interrupted runs
+    resume; see :mod:`ingest.engine`.
     """
-    source = KittiSource(Path(src), sequences, camera, resize, encoding)
+    source = KittiSource(Path(src), sequences, camera, resize, encoding, fov_deg)
     return run_ingest(
         source,
         out,

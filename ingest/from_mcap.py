@@ -12,6 +12,13 @@ report says how many. A log without poses is still ingested (for inference).
 
 Compressed images (JPEG/PNG) are stored byte for byte with ``--encoding auto`` (the default),
 after a decode that proves them readable; raw images are stored as PNG.
+
+Intrinsics come from the log's calibration topic (``foxglove.CameraCalibration`` or ROS 2
+``sensor_msgs/msg/CameraInfo``: K, width, height; the one topic, or the one in the camera
+topic's namespace), scaled to the stored size. A log without one is stored without intrinsics
+(a note says so; training, evaluation and inference refuse such a sequence) unless ``--fov DEG``
+gives the camera's horizontal field of view (square pixels, centred principal point).
+``--fov`` is refused for a log that has a calibration: that is the camera's own.
 """
 
 from __future__ import annotations
@@ -24,7 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from core.geometry import scale_intrinsics
+from core.camera import CameraError, Pinhole
 from core.store import SequenceMeta
 from core.store.codec import encode_image
 from core.store.writer import DEFAULT_FRAMES_PER_SHARD, empty_rows
@@ -55,6 +62,15 @@ class McapOptions:
     encoding: str = "auto"
     resize: tuple[int, int] | None = None
     salvage: bool = False
+    fov_deg: float | None = None
+    """Horizontal field of view (degrees) of a camera the log has no calibration for."""
+
+    def __post_init__(self) -> None:
+        if self.fov_deg is not None:
+            try:
+                Pinhole.from_fov(self.fov_deg, 2, 2)
+            except CameraError as exc:
+                raise IngestError(f"--fov: {exc}") from None
 
 
 @dataclass
@@ -111,9 +127,15 @@ class McapSource:
         width, height = self._size(log)
         out_w, out_h = o.resize or (width, height)
         fx = fy = cx = cy = None
-        if log.intrinsics is not None:
-            cw, ch = log.calibration_size or (width, height)
-            fx, fy, cx, cy = scale_intrinsics(*log.intrinsics, out_w / cw, out_h / ch)
+        cam = self._camera(log, width, height)
+        if cam is not None:
+            fx, fy, cx, cy = cam.scaled(out_w, out_h).intrinsics
+        else:
+            notes.append(
+                f"{name}: no camera calibration topic: stored without intrinsics, which "
+                "training and inference refuse; re-ingest with --fov DEG to give the camera's "
+                "horizontal field of view"
+            )
         meta = SequenceMeta(
             source=str(path.resolve()),
             camera=log.camera_topic,
@@ -123,9 +145,34 @@ class McapSource:
             fy=fy,
             cx=cx,
             cy=cy,
-            extra={"format": "mcap", "schema": log.schema_name, "pose_topic": log.pose_topic},
+            extra={
+                "format": "mcap",
+                "schema": log.schema_name,
+                "pose_topic": log.pose_topic,
+                "intrinsics_from": (
+                    "calibration topic"
+                    if log.intrinsics is not None
+                    else (f"--fov {o.fov_deg}" if o.fov_deg is not None else None)
+                ),
+            },
         )
         return SequencePlan(name, meta, n, self._fingerprint(path, name), with_pose, tuple(notes))
+
+    def _camera(self, log: CameraLog, width: int, height: int) -> Pinhole | None:
+        """The log's camera at its frames' size: the calibration's, the --fov one, or None."""
+        fov = self.options.fov_deg
+        if log.intrinsics is not None:
+            if fov is not None:
+                raise IngestError(
+                    f"{log.path}: the log has its own camera calibration (fx "
+                    f"{log.intrinsics[0]:g} px); --fov is for logs without one: drop it"
+                )
+            cw, ch = log.calibration_size or (width, height)
+            try:
+                return Pinhole(*log.intrinsics, cw, ch).scaled(width, height)
+            except CameraError as exc:
+                raise IngestError(f"{log.path}: calibration of {log.camera_topic}: {exc}") from None
+        return Pinhole.from_fov(fov, width, height) if fov is not None else None
 
     def _size(self, log: CameraLog) -> tuple[int, int]:
         for payload in read_frames(log, 0, len(log.log_times_ns) - 1, salvage=True):
@@ -160,6 +207,8 @@ class McapSource:
         )
         if o.poses_file is not None:
             h.update(Path(o.poses_file).read_bytes())
+        if o.fov_deg is not None:  # only then: older fingerprints stay valid
+            h.update(f"fov={o.fov_deg!r}".encode())
         return h.hexdigest()
 
     def job(self, sequence: str, first: int, last: int) -> McapSource:

@@ -35,15 +35,18 @@ class KittiSequence:
     image_paths: list[Path]
     times_s: np.ndarray  # (N,) float64, seconds from the sequence start
     poses: np.ndarray | None  # (N, 4, 4) camera-to-world, or None for test sequences
-    projection: np.ndarray  # (3, 4) projection matrix of the chosen camera (pixels)
+    projection: np.ndarray | None  # (3, 4) projection matrix of the chosen camera (pixels);
+    # None only when opened with require_calib=False and calib.txt has no row for the camera
     camera: str
 
     def __len__(self) -> int:
         return len(self.image_paths)
 
-    def intrinsics(self) -> tuple[float, float, float, float]:
-        """(fx, fy, cx, cy) in pixels, at the stored image resolution."""
+    def intrinsics(self) -> tuple[float, float, float, float] | None:
+        """(fx, fy, cx, cy) in pixels, at the stored image resolution (None: no calibration)."""
         P = self.projection
+        if P is None:
+            return None
         return float(P[0, 0]), float(P[1, 1]), float(P[0, 2]), float(P[1, 2])
 
 
@@ -77,8 +80,12 @@ def read_calib(path: Path) -> dict[str, np.ndarray]:
     return calib
 
 
-def open_sequence(root: str | Path, name: str, camera: str = "image_2") -> KittiSequence:
-    """Validate and index one sequence: frame, time and pose counts must agree."""
+def open_sequence(
+    root: str | Path, name: str, camera: str = "image_2", require_calib: bool = True
+) -> KittiSequence:
+    """Validate and index one sequence: frame, time and pose counts must agree. A missing
+    calib.txt (or camera row) is an error, or ``projection = None`` with ``require_calib=False``
+    (the caller supplies the camera, e.g. from ``--fov``)."""
     root = Path(root)
     seq = root / "sequences" / name
     image_dir = seq / camera
@@ -105,11 +112,14 @@ def open_sequence(root: str | Path, name: str, camera: str = "image_2") -> Kitti
             f"{times_path}: {len(times)} timestamps for {len(image_paths)} images in {image_dir}"
         )
     calib_path = seq / "calib.txt"
-    if not calib_path.is_file():
-        raise IngestError(f"{calib_path}: missing camera calibration")
     key = "P" + camera[-1]
-    calib = read_calib(calib_path)
-    if key not in calib:
+    calib = read_calib(calib_path) if calib_path.is_file() else {}
+    if key not in calib and require_calib:
+        if not calib_path.is_file():
+            raise IngestError(
+                f"{calib_path}: missing camera calibration; give the camera's horizontal field "
+                "of view with --fov DEG instead"
+            )
         raise IngestError(f"{calib_path}: no '{key}:' row for camera {camera}")
     pose_path = root / "poses" / f"{name}.txt"
     poses = None
@@ -120,7 +130,7 @@ def open_sequence(root: str | Path, name: str, camera: str = "image_2") -> Kitti
                 f"{pose_path}: {len(poses)} poses for {len(image_paths)} images in {image_dir}; "
                 "a KITTI pose file has one line per frame"
             )
-    return KittiSequence(name, image_paths, times, poses, calib[key], camera)
+    return KittiSequence(name, image_paths, times, poses, calib.get(key), camera)
 
 
 def read_frame(path: Path, rgb: bool = True) -> tuple[bytes, np.ndarray]:

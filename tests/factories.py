@@ -68,13 +68,24 @@ def make_store(
     poses: bool = True,
     frame_step: int = 1,
     moving: bool = False,
+    intrinsics: tuple[float, float, float, float] | None | str = "kitti",
 ) -> Path:
     """A store of random frames (``moving``: a sliding texture) and car-like poses; frame ids
-    step by ``frame_step``."""
+    step by ``frame_step``. ``intrinsics`` (fx, fy, cx, cy) at the frame size; the default
+    "kitti" is the model's default camera at that size (a model of the same size sees the
+    frames unchanged); None: no calibration."""
+    from core.camera import Pinhole
+
+    if intrinsics == "kitti":
+        intrinsics = Pinhole.kitti(width, height).intrinsics
+    fx, fy, cx, cy = intrinsics if intrinsics is not None else (None,) * 4
     sequences = sequences or {"a": 30, "b": 21}
     with StoreWriter(root, frames_per_shard=frames_per_shard) as w:
         for i, (name, n) in enumerate(sequences.items()):
-            w.begin_sequence(name, SequenceMeta(source="test", width=width, height=height))
+            meta = SequenceMeta(
+                source="test", width=width, height=height, fx=fx, fy=fy, cx=cx, cy=cy
+            )
+            w.begin_sequence(name, meta)
             traj = make_poses(n, seed=i)
             images = (make_moving_images if moving else make_images)(n, width, height, seed=i)
             for k, img in enumerate(images):

@@ -309,6 +309,11 @@ def test_config_defaults_and_roundtrip():
         "dropout": 0.5,
         "pose_mean": [0.0] * 6,
         "pose_std": [1.0] * 6,
+        # the canonical camera: KITTI's (718.856 px at 1241 x 376) at 1280 x 384, centred
+        "fx": pytest.approx(718.856 * 1280 / 1241),
+        "fy": pytest.approx(718.856 * 384 / 376),
+        "cx": 639.5,
+        "cy": 191.5,
     }
     other = ModelConfig(variant="onlyCNN", width=0.25, image_height=128, dropout=0.0)
     assert ModelConfig.from_dict(other.to_dict()) == other

@@ -212,7 +212,9 @@ def _build(cls, values: dict, prefix: str = ""):
         raise ConfigError(f"config: {msg}")
     kwargs = {k: _coerce(v, types_[k], f"{prefix}.{k}" if prefix else k) for k, v in values.items()}
     if cls is ModelConfig:
-        return ModelConfig.from_dict({**ModelConfig().to_dict(), **kwargs})
+        # Only the keys given: unset ones take ModelConfig's defaults, and the camera's default
+        # depends on the image size given (not the 1280 x 384 of ModelConfig()).
+        return ModelConfig.from_dict(kwargs)
     return cls(**kwargs)
 
 

@@ -135,12 +135,12 @@ def train_loop_per_worker(config: dict) -> None:
 
 
 def make_datasets(cfg: TrainConfig, store: ClipStore) -> tuple[ClipDataset, ClipDataset | None]:
-    size = (cfg.model.image_width, cfg.model.image_height)
+    camera = cfg.model.camera  # every frame is resampled into the model's canonical camera
     d = cfg.data
     train_spec = ClipSpec(
-        d.clip_length, d.clip_stride, d.max_skip, d.hflip_prob, d.tflip_prob, size
+        d.clip_length, d.clip_stride, d.max_skip, d.hflip_prob, d.tflip_prob, camera
     )
-    val_spec = ClipSpec(d.clip_length, d.clip_stride, 1, 0.0, 0.0, size)
+    val_spec = ClipSpec(d.clip_length, d.clip_stride, 1, 0.0, 0.0, camera)
     train = ClipDataset(store, d.train_sequences, train_spec, seed=cfg.seed)
     val = ClipDataset(store, d.val_sequences, val_spec, seed=cfg.seed) if d.val_sequences else None
     return train, val

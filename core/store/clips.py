@@ -5,8 +5,13 @@ Augmentations (the paper's, all on the fly and deterministic given (seed, epoch,
 - random frame skipping: the clip takes every k-th stored frame, k uniform in 1..max_skip,
   which simulates faster driving (k is reduced where the sequence ends first);
 - horizontal flip: every image mirrored left-right, and every relative pose conjugated by
-  M = diag(-1, 1, 1) (see ``core.geometry.mirror_x``);
+  M = diag(-1, 1, 1) (see ``core.geometry.mirror_x``). The flip is applied to the image already
+  resampled into the model's canonical camera, whose principal point is centred: only then is
+  the flipped image the mirrored scene seen by the same camera (``core.camera``);
 - temporal flip: frames in reverse order, relative poses reversed and inverted.
+
+Frames are resampled from their sequence's calibration (the manifest's fx, fy, cx, cy) into
+``ClipSpec.camera`` (``core.camera.resample``), or kept as stored when it is None.
 
 Targets are 6-vectors (tx, ty, tz, rx, ry, rz) of T_rel_i = inv(P_i) @ P_{i+1}: metres and
 radians in the camera frame of the earlier frame (the convention of ``core.geometry``).
@@ -16,12 +21,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
 from core import geometry
+from core.camera import CameraError, Pinhole, canonical_frame
 from core.errors import ClipRangeError, StoreError
 from core.store.reader import ClipStore
 
@@ -40,8 +45,9 @@ class ClipSpec:
     """Probability of a horizontal flip of a clip."""
     tflip_prob: float = 0.0
     """Probability of a temporal flip of a clip."""
-    image_size: tuple[int, int] | None = None
-    """(width, height) the images are resized to, or None to keep the stored size."""
+    camera: Pinhole | None = None
+    """The model's canonical camera every frame is resampled into (``ModelConfig.camera``), or
+    None to keep the frames as stored."""
 
     def __post_init__(self):
         if self.clip_length < 2:
@@ -90,6 +96,10 @@ class ClipDataset(Dataset):
             starts += [(name, s) for s in self._valid_starts(poses, store.frame_ids(name))]
         self._starts = starts
         self._poses = {n: store.poses(n) for n in {s[0] for s in starts}}
+        # Every sequence's calibration is checked here, before any worker starts reading.
+        self._cameras = {}
+        if self.spec.camera is not None:
+            self._cameras = {n: sequence_camera(store, n) for n in sorted(self._poses)}
 
     def _valid_starts(self, poses: np.ndarray, frame_ids: np.ndarray) -> list[int]:
         span = self.spec.clip_length - 1
@@ -169,15 +179,35 @@ class ClipDataset(Dataset):
         }
 
     def _image(self, name: str, pos: int) -> np.ndarray:
-        return resize_frame(self.store.image(name, pos), self.spec.image_size)
+        img = self.store.image(name, pos)
+        if self.spec.camera is None:
+            return img
+        src = self._cameras.get(name)
+        if src is None:
+            src = self._cameras[name] = sequence_camera(self.store, name)
+        return canonical_frame(
+            img, src, self.spec.camera, f"{self.store.uri} sequence {name} position {pos}"
+        )
 
 
-def resize_frame(img: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:
-    """``img`` (H, W, 3) at ``size`` = (width, height) pixels (None: as it is), by area
-    interpolation: the one resize rule of training, evaluation and deployed inference."""
-    if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
-        img = cv2.resize(img, tuple(size), interpolation=cv2.INTER_AREA)
-    return img
+def sequence_camera(store: ClipStore, sequence: str) -> Pinhole:
+    """The calibration of a store sequence (a slice: its parent's) at the stored resolution, or
+    :class:`CameraError` naming the sequence when ingest recorded none."""
+    meta = store.meta(sequence)
+    if None in (meta.fx, meta.fy, meta.cx, meta.cy):
+        raise CameraError(
+            f"{store.uri}: sequence {sequence} has no camera calibration (fx, fy, cx, cy), so "
+            "its frames cannot be resampled into the model's camera; re-ingest it with "
+            "--fov DEG (the camera's horizontal field of view in degrees)"
+        )
+    width, height = meta.width, meta.height
+    if not width or not height:  # a store written before the size was recorded
+        img = store.image(sequence, 0)
+        width, height = img.shape[1], img.shape[0]
+    try:
+        return Pinhole(meta.fx, meta.fy, meta.cx, meta.cy, width, height)
+    except CameraError as exc:
+        raise CameraError(f"{store.uri}: sequence {sequence}: {exc}") from None
 
 
 class ClipSampler(Sampler[int]):

@@ -21,10 +21,11 @@ import numpy as np
 import torch
 
 from core import geometry, metrics
+from core.camera import canonical_frame
 from core.loss import normalise_frames
 from core.model import build_model
 from core.store import ClipStore
-from core.store.clips import resize_frame
+from core.store.clips import sequence_camera
 from core.store.slices import file_stem
 from core.trajectory_io import write_kitti_poses
 from deploy.evaluate.poses import SequenceScore
@@ -51,13 +52,16 @@ def predict_sequence(
     if state not in STATES:
         raise ValueError(f"state {state!r}: expected one of {STATES}")
     n = store.num_frames(sequence)
-    size = (cfg.model.image_width, cfg.model.image_height)
+    src, dst = sequence_camera(store, sequence), cfg.model.camera
     T = cfg.data.clip_length
     rel = []
     hidden = None
     for start in range(0, n - 1, T - 1):
         idx = range(start, min(start + T, n))
-        frames = [resize_frame(store.image(sequence, p), size) for p in idx]
+        frames = [
+            canonical_frame(store.image(sequence, p), src, dst, f"{store.uri} {sequence} {p}")
+            for p in idx
+        ]
         x = normalise_frames(torch.from_numpy(np.stack(frames))[None])
         pred, new_state = model(x, hidden if state == "carry" else None)
         hidden = new_state
