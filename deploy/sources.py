@@ -110,11 +110,7 @@ def _kitti(root: Path, name: str, camera: str) -> Source:
         raise SourceError(str(exc)) from None
     intrinsics = None
     if seq.intrinsics() is not None:
-        try:
-            first = read_frame(seq.image_paths[0], rgb=False)[1]
-            intrinsics = Pinhole(*seq.intrinsics(), first.shape[1], first.shape[0])
-        except (IngestError, CameraError) as exc:
-            raise SourceError(f"{root / 'sequences' / name}: {exc}") from None
+        intrinsics = _kitti_camera(seq)
     gt = seq.poses if seq.poses is not None else np.full((len(seq), 4, 4), np.nan)
     stamps = np.round(seq.times_s * 1e9).astype(np.int64)
 
@@ -136,6 +132,24 @@ def _kitti(root: Path, name: str, camera: str) -> Source:
         intrinsics=intrinsics,
         _frames=frames,
     )
+
+
+def _kitti_camera(seq) -> Pinhole:
+    """calib.txt's camera at the size of the sequence's frames (the first that decodes: an
+    undecodable frame is skipped and reported later, not a reason to refuse the folder)."""
+    from ingest.errors import IngestError
+    from ingest.kitti import read_frame
+
+    for path in seq.image_paths:
+        try:
+            h, w = read_frame(path, rgb=False)[1].shape[:2]
+        except IngestError:
+            continue
+        try:
+            return Pinhole(*seq.intrinsics(), w, h)
+        except CameraError as exc:
+            raise SourceError(f"{path.parent.parent / 'calib.txt'}: {exc}") from None
+    raise SourceError(f"{seq.image_paths[0].parent}: no frame decodes")
 
 
 def _mcap(path: Path, camera_topic: str | None, pose_topic: str | None) -> Source:

@@ -263,6 +263,11 @@ def test_a_sequence_without_calibration_is_refused_naming_it(tmp_path):
     with pytest.raises(CameraError, match=r"sequence a has no camera calibration.*--fov DEG"):
         ClipDataset(store, ["a"], ClipSpec(clip_length=3, camera=Pinhole.from_fov(60, 32, 16)))
     ClipDataset(store, ["a"], ClipSpec(clip_length=3))  # without a camera: frames as stored
+    from trainer.config import check_against_store
+
+    train = load_config(None, ['data.train_sequences=["a[0:3]"]', 'data.val_sequences=["a[3:6]"]'])
+    with pytest.raises(CameraError, match=r"sequence a\[0:3\] has no camera calibration"):
+        check_against_store(train, store)  # before Ray starts: no worker sees it
 
     from deploy.evaluate.checkpoint import predict_sequence
 

@@ -342,10 +342,13 @@ SPLITS = (
 
 def check_against_store(cfg: TrainConfig, store) -> None:
     """Every sequence (or slice) the config names is in ``store`` (a ``ClipStore``) and within
-    its frames: a ConfigError naming the field and the nearest stored name otherwise. Run
-    before any work starts (before Ray: an error no retry can fix must not reach a worker)."""
+    its frames, and has the camera calibration its frames are resampled from: a ConfigError
+    naming the field and the nearest stored name, or a CameraError naming the sequence,
+    otherwise. Run before any work starts (before Ray: an error no retry can fix must not
+    reach a worker)."""
     import difflib
 
+    from core.store.clips import sequence_camera
     from core.store.slices import parse_sequence
 
     for field_name, get in SPLITS:
@@ -360,3 +363,4 @@ def check_against_store(cfg: TrainConfig, store) -> None:
                 near = difflib.get_close_matches(name, store.sequences, n=1, cutoff=0.6)
                 hint = f" (did you mean {near[0]!r}?)" if near and near[0] != name else ""
                 raise ConfigError(f"config field {field_name}: {spec!r}{hint}: {exc}") from None
+            sequence_camera(store, spec)
