@@ -13,6 +13,10 @@ channel repeated into R, G and B, as the model takes RGB; the source's ``notes``
 Ground truth (``gt``: camera-to-world 4x4, KITTI camera axes, metres) comes from the KITTI
 ``poses/NN.txt`` two levels above the sequence folder, the MCAP's pose topic (interpolated to
 each frame stamp, as ``ingest mcap`` does) or the store's pose column; NaN where unknown.
+
+Camera (``intrinsics``): the KITTI folder's calib.txt, the MCAP's calibration topic
+(CameraCalibration / CameraInfo) or the store's manifest; None where the source has none
+(``deploy infer --fov`` then supplies it).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core.camera import CameraError, Pinhole
 from core.errors import PoseConvGRUError
 
 
@@ -56,6 +61,9 @@ class Source:
     camera_topic: str | None = None
     camera_schema: object | None = None
     """MCAP: (mcap Schema, message encoding) of the camera channel, to copy it through."""
+    intrinsics: Pinhole | None = None
+    """The source's camera (pixels at its stated size; frames of another size of the same
+    aspect get it scaled), or None when the source has no calibration."""
     notes: list[str] = field(default_factory=list)
     _frames: object = None
 
@@ -89,12 +97,12 @@ def open_source(
         if camera not in (None, p.name):
             raise SourceError(f"{p}: the {p.name} camera folder, but --camera {camera} was given")
         return _kitti(p.parent.parent.parent, p.parent.name, p.name)
-    if (p / (cam := camera or _kitti_camera(p))).is_dir():
+    if (p / (cam := camera or _camera_folder(p))).is_dir():
         return _kitti(p.parent.parent, p.name, cam)
     if (p / "sequences").is_dir():
         if not sequence:
             raise SourceError(f"{p}: a KITTI root; name the sequence with --sequence NN")
-        return _kitti(p, sequence, camera or _kitti_camera(p / "sequences" / sequence))
+        return _kitti(p, sequence, camera or _camera_folder(p / "sequences" / sequence))
     if not p.exists():
         raise SourceError(f"{p}: no such file or directory")
     raise SourceError(
@@ -103,7 +111,7 @@ def open_source(
     )
 
 
-def _kitti_camera(seq: Path) -> str:
+def _camera_folder(seq: Path) -> str:
     """The camera of a KITTI sequence folder when none is named: image_2 (left colour) if it is
     there, else the only camera folder it has (a ``data_odometry_gray`` download: image_0)."""
     from ingest.kitti import CAMERAS
@@ -117,9 +125,12 @@ def _kitti(root: Path, name: str, camera: str) -> Source:
     from ingest.kitti import is_grayscale_png, open_sequence, read_frame
 
     try:
-        seq = open_sequence(root, name, camera)
+        seq = open_sequence(root, name, camera, require_calib=False)  # None: infer asks --fov
     except IngestError as exc:
         raise SourceError(str(exc)) from None
+    intrinsics = None
+    if seq.intrinsics() is not None:
+        intrinsics = _kitti_camera(seq)
     gt = seq.poses if seq.poses is not None else np.full((len(seq), 4, 4), np.nan)
     stamps = np.round(seq.times_s * 1e9).astype(np.int64)
     notes = []
@@ -144,8 +155,33 @@ def _kitti(root: Path, name: str, camera: str) -> Source:
             yield Frame(i, i, int(stamps[i]), rgb)
 
     return Source(
-        "kitti", str(root / "sequences" / name), name, len(seq), gt, notes=notes, _frames=frames
+        "kitti",
+        str(root / "sequences" / name),
+        name,
+        len(seq),
+        gt,
+        intrinsics=intrinsics,
+        notes=notes,
+        _frames=frames,
     )
+
+
+def _kitti_camera(seq) -> Pinhole:
+    """calib.txt's camera at the size of the sequence's frames (the first that decodes: an
+    undecodable frame is skipped and reported later, not a reason to refuse the folder)."""
+    from ingest.errors import IngestError
+    from ingest.kitti import read_frame
+
+    for path in seq.image_paths:
+        try:
+            h, w = read_frame(path, rgb=False)[1].shape[:2]
+        except IngestError:
+            continue
+        try:
+            return Pinhole(*seq.intrinsics(), w, h)
+        except CameraError as exc:
+            raise SourceError(f"{path.parent.parent / 'calib.txt'}: {exc}") from None
+    raise SourceError(f"{seq.image_paths[0].parent}: no frame decodes")
 
 
 def _mcap(path: Path, camera_topic: str | None, pose_topic: str | None) -> Source:
@@ -170,6 +206,7 @@ def _mcap(path: Path, camera_topic: str | None, pose_topic: str | None) -> Sourc
         gt = np.full((n, 4, 4), np.nan)
     # (Schema, message encoding) of the camera channel, to copy it into --mcap-out unchanged
     camera_schema = next(iter(log.camera_channels.values()), None)
+    intrinsics = _mcap_camera(log) if log.intrinsics is not None else None
 
     def frames() -> Iterator[Frame]:
         for fp in read_frames(log, 0, n - 1, salvage=True):
@@ -184,9 +221,32 @@ def _mcap(path: Path, camera_topic: str | None, pose_topic: str | None) -> Sourc
         gt,
         camera_topic=log.camera_topic,
         camera_schema=camera_schema,
+        intrinsics=intrinsics,
         notes=list(log.damage),
         _frames=frames,
     )
+
+
+def _mcap_camera(log) -> Pinhole:
+    """The calibration of an MCAP log at its stated size (else the first decodable frame's)."""
+    from ingest.mcap.reader import read_frames
+
+    size = log.calibration_size
+    if size is None:
+        size = next(
+            (
+                (p.rgb.shape[1], p.rgb.shape[0])
+                for p in read_frames(log, 0, len(log) - 1, salvage=True)
+                if p.rgb is not None
+            ),
+            None,
+        )
+        if size is None:
+            raise SourceError(f"{log.path}: no image of {log.camera_topic} decodes")
+    try:
+        return Pinhole(*log.intrinsics, *size)
+    except CameraError as exc:
+        raise SourceError(f"{log.path}: calibration of {log.camera_topic}: {exc}") from None
 
 
 def _store(uri: str, sequence: str | None) -> Source:
@@ -216,5 +276,11 @@ def _store(uri: str, sequence: str | None) -> Source:
                 continue
             yield Frame(pos, int(ids[pos]), int(stamps[pos]), rgb)
 
+    from core.store.clips import sequence_camera
+
+    try:
+        intrinsics = sequence_camera(store, sequence)
+    except CameraError:
+        intrinsics = None  # infer names the sequence and asks for --fov
     gt = store.poses(sequence)
-    return Source("store", uri, sequence, len(ids), gt, _frames=frames)
+    return Source("store", uri, sequence, len(ids), gt, intrinsics=intrinsics, _frames=frames)
