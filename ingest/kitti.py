@@ -119,13 +119,14 @@ def open_sequence(
     calib_path = seq / "calib.txt"
     key = "P" + camera[-1]
     calib = read_calib(calib_path) if calib_path.is_file() else {}
-    if key not in calib and require_calib:
-        if not calib_path.is_file():
+    if key not in calib:
+        if calib_path.is_file():  # a calib.txt without this camera's row is damaged, not absent
+            raise IngestError(f"{calib_path}: no '{key}:' row for camera {camera}")
+        if require_calib:
             raise IngestError(
                 f"{calib_path}: missing camera calibration; give the camera's horizontal field "
                 "of view with --fov DEG instead"
             )
-        raise IngestError(f"{calib_path}: no '{key}:' row for camera {camera}")
     pose_path = root / "poses" / f"{name}.txt"
     poses = None
     if pose_path.is_file():
