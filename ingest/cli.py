@@ -19,6 +19,7 @@ examples:
   ingest synth --out demo-out/kitti --sequences 3 --frames 300 --size 320x96
   ingest synth --out synth/ --follow ../shared/data/kitti_poses/04.txt --size 640x192
   ingest synth --out logs/ --format mcap --sequences 2 --first-name 5 --workers 2   # logs/05.mcap 06.mcap
+  ingest synth --out heldout/ --world heldout --sequences 2 --seed 900   # the held-out family
   ingest kitti /data/kitti/odometry --out shards/ --sequences 00 01 02 08 09 --resize 640x192
   ingest kitti /data/kitti/odometry --out shards/ --encoding jpeg --workers 8
   ingest kitti /data/kitti/odometry --out shards/ --ray auto      # chunks as Ray tasks
@@ -256,6 +257,14 @@ def _add_synth(sub) -> None:
         default=1,
         help="processes rendering at once (a long sequence is split between them)",
     )
+    p.add_argument(
+        "--world",
+        choices=["train", "heldout", "classic"],
+        default="train",
+        help="world family each sequence's look is drawn from: train (default), heldout (its "
+        "own textures, objects and camera range, never drawn for training) or classic (the "
+        "original unrandomised world); see docs/synthetic-world.md",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_run_synth)
 
@@ -282,6 +291,7 @@ def _run_synth(args) -> None:
             pose_file=pose_file,
             start=args.start,
             stride=args.stride,
+            world=args.world,
         )
         for i, (name, pose_file) in enumerate(names)
     ]

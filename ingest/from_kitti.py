@@ -86,7 +86,8 @@ class KittiSource:
             fy=fy,
             cx=cx,
             cy=cy,
-            extra={"format": "kitti-odometry", "source_size": [width, height]},
+            # meta.json (e.g. the synthetic world's draw) rides along; it cannot override these.
+            extra={**seq.meta, "format": "kitti-odometry", "source_size": [width, height]},
         )
         return SequencePlan(
             name=seq.name,

@@ -35,6 +35,7 @@ from ingest.mcap.reader import (
     associate_poses,
     poses_from_file,
     read_frames,
+    read_metadata,
     scan_camera_log,
 )
 
@@ -123,7 +124,13 @@ class McapSource:
             fy=fy,
             cx=cx,
             cy=cy,
-            extra={"format": "mcap", "schema": log.schema_name, "pose_topic": log.pose_topic},
+            # The log's "sequence" metadata (e.g. the synthetic world's draw) rides along.
+            extra={
+                **read_metadata(path),
+                "format": "mcap",
+                "schema": log.schema_name,
+                "pose_topic": log.pose_topic,
+            },  # fmt: skip
         )
         return SequencePlan(name, meta, n, self._fingerprint(path, name), with_pose, tuple(notes))
 

@@ -6,6 +6,8 @@ Layout (as distributed by cvlibs.net, ``data_odometry_color`` + ``data_odometry_
     ROOT/sequences/NN/times.txt                one timestamp per frame, seconds from sequence start
     ROOT/sequences/NN/calib.txt                "P0: 12 numbers" ... "P3:", "Tr:" (3x4, row-major)
     ROOT/poses/NN.txt                          KITTI pose file (sequences 00-10 only)
+    ROOT/sequences/NN/meta.json                optional: a JSON object describing the sequence
+                                               (not KITTI's; the synthetic world's draw)
 
 Poses are camera-to-world 3x4 matrices (KITTI convention: x right, y down, z forward, metres).
 Sequences 11-21 ship without poses; they are read with ``poses = None``.
@@ -13,8 +15,9 @@ Sequences 11-21 ship without poses; they are read with ``poses = None``.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -37,6 +40,7 @@ class KittiSequence:
     poses: np.ndarray | None  # (N, 4, 4) camera-to-world, or None for test sequences
     projection: np.ndarray  # (3, 4) projection matrix of the chosen camera (pixels)
     camera: str
+    meta: dict = field(default_factory=dict)  # meta.json, if the sequence has one
 
     def __len__(self) -> int:
         return len(self.image_paths)
@@ -120,7 +124,24 @@ def open_sequence(root: str | Path, name: str, camera: str = "image_2") -> Kitti
                 f"{pose_path}: {len(poses)} poses for {len(image_paths)} images in {image_dir}; "
                 "a KITTI pose file has one line per frame"
             )
-    return KittiSequence(name, image_paths, times, poses, calib[key], camera)
+    return KittiSequence(name, image_paths, times, poses, calib[key], camera, read_meta(seq))
+
+
+META_FILE = "meta.json"
+
+
+def read_meta(seq: Path) -> dict:
+    """A sequence folder's ``meta.json`` object ({} when there is none)."""
+    path = seq / META_FILE
+    if not path.is_file():
+        return {}
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise IngestError(f"{path}: not readable JSON ({exc}); fix or delete it") from None
+    if not isinstance(meta, dict):
+        raise IngestError(f"{path}: must hold a JSON object, found {type(meta).__name__}")
+    return meta
 
 
 def read_frame(path: Path, rgb: bool = True) -> tuple[bytes, np.ndarray]:
@@ -149,12 +170,13 @@ def write_sequence(
     projection: np.ndarray,
     poses: np.ndarray | None = None,
     camera: str = "image_2",
+    meta: dict | None = None,
 ) -> Path:
     """Write a sequence in the KITTI layout; ``frames`` are (H, W, 3) uint8 RGB arrays.
 
     ``projection`` is the chosen camera's 3x4 matrix; it is written as every P row of calib.txt
-    (one camera only). ``poses`` (N, 4, 4) camera-to-world go to ``ROOT/poses/NAME.txt``.
-    Returns the sequence folder.
+    (one camera only). ``poses`` (N, 4, 4) camera-to-world go to ``ROOT/poses/NAME.txt``,
+    ``meta`` (a JSON object) to ``meta.json``. Returns the sequence folder.
     """
     root = Path(root)
     seq = root / "sequences" / name
@@ -163,7 +185,7 @@ def write_sequence(
     for i, frame in enumerate(frames):
         write_frame(seq / camera / f"{i:06d}.png", frame)
         n += 1
-    return write_sequence_meta(root, name, n, times_s, projection, poses, camera)
+    return write_sequence_meta(root, name, n, times_s, projection, poses, camera, meta)
 
 
 def write_frame(path: Path, frame: np.ndarray) -> None:
@@ -180,6 +202,7 @@ def write_sequence_meta(
     projection: np.ndarray,
     poses: np.ndarray | None = None,
     camera: str = "image_2",
+    meta: dict | None = None,
 ) -> Path:
     """A sequence's times.txt, calib.txt and poses file, for its ``n`` frames already written
     (see :func:`write_sequence`); returns the sequence folder."""
@@ -197,4 +220,6 @@ def write_sequence_meta(
             raise IngestError(f"{seq}: {len(poses)} poses for {n} frames")
         (root / "poses").mkdir(parents=True, exist_ok=True)
         write_kitti_poses(root / "poses" / f"{name}.txt", poses)
+    if meta is not None:
+        (seq / META_FILE).write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
     return seq

@@ -18,6 +18,8 @@ from ingest.synth import (
     kitti_intrinsics,
     load_pose_file,
 )
+from ingest.synth.generate import _setup
+from ingest.synth.randomise import HELDOUT, TRAIN, draw_look
 from ingest.synth.road import CAMERA_HEIGHT
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -167,9 +169,12 @@ def test_sequence_layout_and_determinism(tmp_path):
     seq = open_sequence(tmp_path / "a", "00")
     assert len(seq) == 6
     np.testing.assert_allclose(seq.times_s, np.arange(6) / 10.0)
-    np.testing.assert_allclose(seq.poses, generate_motion(6, 5), atol=1e-9)
-    fx, fy, cx, cy = kitti_intrinsics(64, 32)
-    assert seq.intrinsics() == pytest.approx((fx, fy, cx, cy))
+    look = draw_look(5, "train")
+    cams = _setup(6, 64, 32, 5, None, 0, 1).cams  # the poses the frames were rendered from
+    np.testing.assert_allclose(seq.poses, np.linalg.inv(cams[0]) @ cams, atol=1e-9)
+    np.testing.assert_allclose(seq.poses[0], np.eye(4), atol=1e-12)
+    assert seq.intrinsics() == pytest.approx(look.intrinsics(64, 32))
+    assert seq.meta["synth"]["look"] == look.to_json() and seq.meta["synth"]["world"] == "train"
     img = read_image(seq.image_paths[0])
     assert img.shape == (32, 64, 3) and img.dtype == np.uint8
 
@@ -294,13 +299,14 @@ def test_parts_share_frames_between_workers():
     assert mixed[0][2] - mixed[0][1] == 150
 
 
+@pytest.mark.parametrize("world", ["train", "heldout"])
 @pytest.mark.parametrize("fmt", ["kitti", "mcap"])
-def test_generate_many_in_parts_writes_the_same_bytes(tmp_path, fmt):
+def test_generate_many_in_parts_writes_the_same_bytes(tmp_path, fmt, world):
     from ingest.synth import generate_log
     from ingest.synth.generate import SynthJob, generate_many
 
-    jobs = [SynthJob("00", num_frames=30, width=64, height=32, seed=4),
-            SynthJob("01", num_frames=12, width=64, height=32, seed=5)]  # fmt: skip
+    jobs = [SynthJob("00", num_frames=30, width=64, height=32, seed=4, world=world),
+            SynthJob("01", num_frames=12, width=64, height=32, seed=5, world=world)]  # fmt: skip
     ticks, done = [], []
     paths = generate_many(
         tmp_path / "many", jobs, fmt=fmt, workers=3, min_chunk=8, progress=ticks.append,
@@ -311,7 +317,7 @@ def test_generate_many_in_parts_writes_the_same_bytes(tmp_path, fmt):
     write = generate_log if fmt == "mcap" else generate_sequence
     for job in jobs:
         write(tmp_path / "one", job.name, num_frames=job.num_frames, width=64, height=32,
-              seed=job.seed)  # fmt: skip
+              seed=job.seed, world=world)  # fmt: skip
     one = {p.relative_to(tmp_path / "one"): p.read_bytes() for p in (tmp_path / "one").rglob("*")
            if p.is_file()}  # fmt: skip
     many = {p.relative_to(tmp_path / "many"): p.read_bytes()
@@ -327,3 +333,223 @@ def test_generate_many_checks_every_job_before_rendering(tmp_path):
     with pytest.raises(IngestError, match="at least 2"):
         generate_many(tmp_path, jobs, workers=2)
     assert not (tmp_path / "sequences").exists()  # nothing written
+
+
+# --------------------------------------------------------------------------------------------------
+# Domain randomisation: world families, knobs, ground truth under the randomised camera
+
+KNOBS = ("camera_height_m", "focal_scale", "max_speed", "stop_probability", "stop_s",
+         "min_radius_m", "max_grade", "traffic_per_km", "tunnel_m", "sun_elevation_deg",
+         "exposure", "exposure_drift", "fog_m", "noise", "shutter_ms", "vignette",
+         "jpeg_quality", "cloud_shadow", "object_shadow")  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def looks():
+    return {f.name: [draw_look(s, f.name) for s in range(300)] for f in (TRAIN, HELDOUT)}
+
+
+def test_families_are_disjoint_in_the_recorded_draws(looks):
+    train, held = looks["train"], looks["heldout"]
+    for key in ("ground", "road", "objects"):
+        a, b = {getattr(k, key) for k in train}, {getattr(k, key) for k in held}
+        assert a.isdisjoint(b), key
+        assert a == set(getattr(TRAIN, {"objects": "object_sets"}.get(key, key + "s")))
+    for key in ("camera_height_m", "focal_scale"):  # higher camera; wider lens
+        a, b = ([getattr(k, key) for k in draws] for draws in (train, held))
+        assert max(a) < min(b) or max(b) < min(a), key
+    assert max(abs(k.pitch_deg) for k in train) < min(abs(k.pitch_deg) for k in held)
+    assert {k.pitch_deg > 0 for k in held} == {True, False}  # up and down both drawn
+    from ingest.synth.scenery import OBJECT_SETS
+
+    train_kinds = {kind for s in TRAIN.object_sets for kind in OBJECT_SETS[s]}
+    held_kinds = {kind for s in HELDOUT.object_sets for kind in OBJECT_SETS[s]}
+    assert train_kinds.isdisjoint(held_kinds)
+
+
+def test_every_knob_stays_in_its_range_and_spreads(looks):
+    for name, draws in looks.items():
+        fam = TRAIN if name == "train" else HELDOUT
+        for key in KNOBS:
+            lo, hi = getattr(fam, key)
+            v = np.array([getattr(k, key) for k in draws], float)
+            assert np.all((v >= lo - 0.5 * (key == "jpeg_quality")) & (v <= hi + 0.5)), key
+            assert np.all(v <= hi + (0.5 if key == "jpeg_quality" else 0.0)), key
+            assert np.ptp(v) > 0.6 * (hi - lo), key  # the range is used, not one value
+        off = np.abs([k.principal_offset for k in draws])
+        assert off.max() <= fam.principal_offset and off.max() > 0.8 * fam.principal_offset
+        assert 0.2 < np.mean([k.tunnel for k in draws]) < 0.5
+    assert len({k.jpeg_quality for k in looks["train"]}) > 20
+
+
+def test_look_is_a_pure_function_of_seed_and_family():
+    from ingest.synth.randomise import Look
+
+    a = draw_look(7, "train")
+    assert a == draw_look(7, "train") and a != draw_look(8, "train")
+    assert draw_look(7, "heldout").world == "heldout"
+    assert Look.from_json(a.to_json()) == a
+    with pytest.raises(IngestError, match="unknown world family"):
+        draw_look(0, "nowhere")
+
+
+def test_drives_reach_30_ms_stand_still_turn_sharply_and_climb():
+    from ingest.synth.motion import DriveStyle, drive
+    from ingest.synth.terrain import Terrain
+
+    style = DriveStyle(max_speed=30.0, stop_probability=0.3, stop_s=4.0, min_radius_m=7.0)
+    fastest, longest_stop, yaw_rate, grades = 0.0, 0, 0.0, []
+    for seed in range(4):
+        terrain = Terrain.draw(np.random.default_rng(seed), 0.08)
+        cams = drive(900, seed, 10.0, style, terrain, 1.5)
+        p = cams[:, :3, 3]
+        speed = np.linalg.norm(np.diff(p, axis=0), axis=1) * 10.0
+        assert speed.max() <= 30.0 * 1.005  # (arc length is horizontal: +0.3 % on 8 % grades)
+        fastest = max(fastest, speed.max())
+        still = np.r_[0, (speed < 1e-3).astype(int), 0]
+        runs = np.diff(np.flatnonzero(np.diff(still)))[::2]
+        longest_stop = max(longest_stop, runs.max(initial=0))
+        yaw = np.unwrap(np.arctan2(cams[:, 0, 2], cams[:, 2, 2]))
+        yaw_rate = max(yaw_rate, np.abs(np.diff(yaw)).max() * 10.0)
+        # The camera sits exactly 1.5 m above the ground, which rises and falls.
+        np.testing.assert_allclose(terrain.height(p[:, 0], p[:, 2]) - p[:, 1], 1.5, atol=1e-9)
+        grades.append(np.ptp(p[:, 1]))
+    assert fastest > 25.0 and longest_stop >= 15  # frames standing still (1.5 s)
+    assert yaw_rate > 0.5  # rad/s: sharper than the original world's 0.46
+    assert max(grades) > 3.0  # m of climb within a drive
+
+
+def test_the_written_poses_carry_the_mount_pitch_and_height():
+    from ingest.synth.motion import DriveStyle, drive
+    from ingest.synth.terrain import Terrain
+
+    style = DriveStyle(max_speed=12.0, stop_probability=0.0, min_radius_m=1e4)  # straight
+    cams = drive(120, 1, 10.0, style, Terrain.flat(), 1.8, pitch_deg=4.0, roll_deg=-1.0)
+    written = np.linalg.inv(cams[0]) @ cams
+    rel = np.linalg.inv(written[:-1]) @ written[1:]
+    t = rel[:, :3, 3]
+    moving = np.linalg.norm(t, axis=1) > 0.2
+    pitch = np.degrees(np.arctan2(-t[moving, 1], t[moving, 2]))  # travel direction seen by camera
+    np.testing.assert_allclose(pitch, 4.0, atol=0.35)  # (the body pitches a little as it brakes)
+    down = cams[:, :3, :3].transpose(0, 2, 1) @ np.array([0.0, 1.0, 0.0])  # gravity, camera frame
+    roll = np.degrees(np.arctan2(down[:, 0], down[:, 1]))  # + = rolled clockwise from behind
+    np.testing.assert_allclose(roll, -1.0, atol=0.3)
+    np.testing.assert_allclose(cams[:, 1, 3], -1.8, atol=1e-12)  # ground at y = 0
+
+    shot = _setup(40, 64, 32, 11, None, 0, 1, "heldout")
+    road, c = shot.renderer.world.road, shot.cams[:, :3, 3]
+    above = road.ground_height(c[:, 0], c[:, 2]) - c[:, 1]
+    np.testing.assert_allclose(above, shot.look.camera_height_m, atol=0.01)
+    np.testing.assert_allclose(shot.poses, np.linalg.inv(shot.cams[0]) @ shot.cams, atol=1e-12)
+
+
+def _traffic_seed(world="train"):
+    for seed in range(50):
+        shot = _setup(30, 96, 48, seed, None, 0, 1, world)
+        if shot.details["vehicles"] > 3:
+            return seed, shot
+    raise AssertionError("no seed with traffic")
+
+
+def test_vehicles_move_and_the_camera_does_not_follow_them(monkeypatch):
+    from dataclasses import replace
+
+    from ingest.synth import generate
+
+    seed, shot = _traffic_seed()
+    world = shot.renderer.world
+    on0, xz0 = world.traffic.positions(0.0, world.road)
+    on1, xz1 = world.traffic.positions(1.0, world.road)
+    both = np.intersect1d(on0, on1)
+    assert len(both) > 0
+    step = np.linalg.norm(xz1[np.isin(on1, both)] - xz0[np.isin(on0, both)], axis=1)
+    np.testing.assert_allclose(step, world.traffic.speed[both], rtol=0.05)  # 1 s at own speed
+    # Same camera poses without any traffic at all.
+    quiet = replace(shot.look, traffic_per_km=0.0)
+    monkeypatch.setattr(generate, "draw_look", lambda s, w: quiet)
+    calm = _setup(30, 96, 48, seed, None, 0, 1, "train")
+    assert calm.details["vehicles"] == 0
+    np.testing.assert_array_equal(calm.cams, shot.cams)
+    # A parked camera sees the traffic move (and nothing else changes without sensor noise).
+    r = shot.renderer
+    frames = [r.render(shot.cams[0], time_s=t) for t in np.arange(0.0, 12.0, 0.5)]
+    assert max(np.abs(f.astype(int) - frames[0]).max() for f in frames) > 40
+    still = [calm.renderer.render(shot.cams[0], time_s=t) for t in (0.0, 5.0)]
+    np.testing.assert_array_equal(still[0], still[1])
+
+
+def test_intrinsics_recorded_are_the_renderers(tmp_path):
+    from ingest.mcap.reader import scan_camera_log
+    from ingest.synth import generate_log
+
+    for world, seed in (("train", 4), ("heldout", 4)):
+        shot = _setup(4, 96, 48, seed, None, 0, 1, world)
+        want = shot.look.intrinsics(96, 48)
+        assert shot.renderer.intrinsics == pytest.approx(want)
+        generate_sequence(tmp_path / world, "00", num_frames=4, width=96, height=48, seed=seed,
+                          world=world)  # fmt: skip
+        assert open_sequence(tmp_path / world, "00").intrinsics() == pytest.approx(want)
+        log = generate_log(tmp_path / world, "00", num_frames=4, width=96, height=48, seed=seed,
+                           world=world)  # fmt: skip
+        assert scan_camera_log(log).intrinsics == pytest.approx(want)
+    assert draw_look(4, "heldout").focal_scale < 0.75  # the families' lenses differ
+
+
+def test_tunnels_darken_with_a_lagging_auto_exposure():
+    from ingest.synth.sensor import exposure_schedule
+
+    dark = np.r_[np.zeros(20), np.ones(40), np.zeros(20)]
+    g = exposure_schedule(dark, 1.0, 0.0, 0, 10.0)
+    assert g[:20] == pytest.approx(1.0)
+    assert 1.0 < g[22] < g[30] < g[59] <= 1.0 / np.sqrt(0.3) + 1e-9  # adapts over ~1 s
+    assert g[61] > 1.1  # just out of the tunnel: still over-exposed
+    for seed in range(60):  # a drawn tunnel the drive goes through
+        shot = _setup(120, 64, 32, seed, None, 0, 1, "train")
+        if "tunnel_m" in shot.details and shot.gains.max() > 1.3 * shot.gains.min():
+            break
+    else:
+        raise AssertionError("no drive through a tunnel in 60 seeds")
+    inside = int(np.argmax(shot.gains / shot.look.exposure))
+    top = shot.render(inside)[:6].astype(float)
+    assert top[..., 2].mean() - top[..., 0].mean() < 15  # a ceiling overhead, not blue sky
+
+
+def test_objects_cast_shadows_away_from_the_sun():
+    shot = _setup(30, 64, 32, 2, None, 0, 1, "train")
+    world = shot.renderer.world
+    assert world.shadows is not None
+    sun, sc = world.palette.sun, world.scenery
+    tall = np.flatnonzero(sc.radius > 4.0)[:20]
+    away = -sun[[0, 2]] / np.linalg.norm(sun[[0, 2]])
+    lean = 1.0 / np.tan(np.arcsin(-sun[1]))  # shadow length per metre of height
+    beside = sc.centre[tall][:, [0, 2]] + away * (sc.radius[tall, None] * 0.5 * lean + 0.5)
+    toward = sc.centre[tall][:, [0, 2]] - away * (sc.radius[tall, None] * 1.5 + 3.0)
+    assert world.shadows.at(beside[:, 0], beside[:, 1]).mean() > 0.5
+    assert world.shadows.at(toward[:, 0], toward[:, 1]).mean() < 0.5
+
+
+@pytest.mark.parametrize("fmt", ["kitti", "mcap"])
+def test_world_flag_reaches_the_store(tmp_path, fmt):
+    from core.store import ClipStore
+    from ingest.cli import main as ingest_main
+
+    out = tmp_path / "synth"
+    argv = ["synth", "--out", str(out), "--format", fmt, "--world", "heldout", "--frames", "3",
+            "--size", "64x32", "--seed", "9", "-q"]  # fmt: skip
+    assert ingest_main(argv) == 0
+    if fmt == "kitti":
+        from ingest.from_kitti import ingest_kitti
+
+        ingest_kitti(out, tmp_path / "store", progress=False, workers=1)
+    else:
+        from ingest.from_mcap import ingest_mcap
+
+        ingest_mcap([out / "00.mcap"], tmp_path / "store", progress=False, workers=1)
+    store = ClipStore.open(tmp_path / "store")
+    (meta,) = [store.meta(k) for k in store.sequences]
+    synth = meta.extra["synth"]
+    assert synth["world"] == "heldout" and synth["look"] == draw_look(9, "heldout").to_json()
+    assert meta.fx == pytest.approx(draw_look(9, "heldout").intrinsics(64, 32)[0])
+    with pytest.raises(SystemExit) as bad:
+        ingest_main([*argv[:-3], "--world", "nowhere"])
+    assert bad.value.code == 2

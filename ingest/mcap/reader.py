@@ -56,6 +56,7 @@ from ingest.mcap.errors import McapDamageError, McapTopicError
 from ingest.mcap.poses import associate_poses, body_to_optical, poses_from_file
 
 __all__ = [
+    "read_metadata",
     "CameraLog",
     "FramePayload",
     "TopicInfo",
@@ -578,3 +579,28 @@ def read_frames(
                 yield FramePayload(i, stamp, None, None, None, f"{where}: {exc}", msg.data)
                 continue
             yield FramePayload(i, stamp, pixels, encoded, fmt, None, msg.data)
+
+
+def read_metadata(path: str | os.PathLike, name: str = "sequence") -> dict:
+    """The log's MCAP Metadata record called ``name`` as a dict, each value JSON-decoded where
+    it is JSON (the synthetic world writes its draw there); {} when there is none, or when the
+    file is too damaged for the library's reader (the frames may still be salvaged)."""
+    import json
+
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    out: dict = {}
+    try:
+        with open(path, "rb") as f:
+            for record in make_reader(f).iter_metadata():
+                if record.name != name:
+                    continue
+                for key, value in record.metadata.items():
+                    try:
+                        out[key] = json.loads(value)
+                    except ValueError:
+                        out[key] = value
+    except (McapError, OSError, ValueError, EOFError):
+        return {}
+    return out

@@ -145,6 +145,7 @@ def write_camera_log(
     frame_id: str = "camera",
     jpeg_quality: int = 90,
     row_padding: int = 0,
+    metadata: dict[str, dict[str, str]] | None = None,
 ) -> None:
     """Write ``frames`` ((H, W, 3) uint8 RGB) as an MCAP camera log at ``path``.
 
@@ -158,6 +159,7 @@ def write_camera_log(
     ``intrinsics``: (fx, fy, cx, cy) in pixels -> one calibration message on
     ``/camera/calibration`` at ``timestamps_ns[0]``.
     ``index=False`` writes no summary section and no chunk/message indexes.
+    ``metadata``: MCAP Metadata records, name -> {key: string value}.
     """
     ts = _check_frames(frames, timestamps_ns)
     if encoding not in ("protobuf", "ros2"):
@@ -211,6 +213,8 @@ def write_camera_log(
         profile="ros2" if encoding == "ros2" else "", library="poseconvgru ingest.mcap.writer"
     )
     out = _Channels(writer, encoding)
+    for name, data in (metadata or {}).items():
+        writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
     h, w = np.asarray(frames[0]).shape[:2] if len(frames) else (0, 0)
     if intrinsics is not None and len(frames):
         out.write(

@@ -8,12 +8,14 @@ motion); yaw is a rotation about +y (down), so a positive yaw rate turns the car
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from core.trajectory_io import read_kitti_poses
 from ingest.errors import IngestError
+from ingest.synth.terrain import Terrain
 
 MAX_SPEED = 15.0  # m/s (54 km/h, urban KITTI driving)
 MAX_ACCEL = 2.0  # m/s^2 when speeding up
@@ -50,15 +52,100 @@ def _rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def generate_motion(num_frames: int, seed: int, rate_hz: float = 10.0) -> np.ndarray:
+@dataclass(frozen=True)
+class DriveStyle:
+    """How a generated car drives: the defaults are the original world's (0-15 m/s)."""
+
+    max_speed: float = MAX_SPEED  # m/s
+    stop_probability: float = 0.12  # share of speed segments whose target is a full stop
+    stop_s: float | None = None  # s of standstill per stop (0.5-1.5x); None: a segment's length
+    min_radius_m: float = MIN_RADIUS  # m: the tightest turn
+
+
+def generate_motion(
+    num_frames: int, seed: int, rate_hz: float = 10.0, style: DriveStyle | None = None
+) -> np.ndarray:
     """A car-like camera trajectory: (num_frames, 4, 4) camera-to-world poses, first = identity.
 
-    Speed follows random targets in [0, 15] m/s (including stops) with bounded acceleration and
-    jerk; curvature follows random targets (straights, gentle bends, tight turns) with a bounded
-    rate of change and a lateral-acceleration limit, so the yaw rate stays below ~0.46 rad/s.
-    Pitch and roll are small (< 1 degree) and come from the accelerations, as a car body's do.
+    Speed follows random targets in [0, max_speed] m/s (including stops) with bounded
+    acceleration and jerk; curvature follows random targets (straights, gentle bends, tight turns)
+    with a bounded rate of change and a lateral-acceleration limit, so the yaw rate stays below
+    ~0.46 rad/s (the default style) to ~0.6 rad/s (a 7 m radius). Pitch and roll are small
+    (< 1 degree) and come from the accelerations, as a car body's do. Flat ground (y = 0).
     Frames are ``1 / rate_hz`` seconds apart.
     """
+    x, z, yaw, pitch, roll = _integrate(num_frames, seed, rate_hz, style or DriveStyle())
+    out = np.empty((num_frames, 4, 4))
+    for i in range(num_frames):
+        T = np.eye(4)
+        T[:3, :3] = _rot_y(yaw[i]) @ _rot_x(pitch[i]) @ _rot_z(roll[i])
+        T[:3, 3] = (x[i], 0.0, z[i])
+        out[i] = T
+    return out
+
+
+def drive(
+    num_frames: int,
+    seed: int,
+    rate_hz: float,
+    style: DriveStyle,
+    terrain: Terrain,
+    height_m: float,
+    pitch_deg: float = 0.0,
+    roll_deg: float = 0.0,
+) -> np.ndarray:
+    """Camera-to-world poses of a camera on a car driving over ``terrain`` (gravity frame).
+
+    The camera sits ``height_m`` vertically above the ground under it; the car body follows the
+    ground's grade (pitch) and cross slope (roll) plus the small body motions of
+    :func:`generate_motion`; the camera is mounted on it pitched down by ``pitch_deg`` and rolled
+    by ``roll_deg`` (clockwise seen from behind). The world frame is gravity aligned (y down),
+    not the first camera frame: :func:`rebase` gives poses that start at the identity.
+    """
+    x, z, yaw, pitch, roll = _integrate(num_frames, seed, rate_hz, style)
+    gx, gz = terrain.slope(x, z)
+    s, c = np.sin(yaw), np.cos(yaw)
+    grade = -(gx * s + gz * c)  # rise per metre along the heading (y is down)
+    cross = -(gx * c - gz * s)  # rise per metre to the right
+    y = terrain.height(x, z) - height_m
+    mount = _rot_x(-np.radians(pitch_deg)) @ _rot_z(np.radians(roll_deg))
+    out = np.empty((num_frames, 4, 4))
+    for i in range(num_frames):
+        T = np.eye(4)
+        body = _rot_y(yaw[i]) @ _rot_x(pitch[i] + np.arctan(grade[i]))
+        T[:3, :3] = body @ _rot_z(roll[i] - np.arctan(cross[i])) @ mount
+        T[:3, 3] = (x[i], y[i], z[i])
+        out[i] = T
+    return out
+
+
+def _speed_plan(rng, duration, style: DriveStyle):
+    """Switch times and target speeds (m/s) of the speed controller."""
+    speed_t = _segments(rng, duration, (4.0, 12.0))
+    speed_target = np.where(
+        rng.uniform(size=len(speed_t)) < style.stop_probability,
+        0.0,
+        rng.uniform(2.0, style.max_speed, len(speed_t)),
+    )
+    speed_target[0] = rng.uniform(4.0, min(12.0, style.max_speed))  # start rolling
+    return speed_t, speed_target
+
+
+def _long_stops(rng, speed_t, speed_target, style: DriveStyle, duration):
+    """Stretch each stop segment to braking time + ``stop_s`` (0.5-1.5x) of standstill."""
+    span = np.diff(np.r_[speed_t, max(speed_t[-1], duration)])
+    hold = rng.uniform(0.5, 1.5, len(span)) * style.stop_s
+    before = np.r_[speed_target[0], speed_target[:-1]]
+    stop = speed_target == 0.0
+    span[stop] = before[stop] / 1.5 + 2.0 + hold[stop]  # braking from the previous target
+    t = np.r_[0.0, np.cumsum(span)[:-1]]
+    while t[-1] < duration:  # longer stops: cover the drive with the last target
+        t, speed_target = np.r_[t, t[-1] + span[-1]], np.r_[speed_target, speed_target[-1]]
+    return t, speed_target
+
+
+def _integrate(num_frames, seed, rate_hz, style: DriveStyle):
+    """Per frame: x, z (m), yaw, body pitch, body roll (rad) of the generated drive."""
     if num_frames < 1:
         raise IngestError(f"generate_motion: num_frames must be >= 1, got {num_frames}")
     if not rate_hz > 0:
@@ -67,21 +154,20 @@ def generate_motion(num_frames: int, seed: int, rate_hz: float = 10.0) -> np.nda
     dt = 1.0 / (rate_hz * SUBSTEPS)
     n = (num_frames - 1) * SUBSTEPS + 1
     duration = n * dt
+    max_speed, min_radius = float(style.max_speed), float(style.min_radius_m)
 
-    speed_t = _segments(rng, duration, (4.0, 12.0))
-    speed_target = np.where(
-        rng.uniform(size=len(speed_t)) < 0.12, 0.0, rng.uniform(2.0, MAX_SPEED, len(speed_t))
-    )
-    speed_target[0] = rng.uniform(4.0, 12.0)  # start rolling: a sequence of a parked car is dull
+    speed_t, speed_target = _speed_plan(rng, duration, style)
     curve_t = _segments(rng, duration, (2.0, 8.0))
     kinds = rng.uniform(size=len(curve_t))
     signs = rng.choice([-1.0, 1.0], len(curve_t))
     curve_target = np.where(
         kinds < 0.45,
         0.0,
-        np.where(kinds < 0.85, rng.uniform(1 / 300, 1 / 60, len(curve_t)), 1 / MIN_RADIUS),
+        np.where(kinds < 0.85, rng.uniform(1 / 300, 1 / 60, len(curve_t)), 1 / min_radius),
     )
     curve_target *= signs
+    if style.stop_s is not None:
+        speed_t, speed_target = _long_stops(rng, speed_t, speed_target, style, duration)
 
     times = np.arange(n) * dt
     v_goal = speed_target[np.searchsorted(speed_t, times, side="right") - 1]
@@ -89,24 +175,19 @@ def generate_motion(num_frames: int, seed: int, rate_hz: float = 10.0) -> np.nda
 
     v = float(speed_target[0])
     a = kappa = yaw = x = z = 0.0
-    out = np.empty((num_frames, 4, 4))
+    out = np.empty((5, num_frames))
     for k in range(n):
         if k % SUBSTEPS == 0:
             a_lat = v * v * kappa
-            pitch = PITCH_PER_ACCEL * a
-            roll = -ROLL_PER_LAT_ACCEL * a_lat
-            T = np.eye(4)
-            T[:3, :3] = _rot_y(yaw) @ _rot_x(pitch) @ _rot_z(roll)
-            T[:3, 3] = (x, 0.0, z)
-            out[k // SUBSTEPS] = T
+            out[:, k // SUBSTEPS] = (x, z, yaw, PITCH_PER_ACCEL * a, -ROLL_PER_LAT_ACCEL * a_lat)
         vt = v_goal[k]
         # The extra -0.3 m/s^2 when stopping makes the car actually reach 0 (not asymptotically).
         a_cmd = min(max(0.5 * (vt - v) - (0.3 if vt == 0.0 else 0.0), -MAX_DECEL), MAX_ACCEL)
         a += min(max(a_cmd - a, -MAX_JERK * dt), MAX_JERK * dt)
         if v <= 0.0 and a < 0.0:
             a = 0.0  # a stopped car does not roll backwards
-        v = min(max(v + a * dt, 0.0), MAX_SPEED)
-        k_lim = min(1.0 / MIN_RADIUS, MAX_LAT_ACCEL / max(v * v, 1e-6))
+        v = min(max(v + a * dt, 0.0), max_speed)
+        k_lim = min(1.0 / min_radius, MAX_LAT_ACCEL / max(v * v, 1e-6))
         kt = min(max(k_goal[k], -k_lim), k_lim)
         step = MAX_CURVATURE_RATE * dt
         kappa = min(max(kappa + min(max(kt - kappa, -step), step), -k_lim), k_lim)

@@ -149,6 +149,9 @@ def project_faces(shape, sc: Scenery, tiles, R_cw, cam, K, shade_fn, fog_fn, haz
     area = np.abs(np.linalg.det(J))
     level_f = np.floor(0.5 * np.log2(np.maximum(area, 1e-12)) + 0.3)
     shade = shade_fn(sc.normals[faces])
+    if sc.light is not None:  # faces out of the sun (a tunnel's inside) have their own light
+        fixed = sc.light[faces]
+        shade = np.where(np.isnan(fixed), shade, fixed).astype(np.float32)
     fog = fog_fn(fdist)
     cols = shade[:, None] * (1.0 - fog[:, None]) * np.ones(3, np.float32)
     haze_part = fog[:, None] * haze

@@ -19,6 +19,8 @@ import numpy as np
 from ingest.errors import IngestError
 from ingest.synth.raster import draw_scenery
 from ingest.synth.road import sample
+from ingest.synth.scenery import merge
+from ingest.synth.sensor import Sensor, motion_blur, vignette_map
 from ingest.synth.textures import NOISE_PERIOD, NOISE_SIZE
 from ingest.synth.world import OCTAVES_M, World
 
@@ -27,7 +29,6 @@ KITTI_SIZE = (1241.0, 376.0)
 KITTI_K = (718.856, 718.856, 607.1928, 185.2157)  # fx, fy, cx, cy in pixels
 MIN_SIZE = 16  # pixels, each side
 GROUND_MAX_M = 700.0  # farther ground is pure haze
-SENSOR_NOISE = 1.2 / 255.0  # std of per-pixel noise (RGB in [0, 1])
 
 
 def kitti_intrinsics(width: int, height: int) -> tuple[float, float, float, float]:
@@ -66,9 +67,11 @@ class Renderer:
         width: int,
         height: int,
         intrinsics: tuple[float, float, float, float] | None = None,
+        sensor: Sensor | None = None,
     ):
         """``intrinsics``: (fx, fy, cx, cy) in pixels at ``width`` x ``height``; None is the KITTI
-        camera resized to that size (:func:`kitti_intrinsics`)."""
+        camera resized to that size (:func:`kitti_intrinsics`). ``sensor``: noise, vignetting,
+        motion blur, white balance (None: the original world's camera)."""
         if int(width) < MIN_SIZE or int(height) < MIN_SIZE:
             raise IngestError(
                 f"Renderer: image size {width}x{height} is too small (at least "
@@ -88,8 +91,10 @@ class Renderer:
         ).astype(np.float32)  # camera frame, z = 1
         self._ray_norm = np.linalg.norm(self._rays, axis=0)
         self._pixel_angle = 1.0 / np.sqrt(fx * fy)  # radians per pixel
-        r2 = ((u - cx) / cx) ** 2 + ((v - cy) / (0.5 * self.height)) ** 2
-        self._vignette = (1.0 - 0.06 * r2).astype(np.float32)[..., None]
+        self.sensor = sensor or Sensor()
+        self._vignette = vignette_map(self.width, self.height, cx, cy, self.sensor.vignette)
+        wb = self.sensor.white_balance
+        self._wb = None if wb is None else np.asarray(wb, np.float32)
         # Skyline heights (rad) tabulated over azimuth: a sum of ~60 sines per pixel is slow.
         az = np.linspace(-np.pi, np.pi, 8193)
         self._hill_az = az
@@ -104,11 +109,21 @@ class Renderer:
             [[(len(chain[0][0]), len(chain[0])) for chain in t] for t in lib], np.float64
         )
 
-    def render(self, pose: np.ndarray, frame_index: int | None = None) -> np.ndarray:
+    def render(
+        self,
+        pose: np.ndarray,
+        frame_index: int | None = None,
+        *,
+        time_s: float | None = None,
+        gain: float = 1.0,
+        motion: np.ndarray | None = None,
+    ) -> np.ndarray:
         """The view from camera-to-world ``pose`` (4x4) as (H, W, 3) uint8 RGB.
 
         With ``frame_index``, adds sensor noise drawn from (world seed, frame_index), so frames
-        stay reproducible; without, the image is a pure function of the pose.
+        stay reproducible; without, the image is a pure function of the pose. ``time_s`` places
+        the moving traffic (default ``frame_index / rate``, else 0); ``gain`` is the exposure;
+        ``motion`` (inv(pose) @ next pose, 4x4) blurs the frame over the sensor's shutter time.
         """
         pose = np.asarray(pose, dtype=np.float64)
         R = pose[:3, :3]
@@ -142,9 +157,15 @@ class Renderer:
         def shade(normals):
             return (0.62 + 0.5 * np.clip(normals @ sun, 0.0, None)).astype(np.float32)
 
+        scenery = self.world.scenery
+        traffic = self.world.traffic
+        if traffic is not None and len(traffic):
+            if time_s is None:
+                time_s = 0.0 if frame_index is None else frame_index / self.sensor.rate_hz
+            scenery = merge(scenery, traffic.scenery(time_s, road, cam))
         draw_scenery(
             img,
-            self.world.scenery,
+            scenery,
             self.world.library,
             self._means,
             self._tiles,
@@ -156,9 +177,17 @@ class Renderer:
             pal.sky_horizon.astype(np.float32),
         )
         img = cv2.GaussianBlur(img, (3, 3), 0.5) * self._vignette
+        fraction = self.sensor.shutter_s * self.sensor.rate_hz
+        if motion is not None and fraction > 0:
+            img = motion_blur(img, self.K, np.asarray(motion, np.float64), fraction)
+        if self._wb is not None:
+            img *= self._wb
         if frame_index is not None:
             rng = np.random.default_rng([self.world.seed, int(frame_index), 0x6E6F6973])
-            img += SENSOR_NOISE * rng.standard_normal(img.shape, dtype=np.float32)
+            noise = np.float32(self.sensor.noise / 255.0)
+            img += noise * rng.standard_normal(img.shape, dtype=np.float32)
+        if gain != 1.0:
+            img *= np.float32(gain)
         return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
     def _fog(self, dist: np.ndarray) -> np.ndarray:
@@ -197,7 +226,7 @@ class Renderer:
         lat, s = road.locate(x, z)
         alat = np.abs(lat)
         half = road.half_width
-        mix = _smoothstep(0.5 + 0.45 * n0 + 0.25 * n1)[:, None]
+        mix = _smoothstep(0.5 + pal.soil_bias + 0.45 * n0 + 0.25 * n1)[:, None]
         soil = pal.grass * (1 - mix) + pal.dirt * mix
         lum = 1.0 + 0.1 * n1 + 0.14 * n2 + 0.13 * n3 + 0.1 * n4
         col = soil * lum[:, None]
@@ -205,9 +234,25 @@ class Renderer:
         if np.any(near_road):
             i = np.flatnonzero(near_road)
             col[i] = self._shade_road(i, lat, alat, s, fp_t, fp_r, noise, col)
+        if world.look is not None:
+            col = col * self._ground_light(x, z, lat, s)[:, None]
         col = col.astype(np.float32)
         fog = self._fog(dist)[:, None]
         return col + fog * (pal.sky_horizon - col)
+
+    def _ground_light(self, x, z, lat, s) -> np.ndarray:
+        """Light on the ground at world (x, z): cloud and object shadows, tunnel lamps."""
+        world, pal = self.world, self.world.palette
+        light = np.ones(len(x), np.float32)
+        if pal.cloud_shadow > 0:  # cloud shadows drift over the fields: ~100 m blobs
+            cov = sample(world.clouds, np.mod(x * 0.3, 256), np.mod(z * 0.3, 256))
+            light *= 1.0 - pal.cloud_shadow * _smoothstep(0.8 * (cov - 0.3))
+        if world.shadows is not None:
+            light *= 1.0 - pal.object_shadow * world.shadows.at(x, z)
+        if world.tunnel is not None:
+            inside = world.tunnel.inside(s, lat)
+            light[inside] = world.tunnel.ground_light(s[inside])
+        return light
 
     def _shade_road(self, i, lat, alat, s, fp_t, fp_r, noise, col):
         road, pal = self.world.road, self.world.palette
@@ -224,13 +269,22 @@ class Renderer:
         tone = tone - 0.1 * _smoothstep(n0 - 1.1) + 0.05 * _smoothstep(-n0 - 1.2)
         track = np.abs(np.abs(alat - 0.5 * lane) - 0.8)
         tone = tone - 0.06 * np.clip(1.0 - track / 0.45, 0.0, 1.0)
+        if pal.joints_m > 0:  # concrete slabs: a dark joint across the road every few metres
+            ph = np.abs(np.mod(s, pal.joints_m) - 0.5 * pal.joints_m)
+            tone = tone - 0.25 * _cover(0.02 - (0.5 * pal.joints_m - ph), fp_r)
         asphalt = _cover(half - alat, fp_t)[:, None]
         col = col + asphalt * (pal.asphalt * tone[:, None] - col)
-        # Markings: solid edge lines and a dashed centre line (3 m on, 6 m off), worn.
+        # Markings: solid edge lines and a dashed centre line (3 m on, 6 m off), worn; or a
+        # double solid centre line.
         edge = _cover(0.075 - np.abs(alat - (half - 0.3)), fp_t)
-        ph = np.mod(s, 9.0)
-        dash = _cover(np.maximum(np.minimum(ph, 3.0 - ph), ph - 9.0), fp_r)
-        centre = _cover(0.06 - alat, fp_t) * dash
+        if not pal.edge_lines:
+            edge = np.zeros_like(edge)
+        if pal.centre_line == "double":
+            centre = _cover(0.05 - np.abs(alat - 0.1), fp_t)
+        else:
+            ph = np.mod(s, 9.0)
+            dash = _cover(np.maximum(np.minimum(ph, 3.0 - ph), ph - 9.0), fp_r)
+            centre = _cover(0.06 - alat, fp_t) * dash
         paint = (np.maximum(edge, centre) * np.clip(0.85 + 0.15 * n3 - 0.1 * n2, 0, 1))[:, None]
         return col + paint * (pal.marking - col)
 

@@ -2,7 +2,8 @@
 
 World frame = KITTI camera frame of the first pose (x right, y down, z forward, metres). The car
 drives in the right-hand lane of a two-lane road, so the road centreline is the camera path
-shifted half a lane to the left; the ground lies ``CAMERA_HEIGHT`` below the camera path.
+shifted half a lane to the left; the ground lies ``camera_height`` (default ``CAMERA_HEIGHT``,
+KITTI's 1.65 m) below the camera path, or follows a :class:`~.terrain.Terrain` (hills).
 
 :meth:`Road.locate` answers, for world points (x, z): ``lat`` the signed lateral offset from the
 centreline (metres, + to the right of the driving direction) and ``s`` the arc length of the
@@ -24,6 +25,8 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+
+from ingest.synth.terrain import Terrain
 
 CAMERA_HEIGHT = 1.65  # m, KITTI camera above the road
 SAMPLE_M = 0.25  # m between centreline samples
@@ -69,6 +72,7 @@ class Road:
     cell: float  # m per grid cell
     nearest: np.ndarray  # (rows, cols) int32 index of the nearest sample (rows = z, cols = x)
     height: np.ndarray  # (rows, cols) float32 smooth ground y, cells as ``nearest``
+    camera_height: float = CAMERA_HEIGHT  # m: the camera's optical centre above the road
 
     @property
     def half_width(self) -> float:
@@ -76,8 +80,16 @@ class Road:
         return self.lane_width
 
     @classmethod
-    def from_poses(cls, poses: np.ndarray, rng: np.random.Generator) -> Road:
-        """Lay a road under the camera path of ``poses`` ((N, 4, 4) camera-to-world)."""
+    def from_poses(
+        cls,
+        poses: np.ndarray,
+        rng: np.random.Generator,
+        camera_height: float = CAMERA_HEIGHT,
+        terrain: Terrain | None = None,
+    ) -> Road:
+        """Lay a road under the camera path of ``poses`` ((N, 4, 4) camera-to-world), the
+        camera ``camera_height`` m above it. With ``terrain`` (a generated drive over hills) the
+        ground is that height field everywhere; without, it is derived from the path."""
         lane = float(rng.uniform(3.0, 3.7))
         shoulder = float(rng.uniform(0.3, 1.2))
         p = poses[:, :3, 3]
@@ -101,12 +113,21 @@ class Road:
         if driven.size == 0:  # a parked car: one sample under it
             driven = np.array([np.argmin(np.abs(s - EXTEND_M))])
         _, _, near_driven = _nearest_grid(path[driven], (origin, cell, nearest.shape))
-        ground = ys + CAMERA_HEIGHT
-        height = ground[driven][near_driven].astype(np.float32)
-        height = cv2.GaussianBlur(height, (0, 0), max(HEIGHT_BLUR_M / cell, 1.0))
+        ground = ys + camera_height
+        if terrain is None:
+            height = ground[driven][near_driven].astype(np.float32)
+            height = cv2.GaussianBlur(height, (0, 0), max(HEIGHT_BLUR_M / cell, 1.0))
+        else:  # the terrain itself, at cell centres (ground_height samples them there)
+            rows, cols = nearest.shape
+            gx = origin[0] + (np.arange(cols) + 0.5) * cell
+            gz = origin[1] + (np.arange(rows) + 0.5) * cell
+            height = terrain.height(gx[None, :], gz[:, None]).astype(np.float32)
+            ground = terrain.height(path[:, 0], path[:, 1])
         path3 = np.stack([path[:, 0], ys, path[:, 1]], axis=1)
         ct = _unit(np.gradient(c, axis=0))
-        return cls(c, ct, cs, path3, ground, lane, shoulder, origin, cell, nearest, height)
+        return cls(
+            c, ct, cs, path3, ground, lane, shoulder, origin, cell, nearest, height, camera_height
+        )
 
     def locate(self, x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(lat, s) of world points: signed offset from the centreline (+ right) and arc length.
@@ -140,10 +161,11 @@ class Road:
     def height_offset(self, position: np.ndarray) -> float:
         """Vertical shift (m, + down) of the world for a camera at ``position`` (x, y, z).
 
-        Shifting ground and objects by it puts the road exactly CAMERA_HEIGHT below the camera.
+        Shifting ground and objects by it puts the road exactly ``camera_height`` below the
+        camera.
         """
         p = np.asarray(position, np.float64)
-        return float(p[1] + CAMERA_HEIGHT - self.ground_height(p[[0]], p[[2]])[0])
+        return float(p[1] + self.camera_height - self.ground_height(p[[0]], p[[2]])[0])
 
 
 def _nearest_grid(c: np.ndarray, layout=None) -> tuple[np.ndarray, float, np.ndarray]:

@@ -17,9 +17,12 @@ import numpy as np
 
 from ingest.synth.road import Road
 
-# Texture ids (the renderer's library is indexed by them).
+# Texture ids (the renderer's library is indexed by them). The first ten are the original
+# world's; the rest serve the held-out object set, tunnels and traffic.
 FACADE, BRICK, PLANK, BARK, LEAVES, METAL, SIGN, CAR_PAINT, GLASS, ROOF = range(10)
-N_TEXTURES = 10
+NEEDLES, ROCK, CORRUGATED, CONCRETE, TUNNEL_ROOF, TYRE = range(10, 16)
+N_CLASSIC_TEXTURES = 10
+N_TEXTURES = 16
 
 
 @dataclass
@@ -34,12 +37,14 @@ class Scenery:
     centre: np.ndarray  # (O, 3) object centres, m
     radius: np.ndarray  # (O,) bounding-sphere radii, m
     start: np.ndarray  # (O + 1,) face offsets
+    light: np.ndarray | None = None  # (F,) fixed shading of unlit faces (tunnels), NaN = sunlit
 
 
 @dataclass
 class _Builder:
     faces: list = field(default_factory=list)
     objects: list = field(default_factory=list)  # (first face, centre, radius)
+    lights: dict = field(default_factory=dict)  # face index -> fixed shading
 
     def quad(self, corners, tex, variant, repeat):
         self.faces.append((corners, tex, variant, repeat))
@@ -98,6 +103,10 @@ class _Builder:
         corners = np.array(corners, np.float64)
         normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 3] - corners[:, 0])
         normals /= np.linalg.norm(normals, axis=1, keepdims=True) + 1e-12
+        light = None
+        if self.lights:
+            light = np.full(len(corners), np.nan)
+            light[list(self.lights)] = list(self.lights.values())
         return Scenery(
             corners,
             normals,
@@ -107,6 +116,7 @@ class _Builder:
             np.array(centre),
             np.array(radius),
             np.r_[np.array(first), len(corners)],
+            light,
         )
 
 
@@ -133,17 +143,44 @@ KINDS = {
     "hedge": (45.0, 1.0, 8.0),
     "car": (40.0, -0.3, 0.4),
     "block": (25.0, 10.0, 60.0),
+    # the held-out family's own kinds
+    "conifer": (8.0, 1.0, 45.0),
+    "rock": (14.0, 0.5, 35.0),
+    "container": (28.0, 2.0, 30.0),
+    "pylon": (55.0, 2.0, 25.0),
 }
+CLASSIC = ("building", "tree", "pole", "sign", "fence", "hedge", "car", "block")
+
+# Object sets: kind -> density factor. Training draws from the first three; "highland" (the
+# held-out family's) shares no kind with them.
+OBJECT_SETS = {
+    "classic": dict.fromkeys(CLASSIC, 1.0),
+    "suburb": {"building": 1.0, "tree": 1.2, "pole": 1.0, "sign": 1.0, "fence": 1.3,
+               "hedge": 1.3, "car": 1.3},
+    "rural": {"tree": 1.6, "pole": 0.8, "sign": 0.6, "fence": 1.5, "hedge": 1.0, "block": 0.5},
+    "city": {"building": 1.8, "block": 1.4, "pole": 1.5, "sign": 1.5, "car": 2.0, "tree": 0.4},
+    "highland": {"conifer": 1.5, "rock": 1.2, "container": 1.0, "pylon": 1.0},
+}  # fmt: skip
 
 
-def place_scenery(road: Road, rng: np.random.Generator, n_variants: int) -> Scenery:
-    """Scatter objects along both sides of the road, never on the asphalt or on each other."""
+def place_scenery(
+    road: Road,
+    rng: np.random.Generator,
+    n_variants: int,
+    object_set: str = "classic",
+    occupied: set[tuple[int, int]] | None = None,
+) -> Scenery:
+    """Scatter objects of ``object_set`` along both sides of the road, never on the asphalt, on
+    each other or on the 1 m cells in ``occupied`` (a tunnel's walls)."""
     b = _Builder()
-    occupied: set[tuple[int, int]] = set()
+    occupied = set() if occupied is None else set(occupied)
     edge = road.half_width + road.shoulder
-    density = rng.uniform(0.7, 1.3, len(KINDS))  # some worlds are leafier, some more built-up
+    kinds = OBJECT_SETS[object_set]
+    # Some worlds are leafier, some more built-up.
+    density = rng.uniform(0.7, 1.3, len(kinds)) * np.array(list(kinds.values()))
     s_max = road.s[-1]
-    for (kind, (spacing, lo, hi)), dens in zip(KINDS.items(), density, strict=True):
+    for kind, dens in zip(kinds, density, strict=True):
+        spacing, lo, hi = KINDS[kind]
         for side in (-1.0, 1.0):
             s = rng.uniform(0, spacing)
             while s < s_max:
@@ -176,6 +213,8 @@ def _place(b, kind, road, rng, j, side, edge, lo, hi, occupied, n_variants):
     t = road.t[j]
     right = np.array([t[1], -t[0]])
     var = int(rng.integers(n_variants))
+    if kind in _NEW_KINDS:
+        return _place_new(b, kind, road, rng, j, side, edge, lo, hi, occupied, var)
     if kind in ("building", "block"):
         depth, length = rng.uniform(6, 18), rng.uniform(8, 28)
         height = rng.uniform(5, 24) if kind == "building" else rng.uniform(3, 9)
@@ -278,3 +317,78 @@ def _place(b, kind, road, rng, j, side, edge, lo, hi, occupied, n_variants):
         panel = _rect(pc[0], pc[1], np.array([face[1], -face[0]]), 0.4, 0.03)
         b.prism(panel, panel, y0 - h + 0.9, y0 - h, (SIGN, METAL), var, (1.0, 1.0))
     b.end()
+
+
+_NEW_KINDS = ("conifer", "rock", "container", "pylon")
+
+
+def _place_new(b, kind, road, rng, j, side, edge, lo, hi, occupied, var):
+    """The held-out kinds: conifers, boulders, shipping containers, lattice-less pylons."""
+    t = road.t[j]
+    right = np.array([t[1], -t[0]])
+    if kind == "conifer":
+        depth = length = rng.uniform(2.0, 4.5)
+    elif kind == "rock":
+        depth, length = rng.uniform(1.0, 4.0), rng.uniform(1.0, 5.0)
+    elif kind == "container":
+        depth, length = 2.44, rng.choice([6.06, 12.19])
+    else:
+        depth = length = 0.8
+    lateral = edge + rng.uniform(lo, hi) + depth / 2
+    cx, cz = road.c[j] + side * lateral * right
+    heading = t if kind == "container" else np.array([1.0, 0.0])
+    cells = _free(road, cx, cz, heading, length / 2, depth / 2, edge + 0.2, occupied)
+    if cells is None:
+        return
+    occupied.update(cells)
+    y0 = float(road.ground_height(np.array([cx]), np.array([cz]))[0])
+    ph = rng.uniform(0, np.pi)
+    b.begin()
+    if kind == "conifer":
+        trunk_h, crown_h, r = rng.uniform(0.6, 1.5), rng.uniform(5.0, 14.0), length / 2
+        b.prism(_ring(cx, cz, r, 8, ph), _ring(cx, cz, 0.08 * r, 8, ph), y0 - trunk_h,
+                y0 - trunk_h - crown_h, NEEDLES, var, (1.5, 1.5), caps="both")  # fmt: skip
+        tw = rng.uniform(0.1, 0.2)
+        b.prism(_ring(cx, cz, tw, 4, ph), _ring(cx, cz, tw, 4, ph), y0, y0 - trunk_h, BARK, var,
+                (0.5, 1.0), caps="none")  # fmt: skip
+    elif kind == "rock":
+        k = 6
+        radii = rng.uniform(0.6, 1.0, k)
+        a = ph + np.arange(k) * 2 * np.pi / k
+        ring = np.stack([np.cos(a), np.sin(a)], 1) * radii[:, None] * [length / 2, depth / 2]
+        base = ring + [cx, cz]
+        top = 0.55 * ring + [cx, cz] + rng.uniform(-0.2, 0.2, 2)
+        b.prism(base, top, y0 + 0.2, y0 - rng.uniform(0.6, 2.5), ROCK, var, (1.5, 1.5))
+    elif kind == "container":
+        foot = _rect(cx, cz, heading, length / 2, depth / 2)
+        b.prism(foot, foot, y0, y0 - 2.59, (CORRUGATED, CORRUGATED), var, (1.2, 2.6))
+    else:  # pylon: a tapered mast with a cross arm
+        h = rng.uniform(12.0, 22.0)
+        b.prism(_ring(cx, cz, 0.4, 4, ph), _ring(cx, cz, 0.15, 4, ph), y0, y0 - h,
+                METAL, var, (1.0, 2.0), caps="top")  # fmt: skip
+        arm = _rect(cx, cz, t, 0.1, 3.0)
+        b.prism(arm, arm, y0 - h + 1.5, y0 - h + 1.2, (METAL, METAL), var, (1.0, 1.0))
+    b.end()
+
+
+def merge(a: Scenery, b: Scenery) -> Scenery:
+    """One scenery holding the objects of ``a`` and then those of ``b``."""
+    if len(b.radius) == 0:
+        return a
+    if len(a.radius) == 0:
+        return b
+
+    def light(sc):
+        return sc.light if sc.light is not None else np.full(len(sc.texture), np.nan)
+
+    return Scenery(
+        np.concatenate([a.corners, b.corners]),
+        np.concatenate([a.normals, b.normals]),
+        np.concatenate([a.texture, b.texture]),
+        np.concatenate([a.variant, b.variant]),
+        np.concatenate([a.repeat, b.repeat]),
+        np.concatenate([a.centre, b.centre]),
+        np.concatenate([a.radius, b.radius]),
+        np.r_[a.start[:-1], b.start + a.start[-1]],
+        None if a.light is None and b.light is None else np.r_[light(a), light(b)],
+    )

@@ -153,6 +153,56 @@ def sign(rng: np.random.Generator, size: int = 32) -> np.ndarray:
     return img
 
 
+def needles(rng: np.random.Generator, size: int = 64) -> np.ndarray:
+    """Conifer needles: dark blue-green with fine vertical texture (about 1.5 m x 1.5 m)."""
+    hue = np.array(rng.choice([(0.08, 0.2, 0.12), (0.1, 0.24, 0.16), (0.12, 0.2, 0.1)]))
+    n = 0.5 * smooth_noise(rng, (size, size), 2.0) + 0.5 * _wrap_streaks(
+        smooth_noise(rng, (size, size), 0.0), 5
+    )
+    img = hue * rng.uniform(0.8, 1.2) * np.clip(1.0 + 0.4 * n, 0.3, 2.0)[..., None]
+    return np.clip(img, 0.0, 1.0).astype(np.float32)
+
+
+def rock(rng: np.random.Generator, size: int = 64) -> np.ndarray:
+    """Weathered rock: grey-brown blotches and cracks."""
+    base = np.array(rng.choice([(0.5, 0.47, 0.43), (0.42, 0.4, 0.4), (0.55, 0.48, 0.4)]))
+    n = 0.7 * smooth_noise(rng, (size, size), 4.0) + 0.4 * smooth_noise(rng, (size, size), 1.0)
+    img = base * np.clip(1.0 + 0.25 * n, 0.4, 1.8)[..., None]
+    cracks = np.abs(smooth_noise(rng, (size, size), 2.5)) < 0.08
+    img[cracks] *= 0.55
+    return np.clip(_wrap_blur(img.astype(np.float32), 0.5), 0.0, 1.0)
+
+
+def corrugated(rng: np.random.Generator, size: int = 64) -> np.ndarray:
+    """A shipping container's corrugated steel (one tile ~1.2 m x 2.6 m): vertical ribs."""
+    base = np.array(rng.choice([(0.7, 0.25, 0.12), (0.15, 0.3, 0.55), (0.2, 0.45, 0.3),
+                                (0.75, 0.6, 0.2), (0.55, 0.55, 0.55)]))  # fmt: skip
+    ribs = 0.8 + 0.25 * np.cos(np.arange(size) * 2 * np.pi / (size / 8))
+    img = base[None, None] * ribs[None, :, None] * np.ones((size, 1, 1))
+    img *= 1.0 + 0.08 * smooth_noise(rng, (size, size), 3.0)[..., None]  # rust and dirt
+    return np.clip(img, 0.0, 1.0).astype(np.float32)
+
+
+def concrete(rng: np.random.Generator, size: int = 64) -> np.ndarray:
+    """Tunnel-wall concrete panels (one tile ~4 m): grey, stained, a joint at the tile edge."""
+    img = np.full((size, size, 3), rng.uniform(0.55, 0.75), np.float32)
+    img *= 1.0 + 0.1 * smooth_noise(rng, (size, size), 3.0)[..., None]
+    img *= 1.0 + 0.05 * smooth_noise(rng, (size, size), 0.7)[..., None]
+    img[:, :2] *= 0.6
+    img[-6:-3] *= 0.8  # a dark stripe near the foot (road spray)
+    return np.clip(_wrap_blur(img, 0.5), 0.0, 1.0)
+
+
+def tunnel_roof(rng: np.random.Generator, size: int = 64) -> np.ndarray:
+    """Tunnel ceiling across the road: dark concrete with two rows of bright lamps."""
+    img = np.full((size, size, 3), 0.12, np.float32)
+    img *= 1.0 + 0.15 * smooth_noise(rng, (size, size), 2.0)[..., None]
+    warm = np.array(rng.choice([(1.0, 0.9, 0.6), (0.95, 0.95, 1.0)]), np.float32)
+    for c in (size // 3, 2 * size // 3):  # lamp rows along the road (u runs along the road)
+        img[c - 2 : c + 2, 8 : size - 8] = warm
+    return np.clip(img, 0.0, 1.0)
+
+
 def mip_chain(img: np.ndarray, min_size: int = 2) -> list[np.ndarray]:
     """Halved copies of a tile down to ``min_size`` texels, for minified (far) faces."""
     chain = [img]
