@@ -15,7 +15,10 @@ from ingest.synth import generate_sequence
 def synth_store(tmp_path_factory):
     root = tmp_path_factory.mktemp("synth")
     for name, seed in (("00", 0), ("01", 1)):
-        generate_sequence(root / "kitti", name, num_frames=160, width=320, height=96, seed=seed)
+        # The original world: the ranking (and the numbers below) were measured on it; on the
+        # randomised families a 160-frame drive can be a tunnel or a stop-and-go crawl.
+        generate_sequence(root / "kitti", name, num_frames=160, width=320, height=96, seed=seed,
+                          world="classic")  # fmt: skip
     ingest_kitti(root / "kitti", root / "store", progress=False)
     return ClipStore.open(root / "store")
 

@@ -524,8 +524,10 @@ def test_objects_cast_shadows_away_from_the_sun():
     lean = 1.0 / np.tan(np.arcsin(-sun[1]))  # shadow length per metre of height
     beside = sc.centre[tall][:, [0, 2]] + away * (sc.radius[tall, None] * 0.5 * lean + 0.5)
     toward = sc.centre[tall][:, [0, 2]] - away * (sc.radius[tall, None] * 1.5 + 3.0)
-    assert world.shadows.at(beside[:, 0], beside[:, 1]).mean() > 0.5
-    assert world.shadows.at(toward[:, 0], toward[:, 1]).mean() < 0.5
+    lost = world.shadows.at(beside[:, 0], beside[:, 1]) - world.shadows.at(
+        toward[:, 0], toward[:, 1]
+    )
+    assert lost.mean() > 0.5 * shot.look.object_shadow  # (cloud shadows fall on both sides)
 
 
 @pytest.mark.parametrize("fmt", ["kitti", "mcap"])

@@ -17,9 +17,9 @@ import cv2
 import numpy as np
 
 from ingest.errors import IngestError
-from ingest.synth.raster import draw_scenery
+from ingest.synth.raster import VIEW_M, draw_scenery
 from ingest.synth.road import sample
-from ingest.synth.scenery import merge
+from ingest.synth.scenery import merge, subset
 from ingest.synth.sensor import Sensor, motion_blur, vignette_map
 from ingest.synth.textures import NOISE_PERIOD, NOISE_SIZE
 from ingest.synth.world import OCTAVES_M, World
@@ -162,7 +162,11 @@ class Renderer:
         if traffic is not None and len(traffic):
             if time_s is None:
                 time_s = 0.0 if frame_index is None else frame_index / self.sensor.rate_hz
-            scenery = merge(scenery, traffic.scenery(time_s, road, cam))
+            # Only the objects in view range join this frame's vehicles: copying every face of
+            # a long drive's scenery each frame would cost more than drawing.
+            near = np.linalg.norm(scenery.centre - cam, axis=1) < VIEW_M + scenery.radius
+            scenery = merge(subset(scenery, np.flatnonzero(near)),
+                            traffic.scenery(time_s, road, cam))  # fmt: skip
         draw_scenery(
             img,
             scenery,
@@ -242,13 +246,10 @@ class Renderer:
 
     def _ground_light(self, x, z, lat, s) -> np.ndarray:
         """Light on the ground at world (x, z): cloud and object shadows, tunnel lamps."""
-        world, pal = self.world, self.world.palette
+        world = self.world
         light = np.ones(len(x), np.float32)
-        if pal.cloud_shadow > 0:  # cloud shadows drift over the fields: ~100 m blobs
-            cov = sample(world.clouds, np.mod(x * 0.3, 256), np.mod(z * 0.3, 256))
-            light *= 1.0 - pal.cloud_shadow * _smoothstep(0.8 * (cov - 0.3))
-        if world.shadows is not None:
-            light *= 1.0 - pal.object_shadow * world.shadows.at(x, z)
+        if world.shadows is not None:  # objects' and clouds' shadows, baked into one map
+            light -= world.shadows.at(x, z)
         if world.tunnel is not None:
             inside = world.tunnel.inside(s, lat)
             light[inside] = world.tunnel.ground_light(s[inside])

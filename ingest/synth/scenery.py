@@ -159,7 +159,7 @@ OBJECT_SETS = {
                "hedge": 1.3, "car": 1.3},
     "rural": {"tree": 1.6, "pole": 0.8, "sign": 0.6, "fence": 1.5, "hedge": 1.0, "block": 0.5},
     "city": {"building": 1.8, "block": 1.4, "pole": 1.5, "sign": 1.5, "car": 2.0, "tree": 0.4},
-    "highland": {"conifer": 1.5, "rock": 1.2, "container": 1.0, "pylon": 1.0},
+    "highland": {"conifer": 1.2, "rock": 1.2, "container": 1.0, "pylon": 1.0},
 }  # fmt: skip
 
 
@@ -346,8 +346,9 @@ def _place_new(b, kind, road, rng, j, side, edge, lo, hi, occupied, var):
     b.begin()
     if kind == "conifer":
         trunk_h, crown_h, r = rng.uniform(0.6, 1.5), rng.uniform(5.0, 14.0), length / 2
-        b.prism(_ring(cx, cz, r, 8, ph), _ring(cx, cz, 0.08 * r, 8, ph), y0 - trunk_h,
-                y0 - trunk_h - crown_h, NEEDLES, var, (1.5, 1.5), caps="both")  # fmt: skip
+        # Six sides, no caps: the camera (>= 1.2 m) never sees under a crown this low.
+        b.prism(_ring(cx, cz, r, 6, ph), _ring(cx, cz, 0.08 * r, 6, ph), y0 - trunk_h,
+                y0 - trunk_h - crown_h, NEEDLES, var, (1.5, 1.5), caps="none")  # fmt: skip
         tw = rng.uniform(0.1, 0.2)
         b.prism(_ring(cx, cz, tw, 4, ph), _ring(cx, cz, tw, 4, ph), y0, y0 - trunk_h, BARK, var,
                 (0.5, 1.0), caps="none")  # fmt: skip
@@ -392,3 +393,15 @@ def merge(a: Scenery, b: Scenery) -> Scenery:
         np.r_[a.start[:-1], b.start + a.start[-1]],
         None if a.light is None and b.light is None else np.r_[light(a), light(b)],
     )
+
+
+def subset(sc: Scenery, objects: np.ndarray) -> Scenery:
+    """The scenery of ``objects`` (indices, in order) only."""
+    counts = sc.start[objects + 1] - sc.start[objects]
+    faces = np.repeat(sc.start[objects] - np.cumsum(np.r_[0, counts[:-1]]), counts)
+    faces = faces + np.arange(counts.sum())
+    return Scenery(
+        sc.corners[faces], sc.normals[faces], sc.texture[faces], sc.variant[faces],
+        sc.repeat[faces], sc.centre[objects], sc.radius[objects], np.r_[0, np.cumsum(counts)],
+        None if sc.light is None else sc.light[faces],
+    )  # fmt: skip

@@ -40,6 +40,10 @@ def motion_blur(img: np.ndarray, K: np.ndarray, motion: np.ndarray, fraction: fl
     samples; rotation exact, translation as seen on a plane ``BLUR_DEPTH_M`` ahead."""
     rvec, _ = cv2.Rodrigues(np.ascontiguousarray(motion[:3, :3]))
     t = motion[:3, 3]
+    # Under a quarter pixel of smear (a slow or parked car, a short shutter): nothing to do.
+    smear = fraction * (K[0, 0] * np.linalg.norm(rvec) + K[0, 0] * np.linalg.norm(t) / BLUR_DEPTH_M)
+    if smear < 0.25:
+        return img
     Kinv = np.linalg.inv(K)
     h, w = img.shape[:2]
     out = img.copy()

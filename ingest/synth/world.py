@@ -126,7 +126,9 @@ class World:
         walls, cells = tunnel.build(road, 0) if tunnel else (None, set())
         scenery = place_scenery(road, rng_obj, N_VARIANTS, look.objects, cells)
         palette = _palette_of(rng_pal, look)
-        shadows = ShadowMap.cast(scenery, road, palette.sun) if look.object_shadow > 0 else None
+        shadows = ShadowMap.cast(
+            scenery, road, palette.sun, look.object_shadow, clouds, look.cloud_shadow
+        )
         if walls is not None:
             scenery = merge(scenery, walls)
         duration = len(poses) / 10.0 if duration_s is None else duration_s
