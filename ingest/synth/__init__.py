@@ -9,6 +9,11 @@ infinity, and buildings, trees, poles, signs, fences, hedges and parked cars at 
     rgb = renderer.render(poses[0])                 # (192, 640, 3) uint8
     generate_sequence("out", "00", num_frames=200)  # out/sequences/00/image_2/*.png, poses
     generate_log("logs", "05", num_frames=200)      # logs/05.mcap: JPEG frames + pose topic
+    generate_sequence("out", "90", num_frames=200, seed=900, world="heldout")
+
+``generate_sequence`` / ``generate_log`` draw each sequence's look (textures, objects, lighting,
+weather, sensor, camera mount and lens, driving style) from a world family (:mod:`.randomise`);
+``World.build(poses, seed)`` without a look is the original, unrandomised world.
 
 Frames: KITTI camera convention throughout (x right, y down, z forward, metres; poses are
 camera-to-world, the first one the identity), 10 Hz.
