@@ -109,7 +109,9 @@ class KittiSource:
             fy=fy,
             cx=cx,
             cy=cy,
+            # meta.json (e.g. the synthetic world's draw) rides along; it cannot override these.
             extra={
+                **seq.meta,
                 "format": "kitti-odometry",
                 "source_size": [width, height],
                 "source_channels": 1 if is_grayscale_png(data) else 3,

@@ -42,6 +42,7 @@ from ingest.mcap.reader import (
     associate_poses,
     poses_from_file,
     read_frames,
+    read_metadata,
     scan_camera_log,
 )
 
@@ -145,7 +146,9 @@ class McapSource:
             fy=fy,
             cx=cx,
             cy=cy,
+            # The log's "sequence" metadata (e.g. the synthetic world's draw) rides along.
             extra={
+                **read_metadata(path),
                 "format": "mcap",
                 "schema": log.schema_name,
                 "pose_topic": log.pose_topic,

@@ -8,6 +8,8 @@ Layout (as distributed by cvlibs.net, ``data_odometry_color`` + ``data_odometry_
     ROOT/sequences/NN/times.txt                one timestamp per frame, seconds from sequence start
     ROOT/sequences/NN/calib.txt                "P0: 12 numbers" ... "P3:", "Tr:" (3x4, row-major)
     ROOT/poses/NN.txt                          KITTI pose file (sequences 00-10 only)
+    ROOT/sequences/NN/meta.json                optional: a JSON object describing the sequence
+                                               (not KITTI's; the synthetic world's draw)
 
 Poses are camera-to-world 3x4 matrices (KITTI convention: x right, y down, z forward, metres).
 Sequences 11-21 ship without poses; they are read with ``poses = None``.
@@ -18,8 +20,9 @@ one channel repeated into R, G and B, since the network takes RGB input.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -43,6 +46,7 @@ class KittiSequence:
     projection: np.ndarray | None  # (3, 4) projection matrix of the chosen camera (pixels);
     # None only when opened with require_calib=False and calib.txt has no row for the camera
     camera: str
+    meta: dict = field(default_factory=dict)  # meta.json, if the sequence has one
 
     def __len__(self) -> int:
         return len(self.image_paths)
@@ -136,7 +140,7 @@ def open_sequence(
                 f"{pose_path}: {len(poses)} poses for {len(image_paths)} images in {image_dir}; "
                 "a KITTI pose file has one line per frame"
             )
-    return KittiSequence(name, image_paths, times, poses, calib.get(key), camera)
+    return KittiSequence(name, image_paths, times, poses, calib.get(key), camera, read_meta(seq))
 
 
 PNG_GRAY_TYPES = (0, 4)
@@ -147,6 +151,23 @@ def is_grayscale_png(data: bytes) -> bool:
     """Whether PNG bytes hold a single-channel (gray) image: the colour type byte of the IHDR
     chunk, which PNG requires first (signature 8 bytes, length 4, "IHDR" 4, size 8, depth 1)."""
     return len(data) > 25 and data[12:16] == b"IHDR" and data[25] in PNG_GRAY_TYPES
+
+
+META_FILE = "meta.json"
+
+
+def read_meta(seq: Path) -> dict:
+    """A sequence folder's ``meta.json`` object ({} when there is none)."""
+    path = seq / META_FILE
+    if not path.is_file():
+        return {}
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise IngestError(f"{path}: not readable JSON ({exc}); fix or delete it") from None
+    if not isinstance(meta, dict):
+        raise IngestError(f"{path}: must hold a JSON object, found {type(meta).__name__}")
+    return meta
 
 
 def read_frame(path: Path, rgb: bool = True) -> tuple[bytes, np.ndarray]:
@@ -176,12 +197,13 @@ def write_sequence(
     projection: np.ndarray,
     poses: np.ndarray | None = None,
     camera: str = "image_2",
+    meta: dict | None = None,
 ) -> Path:
     """Write a sequence in the KITTI layout; ``frames`` are (H, W, 3) uint8 RGB arrays.
 
     ``projection`` is the chosen camera's 3x4 matrix; it is written as every P row of calib.txt
-    (one camera only). ``poses`` (N, 4, 4) camera-to-world go to ``ROOT/poses/NAME.txt``.
-    Returns the sequence folder.
+    (one camera only). ``poses`` (N, 4, 4) camera-to-world go to ``ROOT/poses/NAME.txt``,
+    ``meta`` (a JSON object) to ``meta.json``. Returns the sequence folder.
     """
     root = Path(root)
     seq = root / "sequences" / name
@@ -190,7 +212,7 @@ def write_sequence(
     for i, frame in enumerate(frames):
         write_frame(seq / camera / f"{i:06d}.png", frame)
         n += 1
-    return write_sequence_meta(root, name, n, times_s, projection, poses, camera)
+    return write_sequence_meta(root, name, n, times_s, projection, poses, camera, meta)
 
 
 def write_frame(path: Path, frame: np.ndarray) -> None:
@@ -207,6 +229,7 @@ def write_sequence_meta(
     projection: np.ndarray,
     poses: np.ndarray | None = None,
     camera: str = "image_2",
+    meta: dict | None = None,
 ) -> Path:
     """A sequence's times.txt, calib.txt and poses file, for its ``n`` frames already written
     (see :func:`write_sequence`); returns the sequence folder."""
@@ -224,4 +247,6 @@ def write_sequence_meta(
             raise IngestError(f"{seq}: {len(poses)} poses for {n} frames")
         (root / "poses").mkdir(parents=True, exist_ok=True)
         write_kitti_poses(root / "poses" / f"{name}.txt", poses)
+    if meta is not None:
+        (seq / META_FILE).write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
     return seq
