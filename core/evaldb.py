@@ -6,14 +6,17 @@ Tables:
   one row per checkpoint *content* (sha256 of its state.pt, from meta.json). ``status`` is
   ``claimed`` (a scorer is on it), ``done`` or ``failed`` (it did not load; never retried).
 * ``scores(run, epoch, sha256, sequence, t_rel, r_rel, ate, segments, metrics, time,
-  t_rel_scale_aligned, scale_fit)``: the KITTI numbers of one checkpoint on one sequence
+  t_rel_scale_aligned, scale_fit, split)``: the KITTI numbers of one checkpoint on one sequence
   (``metrics``: the full JSON incl. by length/speed). ``t_rel`` is at metric scale (no
   alignment); ``t_rel_scale_aligned`` after the least-squares scale ``scale_fit`` (gt / est), so
-  a reader sees whether the error is in the shape or in the scale (``core.metrics``).
+  a reader sees whether the error is in the shape or in the scale (``core.metrics``). ``split``
+  is ``validation`` (selects the best epoch and drives retention) or ``generalisation`` (a world
+  family the run never trained on: reported beside validation, never selects).
 
 Migrations: ``PRAGMA user_version`` is the schema version (:data:`SCHEMA_VERSION`). Opening an
 older database adds what it lacks (version 1: the two scale columns, NULL in older rows: their
-checkpoints were scored before the scale view existed; reports show "-") in one transaction, so
+checkpoints were scored before the scale view existed; reports show "-"; version 2: ``split``,
+``validation`` in older rows, which is what they were) in one transaction, so
 two services opening it at once migrate it once.
 
 Exactly once: a scorer *claims* a checkpoint with ``INSERT OR IGNORE`` on its primary key; SQLite
@@ -42,19 +45,26 @@ CREATE TABLE IF NOT EXISTS checkpoints (
 CREATE TABLE IF NOT EXISTS scores (
     run TEXT NOT NULL, epoch INTEGER NOT NULL, sha256 TEXT NOT NULL, sequence TEXT NOT NULL,
     t_rel REAL, r_rel REAL, ate REAL, segments INTEGER, metrics TEXT, time REAL,
-    t_rel_scale_aligned REAL, scale_fit REAL,
+    t_rel_scale_aligned REAL, scale_fit REAL, split TEXT NOT NULL DEFAULT 'validation',
     PRIMARY KEY (run, epoch, sha256, sequence)
 );
 """
 
-SCHEMA_VERSION = 1
-"""0: the first schema; 1: ``scores.t_rel_scale_aligned`` and ``scores.scale_fit``."""
+SCHEMA_VERSION = 2
+"""0: the first schema; 1: ``scores.t_rel_scale_aligned`` and ``scores.scale_fit``; 2:
+``scores.split``."""
 
-ADDED_COLUMNS = {"scores": (("t_rel_scale_aligned", "REAL"), ("scale_fit", "REAL"))}
+ADDED_COLUMNS = {
+    "scores": (
+        ("t_rel_scale_aligned", "REAL"),
+        ("scale_fit", "REAL"),
+        ("split", "TEXT NOT NULL DEFAULT 'validation'"),
+    )
+}
 """Columns added since version 0, per table: what :func:`migrate` gives an older database."""
 
 SCORE_COLUMNS = ("run", "epoch", "sha256", "sequence", "t_rel", "r_rel", "ate", "segments",
-                 "metrics", "time", "t_rel_scale_aligned", "scale_fit")  # fmt: skip
+                 "metrics", "time", "t_rel_scale_aligned", "scale_fit", "split")  # fmt: skip
 
 
 def columns(con: sqlite3.Connection, table: str) -> list[str]:
@@ -178,7 +188,7 @@ class EvalDB:
                     (run, epoch, sha256, r["sequence"], finite_or_none(r.get("t_rel")),
                      finite_or_none(r.get("r_rel")), finite_or_none(r.get("ate")), r.get("segments"),
                      json.dumps(r), now, finite_or_none(r.get("t_rel_scale_aligned")),
-                     finite_or_none(r.get("scale_fit"))),
+                     finite_or_none(r.get("scale_fit")), r.get("split") or "validation"),
                 )  # fmt: skip
             self.con.execute(
                 "UPDATE checkpoints SET status = 'done', finished_at = ? WHERE run = ? AND "
@@ -207,7 +217,7 @@ class EvalDB:
     def scores(self, run: str | None = None) -> list[dict]:
         """Every score row (without the metrics JSON), by run, epoch and sequence."""
         cols = ("run", "epoch", "sha256", "sequence", "t_rel", "r_rel", "ate", "segments", "time",
-                "t_rel_scale_aligned", "scale_fit")  # fmt: skip
+                "t_rel_scale_aligned", "scale_fit", "split")  # fmt: skip
         q = f"SELECT {', '.join(cols)} FROM scores"
         args: tuple = ()
         if run is not None:
@@ -224,7 +234,7 @@ class EvalDB:
             int(e): float(t)
             for e, t in self.con.execute(
                 "SELECT epoch, AVG(t_rel) FROM scores WHERE run = ? AND t_rel IS NOT NULL "
-                "GROUP BY epoch, sha256",
+                "AND split = 'validation' GROUP BY epoch, sha256",
                 (run,),
             )
         }
@@ -238,13 +248,14 @@ class EvalDB:
         return scores, settled
 
     def best_epoch(self, run: str) -> tuple[int, float] | None:
-        """(epoch, mean t_rel over its sequences) of the run's best scored checkpoint. On the
+        """(epoch, mean t_rel over its validation sequences) of the run's best scored checkpoint
+        (generalisation scores never select). On the
         metric-scale t_rel, not the scale-aligned one: deployed, the model's trajectory is used
         as it comes out, with no ground truth to fit a scale to, so its scale is part of what is
         selected for."""
         row = self.con.execute(
             "SELECT epoch, AVG(t_rel) AS t FROM scores WHERE run = ? AND t_rel IS NOT NULL "
-            "GROUP BY epoch, sha256 ORDER BY t ASC, epoch ASC LIMIT 1",
+            "AND split = 'validation' GROUP BY epoch, sha256 ORDER BY t ASC, epoch ASC LIMIT 1",
             (run,),
         ).fetchone()
         return None if row is None else (int(row[0]), float(row[1]))

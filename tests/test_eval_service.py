@@ -122,6 +122,7 @@ def test_an_old_database_gains_the_scale_columns(tmp_path):
     assert db.con.execute("PRAGMA user_version").fetchone()[0] == evaldb.SCHEMA_VERSION
     (old,) = db.scores("run")
     assert old["t_rel"] == 7.5 and old["t_rel_scale_aligned"] is None and old["scale_fit"] is None
+    assert old["split"] == "validation"  # version 2: what every row before the split was
     assert db.claim("run", 1, "bb", "p")
     db.record("run", 1, "bb", [{"sequence": "v", "t_rel": 9.0, "r_rel": 2.0, "ate": 1.0,
                                 "segments": 4, "t_rel_scale_aligned": 4.0, "scale_fit": 1.6}])  # fmt: skip

@@ -45,7 +45,9 @@ def test_every_table_shows_the_scale_view(report):
     assert page.count(head) == 3  # validation per epoch, validation baselines, test
     assert "One camera cannot measure scale" in page
     val = page[
-        page.index("Validation: KITTI metrics per epoch") : page.index("<h2>Validation baselines")
+        page.index("Validation and generalisation test: KITTI metrics per epoch") : page.index(
+            "<h2>Validation and generalisation baselines"
+        )
     ]
     db = EvalDB(report.parent.parent / "eval.sqlite")
     scores = db.scores("run")
@@ -53,9 +55,9 @@ def test_every_table_shows_the_scale_view(report):
     got = [r for r in _rows(val) if r]
     assert len(got) == len(scores) == 2
     for cells, row in zip(got, scores, strict=True):
-        assert cells[:5] == [str(row["epoch"]), "v", f"{row['t_rel']:.3f}",
+        assert cells[:6] == [str(row["epoch"]), "validation", "v", f"{row['t_rel']:.3f}",
                              f"{row['t_rel_scale_aligned']:.3f}", f"{row['scale_fit']:.3f}"]  # fmt: skip
-    base = page[page.index("<h2>Validation baselines") : page.index("<h2>Test")]
+    base = page[page.index("<h2>Validation and generalisation baselines") : page.index("<h2>Test")]
     zero = next(r for r in _rows(base) if r and r[0] == "zero motion")
     assert zero[4] == "-" and zero[3] == zero[2] != "-"  # no scale makes it move: t_rel as is
     cv = next(r for r in _rows(base) if r and r[0] == "constant velocity")
@@ -64,7 +66,10 @@ def test_every_table_shows_the_scale_view(report):
 
 def test_page_holds_metrics_baselines_and_figures(report):
     page = (report / "report.html").read_text()
-    assert "Validation: KITTI metrics per epoch" in page and "class='best'" in page
+    assert (
+        "Validation and generalisation test: KITTI metrics per epoch" in page
+        and "class='best'" in page
+    )
     assert "selection uses validation only" in page
     for kind in ("zero motion", "constant velocity", "classical vo"):
         assert kind in page
@@ -98,3 +103,43 @@ def test_chromium_renders_the_page(report):
 
     dark = int((np.asarray(img) < 128).sum())
     assert dark > 0.01 * img.size[0] * img.size[1]
+
+
+def test_the_generalisation_split_is_scored_labelled_and_never_selects(tmp_path):
+    """data.generalisation_sequences (a world family never trained on) are scored every epoch
+    beside validation, tagged in the database, labelled on the page, and ignored by selection."""
+    from core.evaldb import EvalDB
+
+    store = make_store(
+        tmp_path / "store", {"a": 40, "b": 40, "v": 130, "g": 130}, width=72, height=72,
+        moving=True,
+    )  # fmt: skip
+    rundir = tmp_path / "run"
+    cfg = tiny_config(store, rundir, "epochs=2", 'data.generalisation_sequences=["g"]')
+    run(cfg, LocalContext(rundir), log=lambda s: None)
+    lines = []
+    serve(rundir, tmp_path / "eval.sqlite", once=True, log=lines.append)
+    assert any("g (generalisation) t_rel" in line for line in lines)
+    db = EvalDB(tmp_path / "eval.sqlite")
+    rows = db.scores("run")
+    assert {(r["sequence"], r["split"]) for r in rows} == {
+        ("v", "validation"),
+        ("g", "generalisation"),
+    }
+    val = {r["epoch"]: r["t_rel"] for r in rows if r["split"] == "validation"}
+    want = min(val, key=lambda e: (val[e], e))
+    assert db.best_epoch("run") == (want, pytest.approx(val[want]))
+    # Make the generalisation score of the other epoch far better: selection must not move.
+    other = 1 - want
+    db.con.execute("UPDATE scores SET t_rel = 0.001 WHERE sequence = 'g' AND epoch = ?", (other,))
+    db.con.commit()
+    assert db.best_epoch("run")[0] == want
+    assert set(db.retention("run")[0].values()) == set(val.values())
+    db.close()
+    assert main(["report", str(rundir), "--db", str(tmp_path / "eval.sqlite")]) == 0
+    page = (rundir / "report" / "report.html").read_text()
+    per_epoch = [r for r in _rows(page) if r and r[1] == "generalisation test"]
+    assert [r[2] for r in per_epoch] == ["g", "g"]
+    assert any(r and r[1] == "g (generalisation test)" for r in _rows(page))  # its baselines
+    with pytest.raises(Exception, match="generalisation sequence"):
+        tiny_config(store, rundir, 'data.generalisation_sequences=["a"]')

@@ -50,6 +50,11 @@ class DataConfig:
     choose anything. The paper's (03-07, 10, ``PAPER_TEST``) is set in configs/paper*.toml; the
     default is none, so a checkpoint of a run made before the split was explicit (its config
     has no test list) loads whatever it trained on."""
+    generalisation_sequences: list[str] = field(default_factory=list)
+    """Generalisation test: sequences of a world family training never draws from (e.g.
+    ``ingest synth --world heldout``, another city, another camera). The eval service scores
+    them every epoch beside validation and reports show them, labelled as a generalisation
+    test; they never choose an epoch or decide retention."""
     clip_length: int = 11
     """T, frames per clip (the paper's example: T = 11, 10 pairs)."""
     clip_stride: int = 10
@@ -132,7 +137,8 @@ class EvalConfig:
     """SQLite database of the eval service; empty: no scoring during training (``evaluate
     serve RUN_DIR`` can still score the run from elsewhere)."""
     sequences: list[str] = field(default_factory=list)
-    """Sequences to score; empty: ``data.val_sequences``."""
+    """Sequences to score; empty: ``data.val_sequences`` and ``data.generalisation_sequences``
+    (each labelled with its split in the database: only validation selects)."""
     cpus: float = 0.0
     """CPUs Ray reserves for each scoring task (Ray Train's ValidationConfig). 0 shares the
     training workers' CPUs (a small box whose CPUs training holds); give 1+ (or a GPU node) on a
@@ -276,6 +282,8 @@ def config_from_dict(values: dict) -> TrainConfig:
             (d.train_sequences, d.val_sequences, "validation"),
             (d.train_sequences, d.test_sequences, "test"),
             (d.val_sequences, d.test_sequences, "test"),
+            (d.train_sequences, d.generalisation_sequences, "generalisation"),
+            (d.val_sequences, d.generalisation_sequences, "generalisation"),
         ):
             clash = overlapping(a, b)
             if clash:
@@ -336,6 +344,7 @@ SPLITS = (
     ("data.train_sequences", lambda c: c.data.train_sequences),
     ("data.val_sequences", lambda c: c.data.val_sequences),
     ("data.test_sequences", lambda c: c.data.test_sequences),
+    ("data.generalisation_sequences", lambda c: c.data.generalisation_sequences),
     ("eval.sequences", lambda c: c.eval.sequences),
 )
 

@@ -92,7 +92,8 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
                     "run_dir": str(run_dir),
                     "db": cfg.eval.db,
                     "store": cfg.data.store,
-                    "sequences": cfg.eval.sequences or cfg.data.val_sequences,
+                    "sequences": cfg.eval.sequences
+                    or cfg.data.val_sequences + cfg.data.generalisation_sequences,
                 }
             ),
             ray_remote_kwargs={"num_cpus": cfg.eval.cpus},

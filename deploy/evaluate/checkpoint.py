@@ -78,14 +78,17 @@ def evaluate_checkpoint(
     align: str = "none",
     state: str = "reset",
 ) -> list[SequenceScore]:
-    """Trajectories of ``sequences`` (default: the run's validation sequences) from the store
-    at ``store_uri`` (None: the run's own), written under ``out_dir``, with their KITTI metrics."""
+    """Trajectories of ``sequences`` (default: the run's validation and generalisation
+    sequences) from the store at ``store_uri`` (None: the run's own), written under
+    ``out_dir``, with their KITTI metrics; each score says its split (a sequence in the run's
+    ``data.generalisation_sequences`` is ``"generalisation"``, any other ``"validation"``)."""
     model, cfg = load_model(directory)
     store = ClipStore.open(store_uri or cfg.data.store)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     scores = []
-    for name in sequences or cfg.data.val_sequences:
+    held = set(cfg.data.generalisation_sequences)
+    for name in sequences or cfg.data.val_sequences + cfg.data.generalisation_sequences:
         gt = store.poses(name)
         have_gt = bool(np.isfinite(gt).all())
         rel = predict_sequence(model, cfg, store, name, state)
@@ -93,5 +96,6 @@ def evaluate_checkpoint(
         path = out / f"{file_stem(name)}.txt"
         write_kitti_poses(path, traj)
         result = metrics.kitti_metrics(gt, traj, align) if have_gt else None
-        scores.append(SequenceScore(name, result, len(traj), path=str(path)))
+        split = "generalisation" if name in held else "validation"
+        scores.append(SequenceScore(name, result, len(traj), path=str(path), split=split))
     return scores

@@ -33,9 +33,14 @@ class SequenceScore:
     frames: int
     estimated: int | None = None
     path: str | None = None
+    split: str | None = None
+    """Of a checkpoint's scores: ``"validation"`` or ``"generalisation"`` (the run's
+    ``data.generalisation_sequences``: a world family never trained on; never selects)."""
 
     def as_dict(self) -> dict:
         out = {"sequence": self.sequence, "frames": self.frames}
+        if self.split is not None:
+            out["split"] = self.split
         if self.estimated is not None:
             out["estimated_frames"] = self.estimated
         if self.path is not None:

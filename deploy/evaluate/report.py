@@ -37,6 +37,10 @@ from deploy.evaluate.baselines import BASELINES, baseline_trajectory
 from trainer import checkpoint as ckpt
 from trainer.config import config_from_dict
 
+LABELS = {"validation": "validation", "generalisation": "generalisation test"}
+"""How the page names each split the eval service scores: generalisation sequences are a world
+family training never drew from, scored every epoch and never used to select."""
+
 COLOURS = {"ground truth": "black", "model": "tab:red", "zero_motion": "tab:gray",
            "constant_velocity": "tab:blue", "classical_vo": "tab:green"}  # fmt: skip
 
@@ -77,6 +81,9 @@ def write_report(
     cfg = config_from_dict(newest[1]["config"])
     store_uri = store or cfg.data.store
     seqs = sequences or sorted({r["sequence"] for r in rows}) or cfg.data.val_sequences
+    held = set(cfg.data.generalisation_sequences) | {
+        r["sequence"] for r in rows if r.get("split") == "generalisation"
+    }
     st = ClipStore.open(store_uri)
     on_disk = {int(ckpt.NAME.match(ckpt.name(d)).group(1)) for d in ckpt.listed(run_dir)}
     if best is not None and best[0] not in on_disk:
@@ -96,7 +103,11 @@ def write_report(
                 ckpt.download(ckpt.join(run_dir, *rel), p)
             if p.is_file():
                 model = read_kitti_poses(p)
-        baseline_rows += _figures(out, "validation", name, st, gt, model, cfg, figures)
+        split = "generalisation" if name in held else "validation"
+        baseline_rows += [
+            (kind, f"{seq} ({LABELS[split]})" if split != "validation" else seq, r)
+            for kind, seq, r in _figures(out, split, name, st, gt, model, cfg, figures)
+        ]
     # Test: the epoch chosen on validation, scored on the test split here and now.
     test_rows = []
     tests = [t for t in cfg.data.test_sequences if _in_store(st, t)]
@@ -269,6 +280,8 @@ def _validation_png(path: Path, rows: list[dict]) -> str | None:
     for name in seqs:
         pts = sorted((r["epoch"], r["t_rel"], r["r_rel"], _nan(r.get("t_rel_scale_aligned")), _nan(r.get("scale_fit"))) for r in rows if r["sequence"] == name and r["t_rel"] is not None)  # fmt: skip
         x = [p[0] for p in pts]
+        if any(r.get("split") == "generalisation" for r in rows if r["sequence"] == name):
+            name = f"{name} (generalisation)"
         (line,) = axes[0].plot(x, [p[1] for p in pts], "o-", label=name)
         axes[0].plot(x, [p[3] for p in pts], "o--", color=line.get_color(), label=f"{name} (scale-aligned)")  # fmt: skip
         axes[1].plot(x, [p[2] for p in pts], "o-", color=line.get_color(), label=name)
@@ -283,7 +296,7 @@ def _validation_png(path: Path, rows: list[dict]) -> str | None:
         ax.set_xlabel("epoch")
     axes[0].set_ylim(bottom=0)
     axes[1].set_ylim(bottom=0)
-    axes[0].legend(fontsize=8, title="validation")
+    axes[0].legend(fontsize=8, title="validation and generalisation")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -306,20 +319,24 @@ def _html(
         f"<p>Best epoch by mean validation t_rel (model selection uses validation only): <b>{best[0]}</b> ({best[1]:.3f} %), checkpoint {ckpt.dir_name(best[0])}.</p>" if best else "<p>No scored epoch yet.</p>"
     )  # fmt: skip
     out.append(SCALE_NOTE)
-    out.append("<h2>Validation: KITTI metrics per epoch</h2><table><tr><th>epoch</th><th>sequence</th>"
+    out.append("<h2>Validation and generalisation test: KITTI metrics per epoch</h2>"
+               "<p class='note'>generalisation test: a world family training never drew from "
+               "(data.generalisation_sequences), scored beside validation; only validation "
+               "selects the best epoch.</p><table><tr><th>epoch</th><th>split</th><th>sequence</th>"
                f"{SCALE_HEADERS}<th>r_rel deg/100m</th><th>ATE m</th><th>segments</th><th>checkpoint</th></tr>")  # fmt: skip
     for r in rows:
         cls = " class='best'" if best and r["epoch"] == best[0] else ""
         kept = "kept" if r["epoch"] in on_disk else "pruned"
         out.append(
-            f"<tr{cls}><td>{r['epoch']}</td><td>{e(r['sequence'])}</td><td>{_cell(r['t_rel'])}</td>"
+            f"<tr{cls}><td>{r['epoch']}</td><td>{e(LABELS.get(r.get('split') or 'validation', ''))}</td>"
+            f"<td>{e(r['sequence'])}</td><td>{_cell(r['t_rel'])}</td>"
             f"<td>{_cell(r.get('t_rel_scale_aligned'))}</td><td>{_cell(r.get('scale_fit'))}</td>"
             f"<td>{_cell(r['r_rel'])}</td><td>{_cell(r['ate'])}</td><td>{r['segments']}</td><td>{kept}</td></tr>"
         )
     out.append("</table>")
     if val_curve:
         out.append(f"<img src='{e(val_curve)}' alt='validation curve'>")
-    out.append("<h2>Validation baselines (same metric, same sequences)</h2>")
+    out.append("<h2>Validation and generalisation baselines (same metric, same sequences)</h2>")
     out.append(_table(baseline_rows, "baseline"))
     out.append("<h2>Test (the selected epoch; never used for selection)</h2>")
     if test_rows:

@@ -132,7 +132,8 @@ def score_once(
         else:
             report.scored.append(epoch)
             line = ", ".join(
-                f"{s.sequence} {t_rel_words(r.t_rel, r.t_rel_scale_aligned, r.scale_fit)}"
+                f"{s.sequence}{' (generalisation)' if s.split == 'generalisation' else ''} "
+                f"{t_rel_words(r.t_rel, r.t_rel_scale_aligned, r.scale_fit)}"
                 for s in detail
                 if (r := s.result) is not None
             )
@@ -174,17 +175,25 @@ def validate_checkpoint(
             edb.close()
     if status != "done":
         return {}
-    scored = [s.result for s in scores if s.result is not None and s.result.segments]
-    if not scored:
-        return {}
-    out = {
-        "val_t_rel": sum(r.t_rel for r in scored) / len(scored),
-        "val_r_rel": sum(r.r_rel for r in scored) / len(scored),
-        "val_t_rel_scale_aligned": sum(r.t_rel_scale_aligned for r in scored) / len(scored),
-    }
-    fits = [r.scale_fit for r in scored if r.scale_fit == r.scale_fit]  # NaN: it stood still
-    if fits:
-        out["val_scale_fit"] = sum(fits) / len(fits)
+    out = {}
+    # val_*: the validation split's means; gen_*: the generalisation test's (held-out world
+    # family), reported beside it and never used to select.
+    for prefix, split in (("val", "validation"), ("gen", "generalisation")):
+        scored = [
+            s.result
+            for s in scores
+            if s.result is not None and s.result.segments and (s.split or "validation") == split
+        ]
+        if not scored:
+            continue
+        out[f"{prefix}_t_rel"] = sum(r.t_rel for r in scored) / len(scored)
+        out[f"{prefix}_r_rel"] = sum(r.r_rel for r in scored) / len(scored)
+        out[f"{prefix}_t_rel_scale_aligned"] = sum(r.t_rel_scale_aligned for r in scored) / len(
+            scored
+        )
+        fits = [r.scale_fit for r in scored if r.scale_fit == r.scale_fit]  # NaN: stood still
+        if fits:
+            out[f"{prefix}_scale_fit"] = sum(fits) / len(fits)
     return out
 
 
