@@ -7,7 +7,10 @@
 #   5. export the best epoch (chosen on validation only) as an ONNX package
 #   6. `deploy infer` on a held-out MCAP log (never seen in training or model selection),
 #      writing KITTI / TUM / Foxglove MCAP outputs, then the model against the baselines; the
-#      gate (exit 1): t_rel at most half of constant velocity's, r_rel below both baselines
+#      gate (exit 1): t_rel at most half of constant velocity's, r_rel below both baselines;
+#      and on a sequence of the held-out world family (`ingest synth --world heldout`: its own
+#      textures, objects and camera range), printed as the generalisation test (not gated)
+# The training worlds are the randomised train family (`ingest synth --world train`).
 # Knobs (environment): DEMO_SEED (training seed, 0), DEMO_THREADS (torch threads per worker:
 # another count shifts the float results), DEMO_DATA (a folder holding rendered + ingested
 # data from an earlier demo: reused, as scripts/seeds.sh does), DEMO_EPOCHS, DEMO_OUT.
@@ -20,6 +23,7 @@ SEQS=${DEMO_SEQUENCES:-24}       # short KITTI-layout training sequences: many w
 FRAMES=${DEMO_FRAMES:-160}       # frames per training sequence (10 Hz)
 LONG=${DEMO_LONG_FRAMES:-400}    # frames of the validation sequence (>= 100 m for the KITTI metric)
 LOGS=${DEMO_LOG_FRAMES:-800}     # frames of each MCAP log: the held-out one spans several 100 m
+HELD=${DEMO_HELDOUT_FRAMES:-600} # frames of the held-out-family sequence 90 (generalisation test)
 EPOCHS=${DEMO_EPOCHS:-6}
 rm -rf "$OUT"
 mkdir -p "$OUT" "$DATA"
@@ -30,13 +34,15 @@ train=$(python -c "import json; print(json.dumps([f'{i:02d}' for i in range($SEQ
 if [ -f "$DATA/store/manifest.json" ] && [ -f "$DATA/store/.demo-complete" ]; then
   echo "== 1-2/6 reusing the rendered and ingested world in $DATA"
 else
-  rm -rf "$DATA/kitti" "$DATA/logs" "$DATA/store"
+  rm -rf "$DATA/kitti" "$DATA/logs" "$DATA/heldout" "$DATA/store"
   echo "== 1/6 render the synthetic world: $SEQS + 1 KITTI-layout sequences, 2 MCAP logs (320x96)"
   ingest synth --out "$DATA/kitti" --sequences "$SEQS" --frames "$FRAMES" --size 320x96 --seed 0 --workers 2
   ingest synth --out "$DATA/kitti" --sequences 1 --frames "$LONG" --size 320x96 --seed "$SEQS" \
     --first-name "$SEQS" --workers 2 -q
   ingest synth --out "$DATA/logs" --format mcap --sequences 2 --frames "$LOGS" --size 320x96 \
     --seed 50 --first-name 50 --workers 2
+  ingest synth --out "$DATA/heldout" --world heldout --sequences 1 --frames "$HELD" \
+    --size 320x96 --seed 900 --first-name 90 --workers 2
 
   echo "== 2/6 ingest kitti + ingest mcap -> one store (train 00-$last + 50, validation $SEQS, test 51)"
   ingest kitti "$DATA/kitti" --out "$DATA/store"
@@ -44,6 +50,8 @@ else
   # The held-out log goes in too, as the run's *test* sequence: in no training or validation
   # list, scored only after training (report, baselines incl. classical VO on its frames).
   ingest mcap "$DATA/logs/51.mcap" --out "$DATA/store" -q
+  # The held-out world family: scored every epoch beside validation, never selecting.
+  ingest kitti "$DATA/heldout" --out "$DATA/store" -q
   touch "$DATA/store/.demo-complete"
 fi
 
@@ -52,7 +60,7 @@ python -m trainer.main --config configs/cpu-demo.toml --store "$DATA/store" --ru
   --epochs "$EPOCHS" --set "eval.db=\"$OUT/eval.sqlite\"" --set "seed=$SEED" \
   --set "runtime.threads=$THREADS" \
   --set "data.train_sequences=$train" --set "data.val_sequences=[\"$(printf %02d "$SEQS")\"]" \
-  --set 'data.test_sequences=["51"]' \
+  --set 'data.test_sequences=["51"]' --set 'data.generalisation_sequences=["90"]' \
   2>&1 | tee "$OUT/train.log"
 
 best=$(python - "$OUT" <<'PY'
@@ -65,15 +73,17 @@ print(f"\ntrain loss {first['train_loss']:.4f} -> {last['train_loss']:.4f}; "
       f"(zero-motion baseline {last['val_zero_motion_loss']:.4f})", file=sys.stderr)
 from core.evaldb import EvalDB
 db = EvalDB(f"{out}/eval.sqlite")
-print("\nKITTI metric per epoch on the validation sequence (scored while training ran):", file=sys.stderr)
+print("\nKITTI metric per epoch on the validation sequence and the held-out-family sequence "
+      "(generalisation test; scored while training ran, never selecting):", file=sys.stderr)
 fmt = lambda v: "n/a" if v is None else f"{v:.2f}"
 curve = []
 for r in db.scores("run"):
-    print(f"  epoch {r['epoch']}  {r['sequence']}: t_rel {fmt(r['t_rel'])} % "
+    tag = " (generalisation)" if r["split"] == "generalisation" else ""
+    print(f"  epoch {r['epoch']}  {r['sequence']}{tag}: t_rel {fmt(r['t_rel'])} % "
           f"(scale-aligned {fmt(r['t_rel_scale_aligned'])} %, scale fit x{fmt(r['scale_fit'])})  "
           f"r_rel {fmt(r['r_rel'])} deg/100m  ATE {fmt(r['ate'])} m", file=sys.stderr)
     curve.append({k: r[k] for k in ("epoch", "sequence", "t_rel", "r_rel", "ate",
-                                    "t_rel_scale_aligned", "scale_fit")})
+                                    "t_rel_scale_aligned", "scale_fit", "split")})
 best = db.best_epoch("run")
 if best is None:  # no t_rel (a validation path shorter than 100 m): the last epoch
     best = (last["epoch"], None)
@@ -91,6 +101,9 @@ deploy export "$OUT/run/$best" --format onnx --out "$OUT/model"
 
 echo "== 6/6 deploy infer on the held-out MCAP log 51.mcap"
 deploy infer "$OUT/model" "$DATA/logs/51.mcap" --out "$OUT/infer" --mcap-out
+deploy infer "$OUT/model" "$DATA/heldout/sequences/90" --out "$OUT/infer" -q
+python scripts/demo_compare.py "$DATA/store" 90 "$OUT/infer/90.txt" "$train" \
+  --json "$OUT/generalisation.json" --generalisation
 python scripts/demo_compare.py "$DATA/store" 51 "$OUT/infer/51.txt" "$train" \
   --json "$OUT/heldout.json"
 
@@ -114,4 +127,6 @@ demo outputs (under $OUT/; the world under $DATA/), $(( $(date +%s) - start )) s
   $OUT/train.log          the training log
   $OUT/validation.json    the validation curve (t_rel, r_rel per epoch) and the chosen epoch
   $OUT/heldout.json       the held-out scores of the model and the baselines, and the gate
+  $OUT/generalisation.json  the same on held-out-family sequence 90 (the generalisation test)
+  $DATA/heldout/          sequence 90 of the held-out world family (KITTI layout)
 EOF

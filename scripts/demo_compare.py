@@ -14,6 +14,10 @@ metric-scale numbers: deployed, nothing rescales the model's output.
 The gate (exit 0, else 1): the model's t_rel at most half of constant velocity's, and its r_rel
 below both zero motion's and constant velocity's. Classical VO is printed to show where a learned
 model stands against geometry; it is not gated on.
+
+``--generalisation``: SEQUENCE is of the held-out world family (``ingest synth --world
+heldout``); the same table is printed, labelled as the generalisation test, and nothing is gated
+(exit 0): how far a model trained on one family carries to another is what it measures.
 """
 
 from __future__ import annotations
@@ -41,6 +45,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("est")
     p.add_argument("train", help="JSON list of the training sequences (constant velocity)")
     p.add_argument("--json", help="write the figures and the verdict here")
+    p.add_argument(
+        "--generalisation",
+        action="store_true",
+        help="SEQUENCE is of the held-out world family: print it as the generalisation test "
+        "and gate nothing (exit 0)",
+    )
     a = p.parse_args(argv)
     store = ClipStore.open(a.store)
     gt = store.poses(a.sequence)
@@ -53,7 +63,13 @@ def main(argv: list[str] | None = None) -> int:
         trajs[kind.replace("_", " ")] = baseline_trajectory(kind, store, a.sequence, train)
     scores = {k: metrics.kitti_metrics(gt, v) for k, v in trajs.items()}
     n = len(gt)
-    print(f"\nheld-out log {a.sequence} ({n} frames, never trained or validated on):")
+    if a.generalisation:
+        print(
+            f"\ngeneralisation test: sequence {a.sequence} of the held-out world family ({n} "
+            "frames; its own textures, objects and camera range, never drawn for training):"
+        )
+    else:
+        print(f"\nheld-out log {a.sequence} ({n} frames, never trained or validated on):")
     print(
         f"  {'':28s} {'t_rel %':>9s} {'t_rel % (scale-aligned)':>24s} {'scale fit':>10s} "
         f"{'r_rel deg/100m':>15s} {'ATE m':>8s}"
@@ -76,14 +92,17 @@ def main(argv: list[str] | None = None) -> int:
         f"r_rel below zero motion's ({zero.r_rel:.2f})": model.r_rel < zero.r_rel,
         f"r_rel below constant velocity's ({cv.r_rel:.2f})": model.r_rel < cv.r_rel,
     }
+    if a.generalisation:
+        checks = {}  # reported, not gated: see the module docstring
     ok = all(checks.values())
     for what, passed in checks.items():
         print(f"  {'pass' if passed else 'FAIL'}: {what}")
-    print(
-        "  -> the trained model clears the held-out gate"
-        if ok
-        else "  -> the trained model does NOT clear the held-out gate"
-    )
+    if not a.generalisation:
+        print(
+            "  -> the trained model clears the held-out gate"
+            if ok
+            else "  -> the trained model does NOT clear the held-out gate"
+        )
     if a.json:
         with open(a.json, "w", encoding="utf-8") as f:
             json.dump(
