@@ -3,7 +3,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export PYTHONUNBUFFERED := 1
 
-.PHONY: demo seeds test test-fast lint format bench clean venv
+.PHONY: demo seeds long test test-fast lint format bench clean venv
 
 venv: $(VENV)/.installed
 
@@ -16,6 +16,9 @@ demo: venv  ## render a synthetic world, ingest it, train on it; everything land
 
 seeds: venv  ## the demo under SEEDS="0 1 2" (one rendered world), one row per seed; exit 1 if any fails
 	PATH=$(abspath $(BIN)):$$PATH bash scripts/seeds.sh
+
+long: venv  ## the long CPU recipe (configs/cpu-long.toml, <= 2 h on 2 cores) into long-out/
+	PATH=$(abspath $(BIN)):$$PATH bash scripts/long.sh
 
 test: venv  ## the whole suite, slow end-to-end tests included (what CI runs)
 	$(BIN)/python -m pytest -q
@@ -40,4 +43,4 @@ bench: venv  ## benchmarks (by hand; they print ratios against a baseline run al
 	$(BIN)/python bench/synth.py
 
 clean:
-	rm -rf demo-out seeds-out bench-out .pytest_cache .ruff_cache
+	rm -rf demo-out seeds-out long-out bench-out .pytest_cache .ruff_cache

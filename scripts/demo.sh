@@ -13,7 +13,8 @@
 # The training worlds are the randomised train family (`ingest synth --world train`).
 # Knobs (environment): DEMO_SEED (training seed, 0), DEMO_THREADS (torch threads per worker:
 # another count shifts the float results), DEMO_DATA (a folder holding rendered + ingested
-# data from an earlier demo: reused, as scripts/seeds.sh does), DEMO_EPOCHS, DEMO_OUT.
+# data from an earlier demo: reused, as scripts/seeds.sh does), DEMO_EPOCHS, DEMO_OUT, DEMO_SET
+# (extra config assignments, space-separated: DEMO_SET="optim.lr=1e-4 data.max_skip=1").
 set -euo pipefail
 OUT=${DEMO_OUT:-demo-out}
 DATA=${DEMO_DATA:-$OUT}          # kitti/, logs/, store/ (rendered and ingested here if missing)
@@ -58,7 +59,7 @@ fi
 echo "== 3/6 train (configs/cpu-demo.toml, $EPOCHS epochs, seed $SEED, Ray Train: 1 worker x $THREADS threads, eval service on)"
 python -m trainer.main --config configs/cpu-demo.toml --store "$DATA/store" --run-dir "$OUT/run" \
   --epochs "$EPOCHS" --set "eval.db=\"$OUT/eval.sqlite\"" --set "seed=$SEED" \
-  --set "runtime.threads=$THREADS" \
+  --set "runtime.threads=$THREADS" ${DEMO_SET:+$(printf -- '--set %s ' $DEMO_SET)} \
   --set "data.train_sequences=$train" --set "data.val_sequences=[\"$(printf %02d "$SEQS")\"]" \
   --set 'data.test_sequences=["51"]' --set 'data.generalisation_sequences=["90"]' \
   2>&1 | tee "$OUT/train.log"

@@ -1,0 +1,88 @@
+#!/usr/bin/env bash
+# `make long`: the long CPU recipe (configs/cpu-long.toml), at most 2 hours on 2 cores from
+# rendering to the last epoch.
+#   1. render the randomised train-family world: LONG_SEQUENCES short drives (00..), two
+#      validation drives (100, 101), three drives of the held-out world family (900-902: its
+#      own textures, objects and camera range) and the demo's held-out MCAP log (51, same seed)
+#   2. ingest them into one store
+#   3. train under Ray Train with the eval service scoring validation and the held-out family
+#      every epoch (the generalisation split: never selects)
+#   4. the report; the per-epoch curve; the chosen epoch on the held-out family and on the
+#      demo's held-out log, each beside zero motion, constant velocity and classical VO
+# Knobs: LONG_OUT (long-out), LONG_SEED (0), LONG_THREADS (2), LONG_SEQUENCES (96),
+# LONG_FRAMES (200), LONG_EPOCHS (the config's), LONG_DATA (reuse a rendered world).
+set -euo pipefail
+OUT=${LONG_OUT:-long-out}
+DATA=${LONG_DATA:-$OUT}
+SEED=${LONG_SEED:-0}
+THREADS=${LONG_THREADS:-2}
+SEQS=${LONG_SEQUENCES:-96}
+FRAMES=${LONG_FRAMES:-200}
+rm -rf "$OUT/run" "$OUT/eval.sqlite" "$OUT/infer" "$OUT/model"
+mkdir -p "$OUT" "$DATA"
+start=$(date +%s)
+train=$(python -c "import json; print(json.dumps([f'{i:02d}' for i in range($SEQS)]))")
+if [ -f "$DATA/store/manifest.json" ] && [ -f "$DATA/store/.long-complete" ]; then
+  echo "== 1-2/4 reusing the rendered and ingested world in $DATA"
+else
+  rm -rf "$DATA/kitti" "$DATA/heldout" "$DATA/logs" "$DATA/store"
+  echo "== 1/4 render: $SEQS train-family drives x $FRAMES frames, 2 validation, 3 held-out family, 1 log"
+  ingest synth --out "$DATA/kitti" --sequences "$SEQS" --frames "$FRAMES" --size 320x96 \
+    --seed 1000 --workers 2
+  ingest synth --out "$DATA/kitti" --sequences 2 --frames 500 --size 320x96 --seed 2000 \
+    --first-name 100 --workers 2 -q
+  ingest synth --out "$DATA/heldout" --world heldout --sequences 3 --frames 600 --size 320x96 \
+    --seed 900 --first-name 900 --workers 2
+  # the demo's held-out log, byte for byte (scripts/demo.sh renders 50 and 51 from seed 50)
+  ingest synth --out "$DATA/logs" --format mcap --sequences 2 --frames 800 --size 320x96 \
+    --seed 50 --first-name 50 --workers 2 -q
+  echo "== 2/4 ingest"
+  ingest kitti "$DATA/kitti" --out "$DATA/store" -q
+  ingest kitti "$DATA/heldout" --out "$DATA/store" -q
+  ingest mcap "$DATA/logs/51.mcap" --out "$DATA/store" -q
+  touch "$DATA/store/.long-complete"
+fi
+echo "   rendered and ingested after $(( $(date +%s) - start )) s"
+
+echo "== 3/4 train (configs/cpu-long.toml, seed $SEED, $THREADS threads)"
+python -m trainer.main --config configs/cpu-long.toml --store "$DATA/store" --run-dir "$OUT/run" \
+  ${LONG_EPOCHS:+--epochs "$LONG_EPOCHS"} --set "eval.db=\"$OUT/eval.sqlite\"" \
+  --set "seed=$SEED" --set "runtime.threads=$THREADS" --set "data.train_sequences=$train" \
+  --set 'data.val_sequences=["100", "101"]' \
+  --set 'data.generalisation_sequences=["900", "901", "902"]' \
+  --set 'data.test_sequences=["51"]' 2>&1 | tee "$OUT/train.log"
+echo "   trained after $(( $(date +%s) - start )) s"
+
+echo "== 4/4 report, curve, the chosen epoch on the held-out family and the demo's held-out log"
+evaluate report "$OUT/run" --db "$OUT/eval.sqlite"
+best=$(python - "$OUT" <<'PY'
+import json, sys
+from core.evaldb import EvalDB
+out = sys.argv[1]
+db = EvalDB(f"{out}/eval.sqlite")
+rows = db.scores("run")
+fmt = lambda v: "-" if v is None else f"{v:.2f}"
+print("epoch  split            t_rel %  t_rel % (scale-aligned)  scale fit  r_rel deg/100m", file=sys.stderr)
+for e in sorted({r["epoch"] for r in rows}):
+    for split in ("validation", "generalisation"):
+        rs = [r for r in rows if r["epoch"] == e and r["split"] == split and r["t_rel"] is not None]
+        if rs:
+            m = lambda k: sum(r[k] for r in rs if r[k] is not None) / max(1, sum(r[k] is not None for r in rs))
+            print(f"{e:5d}  {split:15s}  {m('t_rel'):7.2f}  {m('t_rel_scale_aligned'):23.2f}  "
+                  f"{m('scale_fit'):9.3f}  {m('r_rel'):14.2f}", file=sys.stderr)
+best = db.best_epoch("run")
+print(f"best epoch (validation only): {best[0]}", file=sys.stderr)
+json.dump([dict(r) for r in rows], open(f"{out}/curve.json", "w"), indent=1)
+print(f"epoch_{best[0]:04d}")
+PY
+)
+deploy export "$OUT/run/$best" --format onnx --out "$OUT/model"
+for s in 900 901 902; do
+  deploy infer "$OUT/model" "$DATA/heldout/sequences/$s" --out "$OUT/infer" -q
+  python scripts/demo_compare.py "$DATA/store" "$s" "$OUT/infer/$s.txt" "$train" \
+    --json "$OUT/generalisation-$s.json" --generalisation
+done
+deploy infer "$OUT/model" "$DATA/logs/51.mcap" --out "$OUT/infer" -q
+python scripts/demo_compare.py "$DATA/store" 51 "$OUT/infer/51.txt" "$train" \
+  --json "$OUT/heldout-51.json" || true  # the demo's gate, reported here, not this recipe's
+echo "long recipe: $(( $(date +%s) - start )) s in all (target: at most 7200 s)"
