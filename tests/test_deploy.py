@@ -282,7 +282,8 @@ def test_infer_mcap_writes_a_foxglove_log(tmp_path, exported, capsys):
     n = 130
     gt = _mcap_log(tmp_path / "drive.mcap", n, bad={7})
     out = tmp_path / "vo"
-    assert main(["infer", str(packages["onnx"]), str(tmp_path / "drive.mcap"), "--out", str(out), "--mcap-out", "-q"]) == 0  # fmt: skip
+    # the log has no calibration topic: its camera is given with --fov
+    assert main(["infer", str(packages["onnx"]), str(tmp_path / "drive.mcap"), "--out", str(out), "--mcap-out", "--fov", "60", "-q"]) == 0  # fmt: skip
     text = capsys.readouterr().out
     assert "129 of 130 frames estimated (1 skipped)" in text
     assert "skipped frame 7: /camera/image at log time" in text and "JPEG does not decode" in text

@@ -334,6 +334,8 @@ def test_deploy_infer_killed_at_random_points():
             "--out",
             str(d / "out"),
             "--mcap-out",
+            "--fov",  # the log has no calibration topic
+            "60",
             "-q",
         ],  # fmt: skip
         _outputs,
