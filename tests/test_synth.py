@@ -555,3 +555,19 @@ def test_world_flag_reaches_the_store(tmp_path, fmt):
     with pytest.raises(SystemExit) as bad:
         ingest_main([*argv[:-3], "--world", "nowhere"])
     assert bad.value.code == 2
+
+
+def test_every_drive_of_many_seeds_is_generated_in_bounded_time():
+    """Seed 1093 (200 frames) once looped forever planning its stops: the last speed segment
+    ended exactly at the drive's end, a zero-length step. Every seed of a wide sweep, both
+    families, must plan its drive (each takes milliseconds)."""
+    import time
+
+    from ingest.synth.generate import SynthJob
+
+    t0 = time.monotonic()
+    for world in ("train", "heldout"):
+        for seed in [*range(1000, 1100), *range(0, 300, 7)]:
+            poses = SynthJob("x", 200, 64, 32, seed, world=world).poses()
+            assert poses.shape == (200, 4, 4) and np.isfinite(poses).all()
+    assert time.monotonic() - t0 < 60

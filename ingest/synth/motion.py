@@ -139,8 +139,11 @@ def _long_stops(rng, speed_t, speed_target, style: DriveStyle, duration):
     stop = speed_target == 0.0
     span[stop] = before[stop] / 1.5 + 2.0 + hold[stop]  # braking from the previous target
     t = np.r_[0.0, np.cumsum(span)[:-1]]
-    while t[-1] < duration:  # longer stops: cover the drive with the last target
-        t, speed_target = np.r_[t, t[-1] + span[-1]], np.r_[speed_target, speed_target[-1]]
+    # Longer stops: cover the drive with the last target. The last span is 0 when the segments
+    # end exactly at the drive's end (seed 1093 of 200 frames): step 1 s then, not forever.
+    step = span[-1] if span[-1] > 0 else 1.0
+    while t[-1] < duration:
+        t, speed_target = np.r_[t, t[-1] + step], np.r_[speed_target, speed_target[-1]]
     return t, speed_target
 
 
