@@ -39,7 +39,8 @@ else
   echo "== 2/4 ingest"
   ingest kitti "$DATA/kitti" --out "$DATA/store" -q
   ingest kitti "$DATA/heldout" --out "$DATA/store" -q
-  ingest mcap "$DATA/logs/51.mcap" --out "$DATA/store" -q
+  # named d51: the train drives 00..95 hold a "51" of their own
+  ingest mcap "$DATA/logs/51.mcap" --out "$DATA/store" --sequence d51 -q
   touch "$DATA/store/.long-complete"
 fi
 echo "   rendered and ingested after $(( $(date +%s) - start )) s"
@@ -50,7 +51,7 @@ python -m trainer.main --config configs/cpu-long.toml --store "$DATA/store" --ru
   --set "seed=$SEED" --set "runtime.threads=$THREADS" --set "data.train_sequences=$train" \
   --set 'data.val_sequences=["100", "101"]' \
   --set 'data.generalisation_sequences=["900", "901", "902"]' \
-  --set 'data.test_sequences=["51"]' 2>&1 | tee "$OUT/train.log"
+  --set 'data.test_sequences=["d51"]' 2>&1 | tee "$OUT/train.log"
 echo "   trained after $(( $(date +%s) - start )) s"
 
 echo "== 4/4 report, curve, the chosen epoch on the held-out family and the demo's held-out log"
@@ -83,6 +84,6 @@ for s in 900 901 902; do
     --json "$OUT/generalisation-$s.json" --generalisation
 done
 deploy infer "$OUT/model" "$DATA/logs/51.mcap" --out "$OUT/infer" -q
-python scripts/demo_compare.py "$DATA/store" 51 "$OUT/infer/51.txt" "$train" \
+python scripts/demo_compare.py "$DATA/store" d51 "$OUT/infer/51.txt" "$train" \
   --json "$OUT/heldout-51.json" || true  # the demo's gate, reported here, not this recipe's
 echo "long recipe: $(( $(date +%s) - start )) s in all (target: at most 7200 s)"
