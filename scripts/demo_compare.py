@@ -85,15 +85,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     model = scores["PoseConvGRU (deploy infer)"]
     zero, cv = scores["zero motion"], scores["constant velocity"]
-    checks = {
-        f"t_rel <= {T_REL_FRACTION:g} x constant velocity's ({T_REL_FRACTION * cv.t_rel:.2f})": (
-            model.t_rel <= T_REL_FRACTION * cv.t_rel
-        ),
-        f"r_rel below zero motion's ({zero.r_rel:.2f})": model.r_rel < zero.r_rel,
-        f"r_rel below constant velocity's ({cv.r_rel:.2f})": model.r_rel < cv.r_rel,
-    }
-    if a.generalisation:
-        checks = {}  # reported, not gated: see the module docstring
+    checks = {}  # --generalisation: reported, not gated (see the module docstring)
+    if not a.generalisation:
+        checks = {
+            f"t_rel <= {T_REL_FRACTION:g} x constant velocity's ({T_REL_FRACTION * cv.t_rel:.2f})": (
+                model.t_rel <= T_REL_FRACTION * cv.t_rel
+            ),
+            f"r_rel below zero motion's ({zero.r_rel:.2f})": model.r_rel < zero.r_rel,
+            f"r_rel below constant velocity's ({cv.r_rel:.2f})": model.r_rel < cv.r_rel,
+        }
     ok = all(checks.values())
     for what, passed in checks.items():
         print(f"  {'pass' if passed else 'FAIL'}: {what}")
