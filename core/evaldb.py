@@ -123,7 +123,9 @@ class EvalDB:
         # autocommit off by default in sqlite3; a 30 s busy timeout rides out a racing writer
         self.con = sqlite3.connect(self.path, timeout=30.0, isolation_level=None)
         self._wal()
-        self.con.executescript(SCHEMA)
+        # One transaction: a service killed while creating a fresh database leaves either no
+        # tables or all of them, never a ``checkpoints`` without its ``scores`` (fault sweep).
+        self.con.executescript(f"BEGIN IMMEDIATE;{SCHEMA}COMMIT;")
         migrate(self.con)
 
     def _wal(self, within_s: float = 30.0) -> None:

@@ -266,6 +266,12 @@ def _db_rows(d: Path) -> dict:
 def _db_consistent(d: Path) -> None:
     if not (d / "eval.sqlite").exists():
         return
+    con = sqlite3.connect(d / "eval.sqlite")
+    tables = {name for (name,) in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    con.close()
+    if not tables:  # killed between creating the file and its schema: it claims nothing
+        return
+    assert tables >= {"checkpoints", "scores"}, f"half a schema: {sorted(tables)}"
     rows = _db_rows(d)  # a 'done' checkpoint has its scores (one transaction)
     done = {e for e, s in rows["status"] if s == "done"}
     assert done <= {e for e, *_ in rows["scores"]}
