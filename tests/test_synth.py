@@ -419,6 +419,30 @@ def test_drives_reach_30_ms_stand_still_turn_sharply_and_climb():
     assert max(grades) > 3.0  # m of climb within a drive
 
 
+def test_short_drives_hold_standstill_some_start_at_rest():
+    """A share of drives waits before pulling away: 160-frame training drives held 3 % standing
+    pairs before (a model trained on them never saw a standing car), their 800-frame test logs
+    27 %. The draw is the look's last, so every other field keeps its value."""
+    from ingest.synth.generate import _poses
+    from ingest.synth.randomise import Look
+
+    rest = [draw_look(s, "train").starts_at_rest for s in range(400)]
+    assert 0.27 < np.mean(rest) < 0.43  # the family's 0.35
+    still = []
+    for seed in range(24):
+        p = _poses(160, 64, 32, seed, None, 0, 1, "train")[:, :3, 3]
+        step = np.linalg.norm(np.diff(p, axis=0), axis=1)
+        still.append(np.mean(step < 0.05))
+        if draw_look(seed, "train").starts_at_rest:
+            assert np.all(step[:20] < 1e-3) and step.max() > 0.3  # 2 s standing, then it drives
+        else:
+            assert step[0] > 0.3  # rolling from the first frame
+    assert np.mean(still) > 0.08
+    old = draw_look(6, "train").to_json()
+    del old["starts_at_rest"]  # metadata written before the field existed still reads
+    assert Look.from_json(old).starts_at_rest is False
+
+
 def test_the_written_poses_carry_the_mount_pitch_and_height():
     from ingest.synth.motion import DriveStyle, drive
     from ingest.synth.terrain import Terrain

@@ -106,7 +106,8 @@ def _drive(num_frames, seed, pose_file, start, stride, look):
         raise IngestError("generate_sequence: give num_frames or a pose_file")
     if look is None:
         return generate_motion(num_frames, seed, RATE_HZ), None, None
-    style = DriveStyle(look.max_speed, look.stop_probability, look.stop_s, look.min_radius_m)
+    style = DriveStyle(look.max_speed, look.stop_probability, look.stop_s, look.min_radius_m,
+                       look.starts_at_rest)  # fmt: skip
     terrain = Terrain.draw(np.random.default_rng([int(seed), 0x68696C6C]), look.max_grade)
     cams = drive(num_frames, seed, RATE_HZ, style, terrain, look.camera_height_m,
                  look.pitch_deg, look.roll_deg)  # fmt: skip

@@ -60,6 +60,7 @@ class DriveStyle:
     stop_probability: float = 0.12  # share of speed segments whose target is a full stop
     stop_s: float | None = None  # s of standstill per stop (0.5-1.5x); None: a segment's length
     min_radius_m: float = MIN_RADIUS  # m: the tightest turn
+    start_at_rest: bool = False  # the drive begins with a stop (standing, then pulling away)
 
 
 def generate_motion(
@@ -128,6 +129,8 @@ def _speed_plan(rng, duration, style: DriveStyle):
         rng.uniform(2.0, style.max_speed, len(speed_t)),
     )
     speed_target[0] = rng.uniform(4.0, min(12.0, style.max_speed))  # start rolling
+    if style.start_at_rest:  # drawn above all the same: the rest of the plan keeps its draws
+        speed_target[0] = 0.0
     return speed_t, speed_target
 
 

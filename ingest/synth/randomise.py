@@ -19,7 +19,7 @@ metres, speeds in m/s, ``noise`` in 8-bit grey levels (std), exposure as a linea
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields
+from dataclasses import MISSING, asdict, dataclass, fields
 
 import numpy as np
 
@@ -59,6 +59,11 @@ class Family:
     jpeg_quality: Range = (55.0, 95.0)  # integer quality of the frame's JPEG round trip
     cloud_shadow: Range = (0.0, 0.45)  # darkening under cloud shadows on the ground
     object_shadow: Range = (0.25, 0.6)  # darkening in the shadows of trees and buildings
+    # Chance that the drive starts standing (waiting at a junction, then pulling away). Drives
+    # all started rolling and stops come only after a 4-12 s speed segment, so short training
+    # drives held almost no standstill (3 % of the demo's pairs, 0 % at 80 frames, against 27 %
+    # of its 800-frame logs) and a model never saw a standing car: it read 0.75 m a pair there.
+    start_at_rest: float = 0.35
 
 
 TRAIN = Family(
@@ -122,6 +127,7 @@ class Look:
     jpeg_quality: int
     cloud_shadow: float
     object_shadow: float
+    starts_at_rest: bool = False  # drawn last: the fields above keep their draws
 
     def intrinsics(self, width: int, height: int) -> tuple[float, float, float, float]:
         """(fx, fy, cx, cy) in pixels at ``width`` x ``height``: the lens this sequence uses."""
@@ -139,7 +145,8 @@ class Look:
     @classmethod
     def from_json(cls, d: dict) -> Look:
         names = {f.name for f in fields(cls)}
-        missing = names - d.keys()
+        defaults = {f.name for f in fields(cls) if f.default is not MISSING}
+        missing = names - d.keys() - defaults  # records from before a defaulted field existed
         if missing:
             raise IngestError(f"Look.from_json: missing field(s) {sorted(missing)}")
         return cls(
@@ -201,4 +208,5 @@ def draw_look(seed: int, world: str = "train") -> Look:
         jpeg_quality=int(round(u(fam.jpeg_quality))),
         cloud_shadow=u(fam.cloud_shadow),
         object_shadow=u(fam.object_shadow),
+        starts_at_rest=bool(rng.uniform() < fam.start_at_rest),
     )
