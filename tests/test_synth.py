@@ -419,6 +419,30 @@ def test_drives_reach_30_ms_stand_still_turn_sharply_and_climb():
     assert max(grades) > 3.0  # m of climb within a drive
 
 
+def test_drivers_slow_down_for_tight_turns_so_short_drives_hold_hairpins():
+    """With ``slow_for_turns`` a tight-turn segment brings the speed down to what the lateral
+    limit allows there, so the turn reaches its radius (~3.4 degrees a frame at 7 m) instead of
+    being cut short by the speed the car happened to have."""
+    from ingest.synth.motion import MAX_LAT_ACCEL, DriveStyle, drive
+    from ingest.synth.terrain import Terrain
+
+    def yaw_and_speed(slow: bool):
+        style = DriveStyle(25.0, 0.1, 3.0, 7.0, slow_for_turns=slow)
+        out = []
+        for seed in range(8):
+            cams = drive(160, seed, 10.0, style, Terrain.flat(), 1.5)
+            heading = np.unwrap(np.arctan2(cams[:, 0, 2], cams[:, 2, 2]))
+            speed = np.linalg.norm(np.diff(cams[:, :3, 3], axis=0), axis=1) * 10.0
+            out.append((np.degrees(np.abs(np.diff(heading))), speed))
+        return np.concatenate([y for y, _ in out]), np.concatenate([v for _, v in out])
+
+    yaw, _ = yaw_and_speed(True)
+    yaw0, _ = yaw_and_speed(False)
+    turn_speed = np.sqrt(MAX_LAT_ACCEL * 7.0)  # 4.2 m/s
+    assert yaw.max() > 0.9 * np.degrees(turn_speed / 7.0) / 10.0  # degrees a frame, full radius
+    assert np.mean(yaw > 2.5) > 0.05 and np.mean(yaw0 > 2.5) < 0.01  # measured: 11 % and 0
+
+
 def test_short_drives_hold_standstill_some_start_at_rest():
     """A share of drives waits before pulling away: 160-frame training drives held 3 % standing
     pairs before (a model trained on them never saw a standing car), their 800-frame test logs

@@ -107,7 +107,7 @@ def _drive(num_frames, seed, pose_file, start, stride, look):
     if look is None:
         return generate_motion(num_frames, seed, RATE_HZ), None, None
     style = DriveStyle(look.max_speed, look.stop_probability, look.stop_s, look.min_radius_m,
-                       look.starts_at_rest)  # fmt: skip
+                       look.starts_at_rest, slow_for_turns=True)  # fmt: skip
     terrain = Terrain.draw(np.random.default_rng([int(seed), 0x68696C6C]), look.max_grade)
     cams = drive(num_frames, seed, RATE_HZ, style, terrain, look.camera_height_m,
                  look.pitch_deg, look.roll_deg)  # fmt: skip

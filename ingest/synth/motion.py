@@ -61,6 +61,11 @@ class DriveStyle:
     stop_s: float | None = None  # s of standstill per stop (0.5-1.5x); None: a segment's length
     min_radius_m: float = MIN_RADIUS  # m: the tightest turn
     start_at_rest: bool = False  # the drive begins with a stop (standing, then pulling away)
+    # Slow down to the speed a tight turn allows (sqrt(MAX_LAT_ACCEL * min_radius_m), 4-6 m/s)
+    # while it lasts, as a driver does at a junction. Without it a tight turn came only when the
+    # speed target happened to be low: 16 s training drives turned at most 2.5 degrees a frame,
+    # while an 80 s log held a 3.2 degrees a frame hairpin no model had seen.
+    slow_for_turns: bool = False
 
 
 def generate_motion(
@@ -178,6 +183,9 @@ def _integrate(num_frames, seed, rate_hz, style: DriveStyle):
     times = np.arange(n) * dt
     v_goal = speed_target[np.searchsorted(speed_t, times, side="right") - 1]
     k_goal = curve_target[np.searchsorted(curve_t, times, side="right") - 1]
+    if style.slow_for_turns:
+        tight = np.abs(k_goal) >= 1.0 / min_radius
+        v_goal = np.where(tight, np.minimum(v_goal, np.sqrt(MAX_LAT_ACCEL * min_radius)), v_goal)
 
     v = float(speed_target[0])
     a = kappa = yaw = x = z = 0.0
