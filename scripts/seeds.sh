@@ -38,10 +38,12 @@ for s in seeds:
         print(f"{s:>4}  (no result: see {d}.log)")
         continue
     best = val["best_epoch"]
-    row = next(r for r in val["curve"] if r["epoch"] == best)
+    # The curve holds the generalisation test's rows too (split 'generalisation'): not these.
+    curve_rows = [r for r in val["curve"] if r.get("split", "validation") == "validation"]
+    row = next(r for r in curve_rows if r["epoch"] == best)
     m = held["scores"]["PoseConvGRU (deploy infer)"]
     cv, vo = held["scores"]["constant velocity"], held["scores"]["classical vo"]
-    curve = " ".join(f"{r['t_rel']:.1f}" for r in val["curve"])
+    curve = " ".join(f"{r['t_rel']:.1f}" for r in curve_rows)
     print(f"{s:>4} {best:>4}  {row['t_rel']:9.2f} {row['r_rel']:9.2f}  {m['t_rel']:10.2f} "
           f"{m['r_rel']:10.2f}  {cv['t_rel']:8.2f} {vo['t_rel']:9.2f}  "
           f"{'pass' if held['pass'] else 'FAIL':5}  {curve}")
