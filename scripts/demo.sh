@@ -11,8 +11,9 @@
 #      and on a sequence of the held-out world family (`ingest synth --world heldout`: its own
 #      textures, objects and camera range), printed as the generalisation test (not gated)
 # The training worlds: DEMO_WORLD (default classic, the unrandomised world). With
-# DEMO_WORLD=train (the randomised family) 6-10 demo epochs learn the shape of the motion but
-# not its scale, and the gate fails (docs/training.md, "Randomised world"): issue 12 is open.
+# DEMO_WORLD=train (the randomised family) the demo's epochs learn standstill and speed but not
+# the hairpin turns of its held-out log, the gate fails and the run takes over 15 minutes
+# (docs/training.md, "What the training drives lacked"): issue 12 is open.
 # Knobs (environment): DEMO_SEED (training seed, 0), DEMO_THREADS (torch threads per worker:
 # another count shifts the float results), DEMO_DATA (a folder holding rendered + ingested
 # data from an earlier demo: reused, as scripts/seeds.sh does), DEMO_EPOCHS, DEMO_OUT, DEMO_SET
