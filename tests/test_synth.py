@@ -426,18 +426,17 @@ def test_drivers_slow_down_for_tight_turns_so_short_drives_hold_hairpins():
     from ingest.synth.motion import MAX_LAT_ACCEL, DriveStyle, drive
     from ingest.synth.terrain import Terrain
 
-    def yaw_and_speed(slow: bool):
+    def yaw_per_frame(slow: bool) -> np.ndarray:
+        """|heading change| per frame, degrees, over 8 drives of 160 frames."""
         style = DriveStyle(25.0, 0.1, 3.0, 7.0, slow_for_turns=slow)
         out = []
         for seed in range(8):
             cams = drive(160, seed, 10.0, style, Terrain.flat(), 1.5)
             heading = np.unwrap(np.arctan2(cams[:, 0, 2], cams[:, 2, 2]))
-            speed = np.linalg.norm(np.diff(cams[:, :3, 3], axis=0), axis=1) * 10.0
-            out.append((np.degrees(np.abs(np.diff(heading))), speed))
-        return np.concatenate([y for y, _ in out]), np.concatenate([v for _, v in out])
+            out.append(np.degrees(np.abs(np.diff(heading))))
+        return np.concatenate(out)
 
-    yaw, _ = yaw_and_speed(True)
-    yaw0, _ = yaw_and_speed(False)
+    yaw, yaw0 = yaw_per_frame(True), yaw_per_frame(False)
     turn_speed = np.sqrt(MAX_LAT_ACCEL * 7.0)  # 4.2 m/s
     assert yaw.max() > 0.9 * np.degrees(turn_speed / 7.0) / 10.0  # degrees a frame, full radius
     assert np.mean(yaw > 2.5) > 0.05 and np.mean(yaw0 > 2.5) < 0.01  # measured: 11 % and 0
