@@ -35,37 +35,40 @@ def _cell(v: float, digits: int) -> str:
     return "-" if v != v else f"{v:.{digits}f}"
 
 
-def pair_summary(errors: dict[str, PairErrors], max_rows: int = MAX_ROWS) -> dict:
+def pair_summary(errors: dict[str, PairErrors], max_rows: int = MAX_ROWS, first: int = 0) -> dict:
     """JSON-ready: per trajectory {stat: {t_m, r_deg, scale_ratio}}, and the per-pair rows
-    (``pairs``) when there are at most ``max_rows`` pairs."""
+    (``pairs``) when there are at most ``max_rows`` pairs. ``first``: the frame number of the
+    errors' first frame (a window of a longer sequence), so pairs are named by their frames."""
     out: dict = {"trajectories": {}}
     for name, e in errors.items():
         out["trajectories"][name] = {
             s: {key: _stat(s, getattr(e, f)) for f, key in _FIELDS} for s in STATS
         }
-    first = next(iter(errors.values()), None)
-    if first is not None and len(first) <= max_rows:
+    lead = next(iter(errors.values()), None)
+    if lead is not None and len(lead) <= max_rows:
         out["pairs"] = [
-            {"pair": [i, i + 1], "gt_step_m": float(first.step[i]),
+            {"pair": [first + i, first + i + 1], "gt_step_m": float(lead.step[i]),
              **{name: {key: float(getattr(e, f)[i]) for f, key in _FIELDS}
                 for name, e in errors.items()}}
-            for i in range(len(first))
+            for i in range(len(lead))
         ]  # fmt: skip
     return out
 
 
-def pair_table(errors: dict[str, PairErrors], max_rows: int = MAX_ROWS) -> str:
+def pair_table(errors: dict[str, PairErrors], max_rows: int = MAX_ROWS, first: int = 0) -> str:
     """The table as text (``core.text.table``): per-pair rows for up to ``max_rows`` pairs,
-    then the summary rows. ``errors``: trajectory name -> its pair errors, model first."""
-    first = next(iter(errors.values()))
+    then the summary rows. ``errors``: trajectory name -> its pair errors, model first;
+    ``first``: the frame number of their first frame."""
+    ref = next(iter(errors.values()))
     parts = []
-    if len(first) <= max_rows:
+    if len(ref) <= max_rows:
         # One line per trajectory under each pair (not one column group per trajectory): the
         # table stays as narrow as the summary, whose columns it shares.
         rows = [["pair", "gt step m", "trajectory", "t err m", "r err deg", "scale est/gt"]]
-        for i in range(len(first)):
+        for i in range(len(ref)):
             for k, (name, e) in enumerate(errors.items()):
-                lead = [f"{i}-{i + 1}", _cell(first.step[i], 3)] if k == 0 else ["", ""]
+                pair = f"{first + i}-{first + i + 1}"
+                lead = [pair, _cell(ref.step[i], 3)] if k == 0 else ["", ""]
                 rows.append(lead + [name] + [_cell(getattr(e, f)[i], 3) for f, _ in _FIELDS])
         parts.append(text.table(rows))
     rows = [["trajectory", "over pairs", "t err m", "r err deg", "scale est/gt"]]

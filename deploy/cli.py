@@ -162,7 +162,7 @@ def _run_infer(args) -> int:
                 f" m, scale fit x{number(m.scale_fit)}); too short for KITTI's 100-800 m "
                 "segments, so per frame pair:"
             )
-            print(pair_table(r.pairs))
+            print(pair_table(r.pairs, first=r.scored_from))
     for kind, path in r.outputs.items():
         print(f"  {kind:8s} {path}")
     return 0

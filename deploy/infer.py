@@ -70,6 +70,8 @@ class InferResult:
     notes: list[str] = field(default_factory=list)
     pairs: dict[str, metrics.PairErrors] | None = None
     """With ground truth: the per-pair errors of ``model``, ``zero motion``, ``constant step``."""
+    scored_from: int = 0
+    """The frame the metrics and ``pairs`` start at (ground truth that starts late)."""
 
     @property
     def fps(self) -> float:
@@ -211,9 +213,19 @@ def infer(
         write_tum(tmp, stamps[have] / 1e9, est[have])
     outputs = {"kitti": str(kitti_path), "tum": str(tum_path), **outputs}
     result = InferResult(name, n, int(have.sum()), skipped, outputs, seconds, notes=src.notes)
-    if src.has_gt and have.sum() >= 2:
-        result.metrics = metrics.kitti_metrics(src.gt, est, "none")
-        result.pairs = pair_errors_with_baselines(src.gt, est)
+    if src.has_gt:
+        a, b = gt_window(src.gt)
+        if (a, b) != (0, n):
+            result.notes = [
+                *result.notes,
+                f"ground truth covers frames {a}-{b - 1} of 0-{n - 1} without a gap at most: "
+                "the metrics and the per-pair table score those frames only",
+            ]
+        gt_w, est_w = src.gt[a:b], est[a:b]  # the metrics re-base: no need to move est
+        if np.isfinite(est_w).all(axis=(1, 2)).sum() >= 2:
+            result.metrics = metrics.kitti_metrics(gt_w, est_w, "none")
+            result.pairs = pair_errors_with_baselines(gt_w, est_w)
+            result.scored_from = a
     summary = {
         "sequence": name,
         "source": str(source),
@@ -228,15 +240,34 @@ def infer(
         "seconds": round(seconds, 3),
         "frames_per_s": round(result.fps, 2),
         "outputs": outputs,
-        "notes": src.notes,
+        "notes": result.notes,
         "metrics": result.metrics.as_dict() if result.metrics else None,
-        "pair_errors": pair_summary(result.pairs) if result.pairs else None,
+        "pair_errors": pair_summary(result.pairs, first=result.scored_from)
+        if result.pairs
+        else None,
     }
     path = out / "summary.json"
     with _atomic(path) as tmp:  # last: its presence says the run finished
         tmp.write_text(json.dumps(summary, indent=1, default=float) + "\n")
     result.outputs["summary"] = str(path)
     return result
+
+
+def gt_window(gt: np.ndarray) -> tuple[int, int]:
+    """``(a, b)``: the longest run of frames ``a .. b-1`` whose ground-truth poses are all
+    finite (the first such run on a tie). A log whose pose topic starts late, stops early or
+    drops out is scored on it: the segment metric and the per-pair errors need consecutive
+    ground truth."""
+    ok = np.isfinite(gt).all(axis=(1, 2))
+    best, start = (0, 0), None
+    for i, good in enumerate([*ok, False]):
+        if good and start is None:
+            start = i
+        elif not good and start is not None:
+            if i - start > best[1] - best[0]:
+                best = (start, i)
+            start = None
+    return best
 
 
 def pair_errors_with_baselines(gt: np.ndarray, est: np.ndarray) -> dict[str, metrics.PairErrors]:

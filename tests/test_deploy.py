@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import cv2
 import numpy as np
@@ -243,9 +244,10 @@ def test_infer_on_kitti_grayscale_frames_with_the_per_pair_table(tmp_path, expor
     assert f"{calib}: no 'P0:' row for camera image_0" in capsys.readouterr().err
 
 
-def _mcap_log(path, n, bad=()):
+def _mcap_log(path, n, bad=(), posed=None):
     """A foxglove MCAP: JPEG frames on /camera/image (``bad`` ones truncated), poses on
-    /camera/pose driving 1 m per frame (so 120 frames give KITTI's 100 m segments)."""
+    /camera/pose driving 1 m per frame (so 120 frames give KITTI's 100 m segments), for the
+    frames in ``posed`` only when given."""
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
     from foxglove_schemas_protobuf.PoseInFrame_pb2 import PoseInFrame
     from mcap_protobuf.writer import Writer
@@ -263,6 +265,8 @@ def _mcap_log(path, n, bad=()):
             )
             msg.timestamp.FromNanoseconds(t)
             w.write_message("/camera/image", msg, log_time=t, publish_time=t)
+            if posed is not None and i not in posed:
+                continue
             p = PoseInFrame(frame_id="world")
             p.timestamp.FromNanoseconds(t)
             p.pose.position.x, p.pose.position.y, p.pose.position.z = poses[i][:3, 3]
@@ -271,6 +275,30 @@ def _mcap_log(path, n, bad=()):
             o.x, o.y, o.z, o.w = q
             w.write_message("/camera/pose", p, log_time=t, publish_time=t)
     return poses
+
+
+def test_infer_scores_the_frames_the_ground_truth_covers(tmp_path, exported, capsys):
+    """A pose topic that starts late and stops early (a recorder started after the camera):
+    the metrics and the per-pair table cover the frames with ground truth, named by frame."""
+    from core import metrics
+
+    _, _, packages = exported
+    gt = _mcap_log(tmp_path / "late.mcap", 14, posed=range(4, 11))
+    out = tmp_path / "vo"
+    assert main(["infer", str(packages["onnx"]), str(tmp_path / "late.mcap"), "--out", str(out), "--fov", "60"]) == 0  # fmt: skip
+    text = capsys.readouterr().out
+    assert "14 of 14 frames estimated" in text
+    assert "note: ground truth covers frames 4-10 of 0-13" in text
+    assert re.search(r"^4-5 +[0-9.]+ +model ", text, re.M) and not re.search(r"^3-4 ", text, re.M)
+    summary = json.loads((out / "summary.json").read_text())
+    pairs = summary["pair_errors"]["pairs"]
+    assert [p["pair"] for p in pairs] == [[i, i + 1] for i in range(4, 10)]
+    est = read_kitti_poses(out / "late.txt")
+    want = metrics.pair_errors(gt[4:11], est[4:11])  # relative errors: no anchoring needed
+    np.testing.assert_allclose([p["model"]["t_m"] for p in pairs], want.t_err, rtol=1e-6)
+    assert any("ground truth covers frames 4-10" in n for n in summary["notes"])
+    ate = metrics.kitti_metrics(gt[4:11], est[4:11], "none").ate
+    assert summary["metrics"]["ate"] == pytest.approx(ate, rel=1e-6)
 
 
 @pytest.mark.slow
