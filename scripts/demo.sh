@@ -11,9 +11,10 @@
 #      and on a sequence of the held-out world family (`ingest synth --world heldout`: its own
 #      textures, objects and camera range), printed as the generalisation test (not gated)
 # The training worlds: DEMO_WORLD (default classic, the unrandomised world). With
-# DEMO_WORLD=train (the randomised family) the demo's epochs learn standstill and speed but not
-# the hairpin turns of its held-out log, the gate fails and the run takes over 15 minutes
-# (docs/training.md, "What the training drives lacked"): issue 12 is open.
+# DEMO_WORLD=train (the randomised family) the demo's epochs learn a per-look speed prior and
+# no rotation (oncoming traffic stops the network reading motion), the gate fails and the run
+# takes over 15 minutes (docs/training.md, "What the network reads in randomised frames"):
+# issue 12 is open.
 # Knobs (environment): DEMO_SEED (training seed, 0), DEMO_THREADS (torch threads per worker:
 # another count shifts the float results), DEMO_DATA (a folder holding rendered + ingested
 # data from an earlier demo: reused, as scripts/seeds.sh does), DEMO_EPOCHS, DEMO_OUT, DEMO_SET
