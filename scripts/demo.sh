@@ -12,7 +12,7 @@
 #      textures, objects and camera range), printed as the generalisation test (not gated)
 # The training worlds: DEMO_WORLD (default classic, the unrandomised world). With
 # DEMO_WORLD=train (the randomised family) the demo's epochs learn a per-look speed prior and
-# no rotation (the randomised drives block it, not the looks), the gate fails and the run
+# no rotation (its hills block it, not its looks), the gate fails and the run
 # takes over 15 minutes (docs/training.md, "What the network reads in randomised frames"):
 # issue 12 is open.
 # Knobs (environment): DEMO_SEED (training seed, 0), DEMO_THREADS (torch threads per worker:
