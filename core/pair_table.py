@@ -44,13 +44,13 @@ def pair_summary(errors: dict[str, PairErrors], max_rows: int = MAX_ROWS, first:
         out["trajectories"][name] = {
             s: {key: _stat(s, getattr(e, f)) for f, key in _FIELDS} for s in STATS
         }
-    lead = next(iter(errors.values()), None)
-    if lead is not None and len(lead) <= max_rows:
+    ref = next(iter(errors.values()), None)
+    if ref is not None and len(ref) <= max_rows:
         out["pairs"] = [
-            {"pair": [first + i, first + i + 1], "gt_step_m": float(lead.step[i]),
+            {"pair": [first + i, first + i + 1], "gt_step_m": float(ref.step[i]),
              **{name: {key: float(getattr(e, f)[i]) for f, key in _FIELDS}
                 for name, e in errors.items()}}
-            for i in range(len(lead))
+            for i in range(len(ref))
         ]  # fmt: skip
     return out
 

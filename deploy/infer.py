@@ -218,8 +218,8 @@ def infer(
         if (a, b) != (0, n):
             result.notes = [
                 *result.notes,
-                f"ground truth covers frames {a}-{b - 1} of 0-{n - 1} without a gap at most: "
-                "the metrics and the per-pair table score those frames only",
+                f"ground truth covers frames {a}-{b - 1} of 0-{n - 1} (its longest run without "
+                "a gap): the metrics and the per-pair table score those frames only",
             ]
         gt_w, est_w = src.gt[a:b], est[a:b]  # the metrics re-base: no need to move est
         if np.isfinite(est_w).all(axis=(1, 2)).sum() >= 2:
