@@ -419,6 +419,36 @@ def test_drives_reach_30_ms_stand_still_turn_sharply_and_climb():
     assert max(grades) > 3.0  # m of climb within a drive
 
 
+def test_far_ground_on_hills_is_drawn_where_the_rays_meet_it():
+    """Each pixel that sees ground sees the first point of its ray on the height field, out to
+    hundreds of metres. Fixed-point steps alone drifted there by 10-75 % of the distance on 4-6 %
+    hills (p90 beyond 30 m), so far ground slid against the camera's true motion."""
+    from ingest.synth.render import GROUND_MAX_M
+
+    shot = _setup(40, 160, 48, 7, None, 0, 1, "train")  # hills up to 4 % grade
+    r, road = shot.renderer, shot.renderer.world.road
+    far_hits = 0
+    for pose in shot.cams[::13]:
+        cam = pose[:3, 3].copy()
+        cam[1] -= road.height_offset(cam)
+        D = pose[:3, :3].astype(np.float32) @ r._rays
+        lam = r._cast(cam, D)
+        hit = np.flatnonzero(np.isfinite(lam))
+        dist = lam[hit] * r._ray_norm[hit]
+        assert dist.max() < GROUND_MAX_M
+        p = cam[:, None] + lam[hit] * D[:, hit]
+        off = road.ground_height(p[0], p[2]) - p[1]  # m, vertical: 0 on the ground
+        assert np.quantile(np.abs(off), 0.99) < 0.02 and np.abs(off).max() < 0.5
+        far_hits += int((dist > 100).sum())
+        # No ground nearer along any ray: sampled at 1 m steps up to the hit, each ray stays
+        # above it (a ray dipping under a crest first would have hit the crest).
+        for d in np.arange(1.0, 100.0, 1.0):
+            before = hit[dist > d + 1.0]
+            q = cam[:, None] + d / r._ray_norm[before] * D[:, before]
+            assert (road.ground_height(q[0], q[2]) - q[1] > -0.05).all()
+    assert far_hits > 50
+
+
 def test_drivers_slow_down_for_tight_turns_so_short_drives_hold_hairpins():
     """With ``slow_for_turns`` a tight-turn segment brings the speed down to what the lateral
     limit allows there, so the turn reaches its radius (~3.4 degrees a frame at 7 m) instead of

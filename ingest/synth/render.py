@@ -3,7 +3,7 @@
 Frames: poses are camera-to-world (KITTI: x right, y down, z forward, metres); images are
 (H, W, 3) uint8 RGB, pixel (u, v) = (column, row), the centre of column u at coordinate u.
 
-Per frame: every pixel's ray is cast onto the ground height field (a few fixed-point steps) and
+Per frame: every pixel's ray is cast onto the ground height field (marched, then interpolated) and
 shaded procedurally from its world (x, z): road, markings, shoulder, grass and dirt, with noise
 octaves faded out as the pixel footprint outgrows them (no shimmer) and haze with distance.
 Rays that miss the ground within ``GROUND_MAX_M`` see the sky: a gradient, clouds and two
@@ -29,6 +29,8 @@ KITTI_SIZE = (1241.0, 376.0)
 KITTI_K = (718.856, 718.856, 607.1928, 185.2157)  # fx, fy, cx, cy in pixels
 MIN_SIZE = 16  # pixels, each side
 GROUND_MAX_M = 700.0  # farther ground is pure haze
+NEAR_M = 40.0  # m: nearer ground is found by fixed-point steps (see Renderer._cast)
+MARCH_STEPS = 16  # ray-march steps from NEAR_M / 2 to GROUND_MAX_M (28 % apart)
 
 
 def kitti_intrinsics(width: int, height: int) -> tuple[float, float, float, float]:
@@ -136,17 +138,9 @@ class Renderer:
         t_per = self._ray_norm  # metres of ray per unit of the z = 1 parameter
         img = np.empty((n, 3), np.float32)
 
-        lam = np.full(n, np.inf)
-        down = D[1] > 1e-9
-        h0 = road.ground_height(cam[[0]], cam[[2]])[0]
-        lam[down] = (h0 - cam[1]) / D[1, down]
-        for _ in range(2):  # the ground is a height field: re-intersect at the height found
-            g = np.flatnonzero(down & (lam * t_per < GROUND_MAX_M))
-            hx = cam[0] + lam[g] * D[0, g]
-            hz = cam[2] + lam[g] * D[2, g]
-            lam[g] = np.maximum(road.ground_height(hx, hz) - cam[1], 0.05) / D[1, g]
+        lam = self._cast(cam, D)
         dist = lam * t_per
-        ground = down & (dist < GROUND_MAX_M)
+        ground = dist < GROUND_MAX_M
         g, sky = np.flatnonzero(ground), np.flatnonzero(~ground)
         img[g] = self._shade_ground(cam, D[:, g], dist[g], lam[g])
         img[sky] = self._shade_sky(D[:, sky] / t_per[sky])
@@ -193,6 +187,63 @@ class Renderer:
         if gain != 1.0:
             img *= np.float32(gain)
         return np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
+
+    def _cast(self, cam: np.ndarray, D: np.ndarray) -> np.ndarray:
+        """Per ray: the z = 1 parameter of its first hit on the ground height field (inf: none
+        within ``GROUND_MAX_M``). ``cam``: camera position (world, m); ``D``: (3, N) world rays.
+
+        Near ground: fixed-point steps (lam = height(hit) / Dy) from the ground under the
+        camera, kept where they converge within ``NEAR_M``. They are not enough beyond: they
+        diverge once the ground's grade nears the ray's slope (1.65 m / 30 m = 5.5 %), and drew
+        far hills at the wrong distance, sliding against the true motion from frame to frame.
+        The other rays (pointing up too: a hill ahead can rise above the camera) are marched
+        out in geometric steps to the first point below the ground, then interpolated.
+        """
+        road = self.world.road
+        t_per = self._ray_norm
+        lam = np.full(D.shape[1], np.inf)
+
+        def gap(idx, d):  # ground y - ray y at distance d (m) along rays idx: > 0 above ground
+            k = d / t_per[idx]
+            x, y, z = cam[0] + k * D[0, idx], cam[1] + k * D[1, idx], cam[2] + k * D[2, idx]
+            return road.ground_height(x, z) - y
+
+        f0 = float(road.ground_height(cam[[0]], cam[[2]])[0]) - cam[1]  # > 0: camera above
+        down = np.flatnonzero(D[1] > 1e-6)
+        k = f0 / D[1, down]
+        for _ in range(3):
+            hx, hz = cam[0] + k * D[0, down], cam[2] + k * D[2, down]
+            k = np.maximum(road.ground_height(hx, hz) - cam[1], 0.05) / D[1, down]
+        dist = k * t_per[down]
+        near = (dist < NEAR_M) & (np.abs(gap(down, dist)) < 0.01)
+        lam[down[near]] = k[near]
+
+        top = float(road.height.min())  # the highest ground anywhere (y is down)
+        far_y = cam[1] + GROUND_MAX_M / t_per * D[1]
+        live = np.isinf(lam) & (np.maximum(far_y, cam[1]) > top)  # the others pass above it all
+        live = np.flatnonzero(live)
+        prev_d = np.zeros(live.size)
+        prev_f = np.full(live.size, f0)
+        for d in np.geomspace(0.5 * NEAR_M, GROUND_MAX_M, MARCH_STEPS):
+            if live.size == 0:
+                break
+            f = gap(live, d)
+            hit = f <= 0
+            if hit.any():
+                a, b = prev_d[hit], np.full(int(hit.sum()), d)
+                fa, fb = prev_f[hit], f[hit]
+                idx = live[hit]
+                for _ in range(5):  # regula falsi: the ground is smooth within a bracket
+                    m = a + (b - a) * fa / np.maximum(fa - fb, 1e-9)
+                    fm = gap(idx, m)
+                    above = fm > 0
+                    a, fa = np.where(above, m, a), np.where(above, fm, fa)
+                    b, fb = np.where(above, b, m), np.where(above, fb, fm)
+                lam[idx] = (a + (b - a) * fa / np.maximum(fa - fb, 1e-9)) / t_per[idx]
+            # Rays climbing above the highest ground stay above it: drop them.
+            keep = ~hit & ~((D[1, live] <= 0) & (cam[1] + d / t_per[live] * D[1, live] < top))
+            live, prev_d, prev_f = live[keep], np.full(int(keep.sum()), d), f[keep]
+        return lam
 
     def _fog(self, dist: np.ndarray) -> np.ndarray:
         """Fraction of haze at a distance (m): 0 near, exactly 1 at GROUND_MAX_M."""

@@ -203,8 +203,9 @@ def sample(tex: np.ndarray, u: np.ndarray, v: np.ndarray, border=cv2.BORDER_WRAP
         return np.zeros((0,) + tex.shape[2:], tex.dtype)
     width = min(n, 4096)
     rows = -(-n // width)
-    pad = rows * width - n
-    mu = np.pad(u.astype(np.float32, copy=False), (0, pad)).reshape(rows, width)
-    mv = np.pad(v.astype(np.float32, copy=False), (0, pad)).reshape(rows, width)
+    mu = np.zeros(rows * width, np.float32)  # zero padding (np.pad costs more than the lookup)
+    mv = np.zeros(rows * width, np.float32)
+    mu[:n], mv[:n] = u.reshape(-1), v.reshape(-1)
+    mu, mv = mu.reshape(rows, width), mv.reshape(rows, width)
     out = cv2.remap(tex, mu, mv, cv2.INTER_LINEAR, borderMode=border)
     return out.reshape((rows * width,) + tex.shape[2:])[:n]
