@@ -12,9 +12,9 @@
 #      textures, objects and camera range), printed as the generalisation test (not gated)
 # The training worlds: DEMO_WORLD (default classic, the unrandomised world). With
 # DEMO_WORLD=train (the randomised family) the demo's epochs learn a per-look speed prior and
-# no rotation (its hills block it, not its looks), the gate fails and the run
-# takes over 15 minutes (docs/training.md, "What the network reads in randomised frames"):
-# issue 12 is open.
+# no rotation (many looks, not the hills, since the renderer drew far hills right), the gate
+# fails and the run takes over 15 minutes (docs/training.md, "The hills were a renderer
+# bug"): issue 12 is open.
 # Knobs (environment): DEMO_SEED (training seed, 0), DEMO_THREADS (torch threads per worker:
 # another count shifts the float results), DEMO_DATA (a folder holding rendered + ingested
 # data from an earlier demo: reused, as scripts/seeds.sh does), DEMO_EPOCHS, DEMO_OUT, DEMO_SET
