@@ -285,6 +285,15 @@ def _add_synth(sub) -> None:
         "own textures, objects and camera range, never drawn for training) or classic (the "
         "original unrandomised world); see docs/synthetic-world.md",
     )
+    p.add_argument(
+        "--looks",
+        type=int,
+        default=None,
+        metavar="K",
+        help="draw the appearance (textures, objects, camera, light, sensor, traffic density) "
+        "from a pool of K looks: seed S looks like seed S mod K, its drive stays its own "
+        "(default: every seed its own look; the demo uses 4)",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_run_synth)
 
@@ -312,6 +321,7 @@ def _run_synth(args) -> None:
             start=args.start,
             stride=args.stride,
             world=args.world,
+            looks=args.looks,
         )
         for i, (name, pose_file) in enumerate(names)
     ]

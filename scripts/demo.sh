@@ -30,6 +30,7 @@ LONG=${DEMO_LONG_FRAMES:-400}    # frames of the validation sequence (>= 100 m f
 LOGS=${DEMO_LOG_FRAMES:-800}     # frames of each MCAP log: the held-out one spans several 100 m
 WORLD=${DEMO_WORLD:-classic}     # world family of the training, validation and gate sequences
 HELD=${DEMO_HELDOUT_FRAMES:-600} # frames of the held-out-family sequence 90 (generalisation test)
+LOOKS=${DEMO_LOOKS:-}            # with DEMO_WORLD=train: a pool of this many looks (ingest synth --looks)
 EPOCHS=${DEMO_EPOCHS:-6}
 rm -rf "$OUT"
 mkdir -p "$OUT" "$DATA"
@@ -42,12 +43,13 @@ if [ -f "$DATA/store/manifest.json" ] && [ -f "$DATA/store/.demo-complete" ]; th
 else
   rm -rf "$DATA/kitti" "$DATA/logs" "$DATA/heldout" "$DATA/store"
   echo "== 1/6 render the synthetic world ($WORLD): $SEQS + 1 KITTI-layout sequences, 2 MCAP logs, 1 held-out-family sequence (320x96)"
+  pool=${LOOKS:+--looks $LOOKS}
   ingest synth --out "$DATA/kitti" --sequences "$SEQS" --frames "$FRAMES" --size 320x96 --seed 0 \
-    --world "$WORLD" --workers 2
+    --world "$WORLD" $pool --workers 2
   ingest synth --out "$DATA/kitti" --sequences 1 --frames "$LONG" --size 320x96 --seed "$SEQS" \
-    --first-name "$SEQS" --world "$WORLD" --workers 2 -q
+    --first-name "$SEQS" --world "$WORLD" $pool --workers 2 -q
   ingest synth --out "$DATA/logs" --format mcap --sequences 2 --frames "$LOGS" --size 320x96 \
-    --seed 50 --first-name 50 --world "$WORLD" --workers 2
+    --seed 50 --first-name 50 --world "$WORLD" $pool --workers 2
   ingest synth --out "$DATA/heldout" --world heldout --sequences 1 --frames "$HELD" \
     --size 320x96 --seed 900 --first-name 90 --workers 2
 

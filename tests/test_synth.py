@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -393,6 +394,32 @@ def test_look_is_a_pure_function_of_seed_and_family():
         draw_look(0, "nowhere")
 
 
+def test_a_pool_of_looks_shares_the_appearance_and_keeps_each_drive(tmp_path):
+    from ingest.synth.randomise import APPEARANCE, Look
+
+    pooled = [draw_look(s, "train", looks=4) for s in range(12)]
+    for s, look in enumerate(pooled):
+        own, base = draw_look(s, "train"), draw_look(s % 4, "train")
+        assert look.look_seed == s % 4 and look.seed == s
+        assert all(getattr(look, k) == getattr(base, k) for k in APPEARANCE)
+        rest = [f for f in Look.__dataclass_fields__ if f not in APPEARANCE + ("look_seed",)]
+        assert all(getattr(look, k) == getattr(own, k) for k in rest)  # drive, tunnel, seed
+        assert Look.from_json(look.to_json()) == look
+    assert len({(k.ground, k.road, k.objects, k.fog_m) for k in pooled}) == 4
+    assert draw_look(5, "train", looks=None) == draw_look(5, "train")
+    with pytest.raises(IngestError, match="looks must be >= 1"):
+        draw_look(3, "train", looks=0)
+    with pytest.raises(IngestError, match="needs a randomised world"):
+        generate_sequence(tmp_path, "00", num_frames=4, width=32, height=16, world="classic",
+                          looks=2)  # fmt: skip
+    # The pool reaches the written frames: seeds 1 and 3 of a 2-look pool share a look.
+    seq = [generate_sequence(tmp_path, f"{s:02d}", num_frames=2, width=48, height=16, seed=s,
+                             looks=2) for s in (1, 3)]  # fmt: skip
+    meta = [json.loads((p / "meta.json").read_text()) for p in seq]
+    assert [m["synth"]["look"]["look_seed"] for m in meta] == [1, 1]
+    assert meta[0]["synth"]["look"]["ground"] == meta[1]["synth"]["look"]["ground"]
+
+
 def test_drives_reach_30_ms_stand_still_turn_sharply_and_climb():
     from ingest.synth.motion import DriveStyle, drive
     from ingest.synth.terrain import Terrain
@@ -632,6 +659,23 @@ def test_world_flag_reaches_the_store(tmp_path, fmt):
     with pytest.raises(SystemExit) as bad:
         ingest_main([*argv[:-3], "--world", "nowhere"])
     assert bad.value.code == 2
+
+
+def test_looks_flag_reaches_the_store(tmp_path):
+    from core.store import ClipStore
+    from ingest.cli import main as ingest_main
+    from ingest.from_kitti import ingest_kitti
+
+    out = tmp_path / "synth"
+    argv = ["synth", "--out", str(out), "--looks", "3", "--frames", "3", "--size", "64x32",
+            "--seed", "4", "-q"]  # fmt: skip
+    assert ingest_main(argv) == 0
+    ingest_kitti(out, tmp_path / "store", progress=False, workers=1)
+    store = ClipStore.open(tmp_path / "store")
+    (meta,) = [store.meta(k) for k in store.sequences]
+    assert meta.extra["synth"]["look"] == draw_look(4, "train", looks=3).to_json()
+    assert meta.extra["synth"]["look"]["look_seed"] == 1
+    assert ingest_main([*argv[:-1], "--world", "classic", "-q"]) == 1  # no looks to pool
 
 
 def test_every_drive_of_many_seeds_is_generated_in_bounded_time():

@@ -45,7 +45,7 @@ def _tick(progress: Any, n_done: int, n_new: int = 1) -> None:
 WORLDS = ("train", "heldout", "classic")  # classic: the original, unrandomised world
 
 
-def _check(num_frames, width, height, world) -> None:
+def _check(num_frames, width, height, world, looks=None) -> None:
     if num_frames is not None and num_frames < 2:
         raise IngestError(f"generate_sequence: num_frames must be at least 2, got {num_frames}")
     if width < MIN_SIZE or height < MIN_SIZE:
@@ -55,6 +55,11 @@ def _check(num_frames, width, height, world) -> None:
         )
     if world not in WORLDS:
         raise IngestError(f"generate_sequence: world must be one of {WORLDS}, got {world!r}")
+    if looks is not None and (world == "classic" or int(looks) < 1):
+        raise IngestError(
+            f"generate_sequence: looks must be >= 1 and needs a randomised world (train or "
+            f"heldout), got looks={looks} with world {world!r}"
+        )
 
 
 def _followed(pose_file, num_frames, start, stride) -> np.ndarray:
@@ -114,18 +119,20 @@ def _drive(num_frames, seed, pose_file, start, stride, look):
     return cams, terrain, look
 
 
-def _poses(num_frames, width, height, seed, pose_file, start, stride, world="train"):
+def _poses(num_frames, width, height, seed, pose_file, start, stride, world="train", looks=None):
     """The written camera path of a sequence (see :func:`generate_sequence`), arguments checked."""
-    _check(num_frames, width, height, world)
-    look = None if world == "classic" else draw_look(seed, world)
+    _check(num_frames, width, height, world, looks)
+    look = None if world == "classic" else draw_look(seed, world, looks)
     cams, _, _ = _drive(num_frames, seed, pose_file, start, stride, look)
     return rebase(cams)
 
 
-def _setup(num_frames, width, height, seed, pose_file, start, stride, world="train") -> Shot:
+def _setup(
+    num_frames, width, height, seed, pose_file, start, stride, world="train", looks=None
+) -> Shot:
     """The camera path, its world and renderer (see :func:`generate_sequence`)."""
-    _check(num_frames, width, height, world)
-    look = None if world == "classic" else draw_look(seed, world)
+    _check(num_frames, width, height, world, looks)
+    look = None if world == "classic" else draw_look(seed, world, looks)
     cams, terrain, look = _drive(num_frames, seed, pose_file, start, stride, look)
     n = len(cams)
     motions = np.linalg.inv(cams[:-1]) @ cams[1:]
@@ -165,6 +172,7 @@ def generate_sequence(
     stride: int = 1,
     progress: Callable[[int], Any] | Any | None = None,
     world: str = "train",
+    looks: int | None = None,
 ) -> Path:
     """Render one synthetic sequence into ``root`` (KITTI layout); returns the sequence folder.
 
@@ -172,12 +180,13 @@ def generate_sequence(
     it, frames ``start, start + stride, ...`` of that KITTI pose file (all remaining ones when
     ``num_frames`` is None), re-based so the first pose is the identity. ``world`` picks the
     family the sequence's look is drawn from (:mod:`.randomise`: "train", "heldout"; "classic"
-    is the original unrandomised world). Everything (look, path, world, sensor noise) comes
+    is the original unrandomised world); ``looks``: a pool of that many looks
+    (:func:`~.randomise.draw_look`). Everything (look, path, world, sensor noise) comes
     from ``seed``: the same arguments give byte-identical PNGs. The draw is recorded in
     ``sequences/NAME/meta.json``. After each frame, ``progress(n_done)`` is called with the
     number of frames written so far, or ``progress.update(1)`` for a tqdm-like object.
     """
-    shot = _setup(num_frames, width, height, seed, pose_file, start, stride, world)
+    shot = _setup(num_frames, width, height, seed, pose_file, start, stride, world, looks)
 
     def frames() -> Iterator[np.ndarray]:
         for i in range(len(shot.cams)):
@@ -206,6 +215,7 @@ def generate_log(
     progress: Callable[[int], Any] | Any | None = None,
     jpeg_quality: int | None = None,
     world: str = "train",
+    looks: int | None = None,
 ) -> Path:
     """Render the same sequence as :func:`generate_sequence` into ``root/NAME.mcap`` instead: a
     Foxglove-style camera log (``foxglove.CompressedImage`` JPEG on ``/camera/image``, ground
@@ -214,7 +224,7 @@ def generate_log(
     JPEG quality: ``jpeg_quality``, else the look's (90 for the classic world). The draw is
     recorded as the log's ``sequence`` metadata record (key ``synth``, JSON)."""
 
-    shot = _setup(num_frames, width, height, seed, pose_file, start, stride, world)
+    shot = _setup(num_frames, width, height, seed, pose_file, start, stride, world, looks)
     frames = []
     for i in range(len(shot.cams)):
         frames.append(shot.render(i))
@@ -258,6 +268,7 @@ class SynthJob:
     start: int = 0
     stride: int = 1
     world: str = "train"
+    looks: int | None = None  # a pool of looks (draw_look); None: one per seed
 
     def poses(self) -> np.ndarray:
         return _poses(*self._args())
@@ -272,6 +283,7 @@ class SynthJob:
             self.start,
             self.stride,
             self.world,
+            self.looks,
         )
 
 

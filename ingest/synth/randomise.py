@@ -19,7 +19,7 @@ metres, speeds in m/s, ``noise`` in 8-bit grey levels (std), exposure as a linea
 
 from __future__ import annotations
 
-from dataclasses import MISSING, asdict, dataclass, fields
+from dataclasses import MISSING, asdict, dataclass, fields, replace
 
 import numpy as np
 
@@ -128,6 +128,7 @@ class Look:
     cloud_shadow: float
     object_shadow: float
     starts_at_rest: bool = False  # drawn last: the fields above keep their draws
+    look_seed: int | None = None  # with a look pool (draw_look's looks): the seed it came from
 
     def intrinsics(self, width: int, height: int) -> tuple[float, float, float, float]:
         """(fx, fy, cx, cy) in pixels at ``width`` x ``height``: the lens this sequence uses."""
@@ -161,8 +162,32 @@ def family(name: str) -> Family:
     return FAMILIES[name]
 
 
-def draw_look(seed: int, world: str = "train") -> Look:
-    """The look of the sequence with ``seed`` in family ``world``: same inputs, same look."""
+# The fields a look pool shares (draw_look's ``looks``): what the scene and camera look like.
+# The drive (speeds, stops, turns, hills) and the tunnel stay each sequence's own.
+APPEARANCE = ("ground", "road", "objects", "camera_height_m", "pitch_deg", "roll_deg",
+              "focal_scale", "principal_offset", "traffic_per_km", "sun_elevation_deg",
+              "sun_azimuth_deg", "white_balance", "exposure", "exposure_drift", "fog_m", "noise",
+              "shutter_ms", "vignette", "jpeg_quality", "cloud_shadow", "object_shadow")  # fmt: skip
+
+
+def draw_look(seed: int, world: str = "train", looks: int | None = None) -> Look:
+    """The look of the sequence with ``seed`` in family ``world``: same inputs, same look.
+
+    ``looks``: a pool of that many looks. The sequence keeps its own drive and tunnel but takes
+    the :data:`APPEARANCE` of seed ``seed % looks``: a few looks over many drives, which a short
+    run learns motion through (docs/training.md, "A pool of looks"); None: every seed its own.
+    """
+    look = _draw(seed, world)
+    if looks is None:
+        return look
+    if int(looks) < 1:
+        raise IngestError(f"draw_look: looks must be >= 1, got {looks}")
+    base = _draw(int(seed) % int(looks), world)
+    shared = {k: getattr(base, k) for k in APPEARANCE}
+    return replace(look, **shared, look_seed=int(seed) % int(looks))
+
+
+def _draw(seed: int, world: str) -> Look:
     fam = family(world)
     # The family's name is part of the stream: seed 3 in heldout is not seed 3 in train.
     tag = int.from_bytes(fam.name.encode(), "little")
