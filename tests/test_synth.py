@@ -570,7 +570,7 @@ def test_vehicles_move_and_the_camera_does_not_follow_them(monkeypatch):
     np.testing.assert_allclose(step, world.traffic.speed[both], rtol=0.05)  # 1 s at own speed
     # Same camera poses without any traffic at all.
     quiet = replace(shot.look, traffic_per_km=0.0)
-    monkeypatch.setattr(generate, "draw_look", lambda s, w: quiet)
+    monkeypatch.setattr(generate, "draw_look", lambda s, w, looks=None: quiet)
     calm = _setup(30, 96, 48, seed, None, 0, 1, "train")
     assert calm.details["vehicles"] == 0
     np.testing.assert_array_equal(calm.cams, shot.cams)
