@@ -14,7 +14,8 @@
 # DEMO_WORLD=train (the randomised family) the demo's epochs learn a per-look speed prior and
 # no rotation (many looks, not the hills, since the renderer drew far hills right), the gate
 # fails and the run takes over 15 minutes (docs/training.md, "The hills were a renderer
-# bug"): issue 12 is open.
+# bug"). DEMO_LOOKS=4 with it (24 drives in 4 looks) learns rotation and passes the gate's
+# r_rel lines on log 51, not yet its t_rel line ("A pool of looks"): issue 12 is open.
 # Knobs (environment): DEMO_SEED (training seed, 0), DEMO_THREADS (torch threads per worker:
 # another count shifts the float results), DEMO_DATA (a folder holding rendered + ingested
 # data from an earlier demo: reused, as scripts/seeds.sh does), DEMO_EPOCHS, DEMO_OUT, DEMO_SET
