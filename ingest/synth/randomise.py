@@ -182,9 +182,9 @@ def draw_look(seed: int, world: str = "train", looks: int | None = None) -> Look
         return look
     if int(looks) < 1:
         raise IngestError(f"draw_look: looks must be >= 1, got {looks}")
-    base = _draw(int(seed) % int(looks), world)
-    shared = {k: getattr(base, k) for k in APPEARANCE}
-    return replace(look, **shared, look_seed=int(seed) % int(looks))
+    pooled = int(seed) % int(looks)
+    base = _draw(pooled, world)
+    return replace(look, **{k: getattr(base, k) for k in APPEARANCE}, look_seed=pooled)
 
 
 def _draw(seed: int, world: str) -> Look:

@@ -222,15 +222,14 @@ class Renderer:
         far_y = cam[1] + GROUND_MAX_M / t_per * D[1]
         live = np.isinf(lam) & (np.maximum(far_y, cam[1]) > top)  # the others pass above it all
         live = np.flatnonzero(live)
-        prev_d = np.zeros(live.size)
-        prev_f = np.full(live.size, f0)
+        prev_d, prev_f = 0.0, np.full(live.size, f0)  # the last distance marched, the gaps there
         for d in np.geomspace(0.5 * NEAR_M, GROUND_MAX_M, MARCH_STEPS):
             if live.size == 0:
                 break
             f = gap(live, d)
             hit = f <= 0
             if hit.any():
-                a, b = prev_d[hit], np.full(int(hit.sum()), d)
+                a, b = np.full(int(hit.sum()), prev_d), np.full(int(hit.sum()), d)
                 fa, fb = prev_f[hit], f[hit]
                 idx = live[hit]
                 for _ in range(5):  # regula falsi: the ground is smooth within a bracket
@@ -242,7 +241,7 @@ class Renderer:
                 lam[idx] = (a + (b - a) * fa / np.maximum(fa - fb, 1e-9)) / t_per[idx]
             # Rays climbing above the highest ground stay above it: drop them.
             keep = ~hit & ~((D[1, live] <= 0) & (cam[1] + d / t_per[live] * D[1, live] < top))
-            live, prev_d, prev_f = live[keep], np.full(int(keep.sum()), d), f[keep]
+            live, prev_d, prev_f = live[keep], d, f[keep]
         return lam
 
     def _fog(self, dist: np.ndarray) -> np.ndarray:
