@@ -10,7 +10,9 @@
 #   4. the report; the per-epoch curve; the chosen epoch on the held-out family and on the
 #      demo's held-out log, each beside zero motion, constant velocity and classical VO
 # Knobs: LONG_OUT (long-out), LONG_SEED (0), LONG_THREADS (2), LONG_SEQUENCES (96),
-# LONG_FRAMES (200), LONG_EPOCHS (the config's), LONG_DATA (reuse a rendered world).
+# LONG_FRAMES (200), LONG_EPOCHS (the config's), LONG_DATA (reuse a rendered world),
+# LONG_LOOKS (a pool of this many looks for the train-family renders: `ingest synth --looks`;
+# unset, every drive draws its own look).
 set -euo pipefail
 OUT=${LONG_OUT:-long-out}
 DATA=${LONG_DATA:-$OUT}
@@ -18,6 +20,7 @@ SEED=${LONG_SEED:-0}
 THREADS=${LONG_THREADS:-2}
 SEQS=${LONG_SEQUENCES:-96}
 FRAMES=${LONG_FRAMES:-200}
+LOOKS=${LONG_LOOKS:-}
 rm -rf "$OUT/run" "$OUT/eval.sqlite" "$OUT/infer" "$OUT/model"
 mkdir -p "$OUT" "$DATA"
 start=$(date +%s)
@@ -26,16 +29,18 @@ if [ -f "$DATA/store/manifest.json" ] && [ -f "$DATA/store/.long-complete" ]; th
   echo "== 1-2/4 reusing the rendered and ingested world in $DATA"
 else
   rm -rf "$DATA/kitti" "$DATA/heldout" "$DATA/logs" "$DATA/store"
+  pool=${LOOKS:+--looks $LOOKS}
   echo "== 1/4 render: $SEQS train-family drives x $FRAMES frames, 2 validation, 3 held-out family, 1 log"
   ingest synth --out "$DATA/kitti" --sequences "$SEQS" --frames "$FRAMES" --size 320x96 \
-    --seed 1000 --workers 2
+    --seed 1000 $pool --workers 2
   ingest synth --out "$DATA/kitti" --sequences 2 --frames 500 --size 320x96 --seed 2000 \
-    --first-name 100 --workers 2 -q
+    --first-name 100 $pool --workers 2 -q
   ingest synth --out "$DATA/heldout" --world heldout --sequences 3 --frames 600 --size 320x96 \
     --seed 900 --first-name 900 --workers 2
-  # the demo's held-out log, byte for byte (scripts/demo.sh renders 50 and 51 from seed 50)
+  # the demo's held-out log, byte for byte (scripts/demo.sh renders 50 and 51 from seed 50;
+  # with a pool, as DEMO_WORLD=train DEMO_LOOKS=K renders it: 51 takes look 51 % K)
   ingest synth --out "$DATA/logs" --format mcap --sequences 2 --frames 800 --size 320x96 \
-    --seed 50 --first-name 50 --workers 2 -q
+    --seed 50 --first-name 50 $pool --workers 2 -q
   echo "== 2/4 ingest"
   ingest kitti "$DATA/kitti" --out "$DATA/store" -q
   ingest kitti "$DATA/heldout" --out "$DATA/store" -q
