@@ -51,8 +51,10 @@ else
     --first-name "$SEQS" --world "$WORLD" $pool --workers 2 -q
   ingest synth --out "$DATA/logs" --format mcap --sequences 2 --frames "$LOGS" --size 320x96 \
     --seed 50 --first-name 50 --world "$WORLD" $pool --workers 2
+  # seed 907: a held-out drive that turns (229 degrees of yaw over 446 m in 600 frames; seed
+  # 900's drive is straight, so its r_rel could not show rotation generalising)
   ingest synth --out "$DATA/heldout" --world heldout --sequences 1 --frames "$HELD" \
-    --size 320x96 --seed 900 --first-name 90 --workers 2
+    --size 320x96 --seed 907 --first-name 90 --workers 2
 
   echo "== 2/6 ingest kitti + ingest mcap -> one store (train 00-$last + 50, validation $SEQS, test 51)"
   ingest kitti "$DATA/kitti" --out "$DATA/store"
