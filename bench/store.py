@@ -6,7 +6,13 @@ shard lookup, relative poses, augmentation bookkeeping, tensors. Target: >= 90 %
 loop's clips/s. Then peak RSS of a reader process over stores of 1x and 3x the size: it must
 not grow with store size (shards are memory-mapped through a small LRU).
 
-    python bench/store.py [--frames 1000] [--rounds 5]
+Then the same store on object storage: a real S3 server (moto's, on 127.0.0.1) behind a
+byte-counting TCP proxy, read as ``s3://`` through ``AWS_ENDPOINT_URL`` the way a user points
+at MinIO or S3. Per epoch: bytes that crossed the wire (HTTP included) against the encoded
+image bytes of the frames the epoch's clips read. Target: at most 1.2x (range reads of one
+frame each, one footer per shard; the index sidecars instead of whole shards for the poses).
+
+    python bench/store.py [--frames 1000] [--rounds 5] [--no-s3]
 """
 
 from __future__ import annotations
@@ -14,11 +20,16 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import resource
 import shutil
+import socket
 import subprocess
 import sys
+import tempfile
+import threading
 import time
+from pathlib import Path
 
 import common
 import cv2
@@ -27,6 +38,7 @@ import pyarrow as pa
 
 from core.store import ClipDataset, ClipSampler, ClipSpec, ClipStore
 from core.store.format import row_checksums
+from core.store.remote import ShardCache, fetch_stats, reset_fetch_stats
 from core.store.writer import DEFAULT_FRAMES_PER_SHARD as FPS
 from ingest.from_kitti import ingest_kitti
 
@@ -52,15 +64,15 @@ def run_bare(store_dir, ds: ClipDataset, order: list[int]) -> float:
     manifest = json.loads((store_dir / "manifest.json").read_text())
     shards = {}
     for s in manifest["shards"]:
-        batch = pa.ipc.open_file(pa.memory_map(str(store_dir / s["path"]))).get_batch(0)
-        shards.setdefault(s["sequence"], []).append((s["first_frame"], batch))
+        reader = pa.ipc.open_file(pa.memory_map(str(store_dir / s["path"])))
+        shards.setdefault(s["sequence"], []).append((s["first_frame"], reader))
     t0 = time.perf_counter()
     for i in order:
         name, start = ds._starts[i]
         frames = []
         for pos in range(start, start + T):
-            first, batch = shards[name][pos // FPS]  # ingest cut shards of FPS frames
-            buf = batch.column(3)[pos - first].as_buffer()
+            first, reader = shards[name][pos // FPS]  # ingest cut shards of FPS frames
+            buf = reader.get_batch(pos - first).column(3)[0].as_buffer()  # a batch a frame
             img = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
             frames.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
         np.stack(frames)
@@ -75,6 +87,110 @@ def peak_rss_child(store_dir: str, sequences: list[str]) -> None:
     print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
 
 
+class CountingProxy:
+    """A TCP forwarder on 127.0.0.1 that counts the bytes it passes each way."""
+
+    def __init__(self, target: tuple[str, int]):
+        self.target = target
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.port = self.sock.getsockname()[1]
+        self.down = self.up = 0
+        self.lock = threading.Lock()
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def reset(self) -> None:
+        with self.lock:
+            self.down = self.up = 0
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                client, _ = self.sock.accept()
+            except OSError:
+                return
+            server = socket.create_connection(self.target)
+            threading.Thread(target=self._pump, args=(client, server, "up"), daemon=True).start()
+            threading.Thread(target=self._pump, args=(server, client, "down"), daemon=True).start()
+
+    def _pump(self, src: socket.socket, dst: socket.socket, way: str) -> None:
+        try:
+            while data := src.recv(1 << 16):
+                with self.lock:
+                    setattr(self, way, getattr(self, way) + len(data))
+                dst.sendall(data)
+        except OSError:
+            pass
+        finally:
+            for s in (src, dst):
+                try:
+                    s.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+
+
+def s3_epochs(store_dir, local: ClipStore) -> list[tuple[str, float]]:
+    """The store uploaded to a local S3 server; epochs read through the counting proxy."""
+    import boto3
+    import pyarrow.fs as pafs
+    from moto.server import ThreadedMotoServer
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    proxy = CountingProxy(("127.0.0.1", port))
+    os.environ.update(
+        AWS_ENDPOINT_URL=f"http://127.0.0.1:{proxy.port}",
+        AWS_ACCESS_KEY_ID="bench",
+        AWS_SECRET_ACCESS_KEY="bench",
+        AWS_DEFAULT_REGION="us-east-1",
+    )
+    image_bytes = {}  # (sequence, position) -> encoded image bytes, from the local copy
+    rows = []
+    try:
+        boto3.client("s3", endpoint_url=f"http://127.0.0.1:{port}").create_bucket(Bucket="bench")
+        s3, _ = pafs.FileSystem.from_uri("s3://bench/store")
+        pafs.copy_files(str(store_dir), "bench/store", destination_filesystem=s3)
+        encoded = sum(s.num_bytes for s in local.manifest.shards)
+        cache_root = Path(tempfile.mkdtemp(prefix="bench-cache-"))
+        cases = [  # label, rank, world, epochs, cache bound (None: no bound), fresh cache
+            ("1 rank, epoch 0 (cold cache)", 0, 1, [0], None, True),
+            ("1 rank, epoch 1 (cache kept)", 0, 1, [1], None, False),
+            ("rank 0 of 2, epoch 0 (cold)", 0, 2, [0], None, True),
+            ("1 rank, cache bound 25 % of store, epochs 0-1", 0, 1, [0, 1], encoded // 4, True),
+        ]
+        for label, rank, world, epochs, bound, fresh in cases:
+            if fresh:
+                shutil.rmtree(cache_root, ignore_errors=True)
+            cache = ShardCache(cache_root, bound if bound is not None else 1 << 40)
+            proxy.reset()
+            reset_fetch_stats()
+            store = ClipStore.open("s3://bench/store", cache=cache)
+            ds = ClipDataset(store, spec=ClipSpec(clip_length=T, clip_stride=T - 1))
+            needed = per_clip = 0  # distinct frames of each epoch; every clip's frames
+            for e in epochs:
+                seen = []
+                sampler = ClipSampler(len(ds), rank, world, seed=0)
+                sampler.set_epoch(e)
+                for i in sampler:
+                    item = ds[i]
+                    seen += [(item["sequence"], pos) for pos in item["positions"].tolist()]
+                for key in seen:
+                    if key not in image_bytes:
+                        image_bytes[key] = local.record(*key).image.size
+                needed += sum(image_bytes[k] for k in set(seen))
+                per_clip += sum(image_bytes[k] for k in seen)
+            stats = fetch_stats()
+            wire = proxy.down + proxy.up
+            rows.append(
+                (label, needed, per_clip, stats["fetched_bytes"], wire, stats["requests"], bound)
+            )
+    finally:
+        server.stop()
+    return rows, encoded
+
+
 def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -82,6 +198,7 @@ def main() -> None:
     p.add_argument("--frames", type=int, default=700, help="frames per sequence (3 sequences)")
     p.add_argument("--size", default="640x192")
     p.add_argument("--rounds", type=int, default=5)
+    p.add_argument("--no-s3", action="store_true", help="skip the object-storage part")
     p.add_argument("--rss-child", nargs="+", help=argparse.SUPPRESS)
     args = p.parse_args()
     if args.rss_child:
@@ -91,7 +208,7 @@ def main() -> None:
     store_dir = common.OUT / f"store_{src.name}"
     stale = (store_dir / "manifest.json").exists() and ClipStore.open(store_dir).manifest.shards[
         0
-    ].rows_crc32 is None  # cached before the row checksums: re-ingest
+    ].rows_per_batch is None  # cached in format version 1: re-ingest
     if stale:
         shutil.rmtree(store_dir)
     if not (store_dir / "manifest.json").exists():
@@ -136,7 +253,10 @@ def main() -> None:
     ]))  # fmt: skip
     # What the reader's row checksums (shard metadata against the manifest's CRC-32s, once per
     # shard opened) cost inside the store side's time above.
-    batches = [store._read_shard(sh) for sh in store.manifest.shards]
+    batches = []
+    for sh in store.manifest.shards:
+        reader = pa.ipc.open_file(pa.memory_map(str(store_dir / sh.path)))
+        batches.append(reader.read_all().combine_chunks().to_batches()[0])
     t0 = time.perf_counter()
     for batch in batches:
         row_checksums(batch)
@@ -160,6 +280,29 @@ def main() -> None:
     print(f"bench: store_read ratio={b / s:.2f} target=0.90 {'pass' if b / s >= 0.9 else 'FAIL'}")
     print(
         f"bench: store_rss_3x ratio={growth:.2f} target=1.10 {'pass' if growth <= 1.1 else 'FAIL'}"
+    )
+    if args.no_s3:
+        return
+    rows, encoded = s3_epochs(store_dir, store)
+    print(f"\nobject storage (moto S3 server on 127.0.0.1 via a counting proxy), store "
+          f"{encoded / 1e6:.1f} MB:")  # fmt: skip
+    table = [["epoch(s) read", "needed MB (frames)", "(clip by clip)", "fetched MB",
+              "on the wire MB", "requests", "wire / frames", "wire / clips"]]  # fmt: skip
+    for label, needed, per_clip, fetched, wire, requests, _ in rows:
+        table.append([label, f"{needed / 1e6:.2f}", f"{per_clip / 1e6:.2f}",
+                      f"{fetched / 1e6:.2f}", f"{wire / 1e6:.2f}", str(requests),
+                      f"{wire / needed:.3f}", f"{wire / per_clip:.3f}"])  # fmt: skip
+    print(common.table(table))
+    print(
+        "needed: the encoded image bytes of the distinct frames the epoch's clips read, and of "
+        "every clip's frames\n(consecutive clips share a frame). A cache that holds the node's "
+        "share of an epoch fetches each frame\nonce: gated against the distinct frames. A cache "
+        "smaller than that evicts a shared frame before its\nsecond clip: gated against what "
+        "the clips read."
+    )
+    worst = max(r[4] / (r[1] if r[6] is None else r[2]) for r in rows)
+    print(
+        f"bench: store_s3_fetch ratio={worst:.3f} target=1.20 {'pass' if worst <= 1.2 else 'FAIL'}"
     )
 
 

@@ -46,7 +46,10 @@ def _add_kitti(sub) -> None:
     )
     p.add_argument("src", type=Path, help="KITTI odometry root (holds sequences/ and poses/)")
     p.add_argument(
-        "--out", type=_local_dir, required=True, help="store directory to write or extend"
+        "--out",
+        type=_store_out,
+        required=True,
+        help="store to write or extend: a folder or a URI (s3://bucket/store)",
     )
     p.add_argument("--sequences", nargs="+", help="sequence names (default: all), e.g. 00 01")
     p.add_argument("--resize", help="store frames at WIDTHxHEIGHT, e.g. 640x192")
@@ -127,7 +130,9 @@ def _add_mcap(sub) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("logs", nargs="+", type=Path, help="MCAP file(s)")
-    p.add_argument("--out", type=_local_dir, help="store directory to write or extend")
+    p.add_argument(
+        "--out", type=_store_out, help="store to write or extend: a folder or a URI (s3://...)"
+    )
     p.add_argument("--list-topics", action="store_true", help="list each log's topics and exit")
     p.add_argument("--camera-topic", help="image topic (default: the only one)")
     p.add_argument("--pose-topic", help="pose topic (PoseInFrame, PoseStamped, Odometry)")
@@ -341,15 +346,29 @@ def _run_synth(args) -> None:
 
 
 def _local_dir(value: str) -> Path:
-    """--out: a local folder. A URI is refused here, before Path() folds "s3://b/s" into a
-    local folder named "s3:" and the command reports a store it did not upload."""
-    if "://" in value:
+    """--out of `ingest synth`: a local folder (it renders KITTI folders and MCAP files, which
+    `ingest kitti|mcap` then read). A URI is refused here, before Path() folds "s3://b/s" into
+    a local folder named "s3:" and the command reports files it did not upload."""
+    if "://" in value or value.startswith(_URI_LIKE):
         raise argparse.ArgumentTypeError(
-            f"{value}: ingest writes local folders only (reading a store from a URI works); "
-            "write it locally, then upload the folder (e.g. aws s3 sync shards/ s3://bucket/"
-            "store) and train with --store s3://bucket/store"
+            f"{value}: ingest synth renders into a local folder; ingest what it renders with "
+            "`ingest kitti|mcap ... --out s3://bucket/store`"
         )
     return Path(value)
+
+
+_URI_LIKE = ("s3:", "gs:", "gcs:", "hdfs:", "abfs:")
+
+
+def _store_out(value: str) -> str:
+    """--out of `ingest kitti|mcap`: a local folder or a pyarrow.fs URI, kept as a string (a
+    Path() would fold "s3://b/s" into a local folder "s3:/b/s")."""
+    if "://" not in value and value.startswith(_URI_LIKE):
+        raise argparse.ArgumentTypeError(
+            f"{value}: a storage URI needs two slashes (s3://bucket/store); a local folder "
+            "cannot be named like a URI scheme"
+        )
+    return value
 
 
 def _split(values: list[str] | None) -> list[str] | None:

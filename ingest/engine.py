@@ -5,7 +5,12 @@
 2. Each sequence is cut into chunks of ``frames_per_shard`` frames; a worker reads, decodes and
    encodes one chunk and writes it as a shard (temporary name, fsync, rename). Chunks of one
    long log spread over every worker. Workers are local processes, or Ray tasks (``--ray``).
-3. When every chunk of a sequence is on disk, the manifest is committed with it.
+3. When every chunk of a sequence is on disk, its index sidecar is written and the manifest is
+   committed with both.
+
+The store is a local folder or a URI (``s3://bucket/store``, ``core.store.location``). On
+object storage each worker uploads its own shards (staged on its own disk), so Ray tasks on
+other nodes need no shared filesystem; the driver writes the indexes and the manifest.
 
 Resumable: the plan of each unfinished sequence is kept in ``STORE/.ingest/NAME.json``. A rerun
 with the same ``source_key`` reuses every shard already renamed into place (its checksum is
@@ -28,22 +33,29 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Protocol
 
+import pyarrow as pa
 from tqdm import tqdm
 
 from core.errors import StoreError
 from core.store import SequenceMeta, ShardInfo
 from core.store.format import SHARD_DIR, SHARD_TEMPLATE
+from core.store.location import Location
 from core.store.writer import (
     DEFAULT_FRAMES_PER_SHARD,
     commit_sequences,
     finish_shard,
+    index_table,
     load_existing,
     shard_info_from_file,
+    write_index,
     write_shard,
 )
 from ingest.errors import IngestError
 
 PLAN_DIR = ".ingest"
+
+# What a worker returns for a chunk: the shard's manifest entry and its index rows.
+Written = tuple[ShardInfo, "pa.Table"]
 
 
 @dataclass(frozen=True)
@@ -139,15 +151,17 @@ def _read(source: Source, chunk: Chunk) -> tuple[dict, list[str]]:
     return rows, rows.pop("notes", [])
 
 
-def _write(root: str, chunk: Chunk, rows: dict) -> ShardInfo | None:
+def _write(root: str, chunk: Chunk, rows: dict) -> Written | None:
     """The chunk's shard, unfinished (temporary name, no fsync: the engine waits for the disk
-    on its own thread); None when every frame of the chunk was lost (the notes say why)."""
+    on its own thread), with its index rows; None when every frame of the chunk was lost (the
+    notes say why)."""
     if not rows["frame"]:
         return None
-    return write_shard(root, chunk.sequence, rows, span=(chunk.first, chunk.last), finish=False)
+    info = write_shard(root, chunk.sequence, rows, span=(chunk.first, chunk.last), finish=False)
+    return info, index_table(rows)
 
 
-def _run_chunk(source: Source, root: str, chunk: Chunk) -> tuple[ShardInfo | None, list[str]]:
+def _run_chunk(source: Source, root: str, chunk: Chunk) -> tuple[Written | None, list[str]]:
     """One chunk on a worker process or Ray task: read, then write."""
     rows, notes = _read(source, chunk)
     return _write(root, chunk, rows), notes
@@ -247,15 +261,35 @@ class _LocalPool:
             self.pool.shutdown(cancel_futures=True)
 
 
+# Environment the Ray tasks need to reach object storage as the driver does.
+_FORWARDED_ENV = ("AWS_", "POSECONVGRU_CACHE")
+
+
 class _RayPool:
     """The same chunks as Ray tasks on a cluster (``ray.init(address)``)."""
 
-    def __init__(self, address: str, workers: int):
+    def __init__(self, address: str, workers: int, loc: Location):
         import ray
 
         self.ray = ray
         if not ray.is_initialized():
-            ray.init(address=address, log_to_driver=False, configure_logging=False)
+            # The tasks upload to object storage from their own nodes: they get the driver's
+            # endpoint and credentials (a cluster's own, e.g. an IAM role, work as well).
+            env = {k: v for k, v in os.environ.items() if k.startswith(_FORWARDED_ENV)}
+            ray.init(
+                address=address,
+                log_to_driver=False,
+                configure_logging=False,
+                runtime_env={"env_vars": env} if env else None,
+            )
+        nodes = [n for n in ray.nodes() if n.get("Alive")]
+        if len(nodes) > 1 and loc.local and not loc.uri.startswith("file://"):
+            raise IngestError(
+                f"--out {loc.uri} is a local folder, but the Ray cluster has {len(nodes)} "
+                "nodes: tasks on the other nodes would write shards onto their own disks. Give "
+                "--out an object-storage URI (s3://bucket/store), or, for a filesystem mounted "
+                "at the same path on every node, a file:// URI (file:///mnt/shared/store)"
+            )
         self.task = ray.remote(num_cpus=1)(_run_chunk)
         self.limit = 2 * max(workers, int(ray.cluster_resources().get("CPU", 1)))
 
@@ -292,13 +326,13 @@ def run_ingest(
     """Plan, write every missing shard, commit each sequence; see the module docstring."""
     if frames_per_shard < 1:
         raise IngestError(f"--frames-per-shard must be >= 1, got {frames_per_shard}")
-    root = Path(out)
-    root.mkdir(parents=True, exist_ok=True)
+    root = out if isinstance(out, Location) else Location(out)
+    root.ensure_root()
     report = IngestReport(store=str(root))
     t0 = time.perf_counter()
     workers = workers or os.cpu_count() or 1
     # Started first: worker processes come up while the source plans (scans) its input.
-    pool = _RayPool(ray_address, workers) if ray_address else _LocalPool(workers)
+    pool = _RayPool(ray_address, workers, root) if ray_address else _LocalPool(workers)
     try:
         plans = source.plan()  # validates the whole input before anything is written
         existing = load_existing(root)
@@ -326,37 +360,44 @@ def run_ingest(
     return report
 
 
-def _prepare(root: Path, plan: SequencePlan, fps: int) -> bool:
+def _prepare(root: Location, plan: SequencePlan, fps: int) -> bool:
     """Write the sequence's plan file; True when an interrupted run's shards can be reused."""
-    plan_path = root / PLAN_DIR / f"{plan.name}.json"
+    plan_rel = f"{PLAN_DIR}/{plan.name}.json"
     record = {"source_key": plan.source_key, "frames_per_shard": fps, "num_frames": plan.num_frames}
-    if plan_path.is_file() and json.loads(plan_path.read_text()) == record:
+    old = root.read_bytes(plan_rel)
+    if old is not None and _json_or_none(old) == record:
         return True
     # Shards in this folder belong to no manifest (or to the sequence being replaced, which
     # stays listed until its commit, so the old store stays readable meanwhile).
-    folder = root / SHARD_DIR / plan.name
     listed = {s.path for s in load_existing(root).shards if s.sequence == plan.name}
-    for f in folder.glob("*") if folder.is_dir() else []:
-        if f"{SHARD_DIR}/{plan.name}/{f.name}" not in listed:
-            f.unlink()
-    plan_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = plan_path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(record))
-    os.replace(tmp, plan_path)
+    for rel in root.list(f"{SHARD_DIR}/{plan.name}"):
+        if rel not in listed:
+            root.delete(rel)
+    root.put_bytes(plan_rel, json.dumps(record).encode())
     return False
 
 
-def _ingest_sequences(source, root: Path, plans, fps: int, pool, bar, report, on_done) -> None:
+def _json_or_none(data: bytes):
+    try:
+        return json.loads(data)
+    except ValueError:  # a plan file cut short: not this plan
+        return None
+
+
+def _ingest_sequences(
+    source, root: Location, plans, fps: int, pool, bar, report, on_done
+) -> None:
     """All sequences' missing chunks go through one pool (so short sequences and the tail of
     a long one keep every worker busy); each sequence is committed when its last chunk lands."""
     chunks = {p.name: chunks_of(p, fps) for p in plans}
-    shards: dict[str, dict[Chunk, ShardInfo]] = {p.name: {} for p in plans}
+    shards: dict[str, dict[Chunk, Written]] = {p.name: {} for p in plans}
     outstanding = {p.name: 0 for p in plans}
     missing = []
     for plan in plans:
         reusable = _prepare(root, plan, fps)
+        present = root.list(f"{SHARD_DIR}/{plan.name}") if reusable else {}
         for c in chunks[plan.name]:
-            info = _reusable_shard(root, c, plan.name) if reusable else None
+            info = _reusable_shard(root, c, plan.name) if c.path in present else None
             if info is not None:
                 shards[plan.name][c] = info
                 report.shards_reused += 1
@@ -370,11 +411,11 @@ def _ingest_sequences(source, root: Path, plans, fps: int, pool, bar, report, on
             _commit(root, plan, chunks[plan.name], shards[plan.name], report, on_done)
     with ThreadPoolExecutor(1, thread_name_prefix="fsync") as finisher:
         finishing: dict[str, list] = {p.name: [] for p in plans}
-        for c, (info, notes) in pool.map(source, str(root), missing):
+        for c, (written, notes) in pool.map(source, root.absolute, missing):
             report.notes += notes
-            if info is not None:
-                finishing[c.sequence].append(finisher.submit(finish_shard, root, info))
-                shards[c.sequence][c] = info
+            if written is not None:
+                finishing[c.sequence].append(finisher.submit(finish_shard, root, written[0]))
+                shards[c.sequence][c] = written
                 report.shards_written += 1
             bar.update(c.last - c.first + 1)
             outstanding[c.sequence] -= 1
@@ -385,19 +426,20 @@ def _ingest_sequences(source, root: Path, plans, fps: int, pool, bar, report, on
                 _commit(root, plan, chunks[plan.name], shards[plan.name], report, on_done)
 
 
-def _commit(root: Path, plan: SequencePlan, chunks, shards, report, on_done) -> None:
+def _commit(root: Location, plan: SequencePlan, chunks, shards, report, on_done) -> None:
     if not shards:
         raise IngestError(f"sequence {plan.name}: no frame could be read; nothing was written")
-    ordered = [shards[c] for c in chunks if c in shards]
+    ordered = [shards[c][0] for c in chunks if c in shards]
+    index = write_index(root, plan.name, [shards[c][1] for c in chunks if c in shards])
     meta = plan.meta
     meta.extra = {**meta.extra, "source_key": plan.source_key}
-    manifest = commit_sequences(root, {plan.name: meta}, ordered)
-    (root / PLAN_DIR / f"{plan.name}.json").unlink(missing_ok=True)
+    manifest = commit_sequences(root, {plan.name: meta}, ordered, {plan.name: index})
+    root.delete(f"{PLAN_DIR}/{plan.name}.json")
     # Files of a replaced sequence that the new manifest no longer lists.
     listed = {s.path for s in manifest.shards}
-    for f in (root / SHARD_DIR / plan.name).glob("*"):
-        if f"{SHARD_DIR}/{plan.name}/{f.name}" not in listed:
-            f.unlink()
+    for rel in root.list(f"{SHARD_DIR}/{plan.name}"):
+        if rel not in listed:
+            root.delete(rel)
     report.frames[plan.name] = sum(s.num_rows for s in ordered)
     report.with_poses[plan.name] = plan.frames_with_poses
     report.notes += plan.notes
@@ -405,17 +447,23 @@ def _commit(root: Path, plan: SequencePlan, chunks, shards, report, on_done) -> 
         on_done(plan)
 
 
-def _reusable_shard(root: Path, chunk: Chunk, sequence: str) -> ShardInfo | None:
-    """A shard an interrupted run finished (renamed into place), or None to write it again."""
-    if not (root / chunk.path).is_file():
-        return None
+def _reusable_shard(root: Location, chunk: Chunk, sequence: str) -> Written | None:
+    """A shard an interrupted run finished (renamed into place, or uploaded whole), or None to
+    write it again."""
     try:
         return shard_info_from_file(root, chunk.path, sequence)
     except (OSError, ValueError):  # pa.ArrowInvalid is a ValueError: a damaged file is redone
         return None
 
 
-def remove_plan_dir_if_empty(root: Path) -> None:
-    d = root / PLAN_DIR
+def remove_plan_dir_if_empty(root: Location | Path) -> None:
+    if isinstance(root, Location):
+        if not root.local:
+            # pyarrow leaves a folder marker object when the last plan file goes
+            if not root.list(PLAN_DIR):
+                root.delete_dir(PLAN_DIR)
+            return
+        root = root.local_path()
+    d = Path(root) / PLAN_DIR
     if d.is_dir() and not any(d.iterdir()):
         shutil.rmtree(d, ignore_errors=True)

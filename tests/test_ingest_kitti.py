@@ -150,19 +150,26 @@ def test_errors_share_one_base():
     assert issubclass(IngestError, PoseConvGRUError) and issubclass(PoseFileError, PoseConvGRUError)
 
 
-def test_a_uri_out_is_refused_not_written_as_a_local_folder(tmp_path, capsys, monkeypatch):
-    """`--out s3://bucket/store` once wrote a folder named "s3:" here and reported success."""
+def test_a_uri_that_lost_a_slash_is_refused_not_written_as_a_local_folder(
+    tmp_path, capsys, monkeypatch
+):
+    """`--out s3://bucket/store` once wrote a folder named "s3:" here and reported success.
+    URIs now work (tests/test_object_storage.py); one that lost a slash (a shell variable, a
+    Path() somewhere: "s3:/bucket/store") is refused before anything is written."""
     from core.errors import StoreError
     from core.store import StoreWriter
 
     src = make_kitti(tmp_path / "kitti", {"00": 4})
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit) as e:
-        main(["kitti", str(src), "--out", "s3://bucket/store", "-q"])
-    assert e.value.code == 2 and "ingest writes local folders only" in capsys.readouterr().err
+        main(["kitti", str(src), "--out", "s3:/bucket/store", "-q"])
+    assert e.value.code == 2 and "needs two slashes" in capsys.readouterr().err
     assert not (tmp_path / "s3:").exists()
-    with pytest.raises(StoreError, match="local folders only"):
-        StoreWriter("s3://bucket/store")
+    with pytest.raises(StoreError, match="missing a slash"):
+        StoreWriter("s3:/bucket/store")
+    with pytest.raises(SystemExit) as e:
+        main(["synth", "--out", "s3://bucket/kitti", "--sequences", "1", "-q"])
+    assert e.value.code == 2 and "renders into a local folder" in capsys.readouterr().err
 
 
 def test_a_grayscale_camera_ingests_as_rgb(tmp_path):

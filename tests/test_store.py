@@ -175,8 +175,24 @@ def test_a_flipped_pose_byte_fails_loudly_naming_the_frame(tmp_path):
     data[at + 3] ^= 0x10  # a plausible wrong number, not a NaN: nothing else would notice
     shard.write_bytes(bytes(data))
     with pytest.raises(ChecksumError, match=rf"{shard.name}: frame 11 \(row 3\).*ingest verify"):
+        ClipStore.open(tmp_path).image("a", 11)
+    reopened = ClipStore.open(tmp_path)
+    reopened.image("a", 0)  # other shards still read
+    # Training takes its poses from the sequence's index sidecar, which has a checksum of its
+    # own: the wrong number in the shard never reaches a target.
+    assert np.array_equal(reopened.poses("a")[11], truth)
+
+
+def test_a_changed_index_fails_loudly_naming_it(tmp_path):
+    make_store(tmp_path, {"a": 30})
+    index = tmp_path / ClipStore.open(tmp_path).manifest.indexes["a"].path
+    data = bytearray(index.read_bytes())
+    data[len(data) // 2] ^= 0x10
+    index.write_bytes(bytes(data))
+    with pytest.raises(
+        ChecksumError, match=rf"{index.name}: the index of sequence a .*ingest verify"
+    ):
         ClipStore.open(tmp_path).poses("a")
-    ClipStore.open(tmp_path).image("a", 0)  # other shards still read
 
 
 def test_newer_format_version(tmp_path):

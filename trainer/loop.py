@@ -147,7 +147,12 @@ def make_datasets(cfg: TrainConfig, store: ClipStore) -> tuple[ClipDataset, Clip
 
 
 def _loader(
-    ds: ClipDataset, sampler, batch_size: int, workers: int, pin: bool = False
+    ds: ClipDataset,
+    sampler,
+    batch_size: int,
+    workers: int,
+    pin: bool = False,
+    persistent: bool = False,
 ) -> DataLoader:
     return DataLoader(
         ds,
@@ -155,9 +160,11 @@ def _loader(
         sampler=sampler,
         num_workers=workers,
         collate_fn=collate_clips,
-        # Re-created each epoch: workers see the new set_epoch (the augmentation draws). What
-        # that costs is inside the data-wait fraction, ~3 % at the demo's size.
-        persistent_workers=False,
+        # Persistent (the training loader): workers keep their open shards, remote files and
+        # page cache from epoch to epoch instead of starting cold; the sampler hands them the
+        # epoch with every index (ClipSampler(with_epoch=True)), since their dataset copies
+        # never see set_epoch.
+        persistent_workers=persistent and workers > 0,
         pin_memory=pin,  # on a GPU, batches in page-locked memory: the copy overlaps compute
     )
 
@@ -443,9 +450,14 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
     if cfg.runtime.compile:
         net = torch.compile(net)
 
-    sampler = ClipSampler(len(train_ds), rank, world, seed=cfg.seed)
+    sampler = ClipSampler(len(train_ds), rank, world, seed=cfg.seed, with_epoch=True)
     loader = _loader(
-        train_ds, sampler, cfg.optim.batch_size, cfg.data.num_workers, device.type == "cuda"
+        train_ds,
+        sampler,
+        cfg.optim.batch_size,
+        cfg.data.num_workers,
+        device.type == "cuda",
+        persistent=True,
     )
     # Rank 0 has the largest share: its step count is every rank's schedule length.
     steps_per_epoch = -(-len(range(0, len(train_ds), world)) // cfg.optim.batch_size)

@@ -124,11 +124,18 @@ class ClipDataset(Dataset):
     def __len__(self) -> int:
         return len(self._starts)
 
-    def __getitem__(self, index: int) -> dict:
+    def __getitem__(self, index: int | tuple[int, int]) -> dict:
+        """Clip ``index`` of the current epoch, or ``(epoch, index)``: a :class:`ClipSampler`
+        made with ``with_epoch=True`` says the epoch with each index, so persistent DataLoader
+        workers (whose copies of the dataset never see :meth:`set_epoch`) draw that epoch's
+        augmentations."""
+        epoch = self.epoch
+        if isinstance(index, tuple):
+            epoch, index = index
         if not 0 <= index < len(self._starts):
             raise IndexError(f"clip {index} of {len(self._starts)}")
         name, start = self._starts[index]
-        rng = np.random.default_rng([self.seed, self.epoch, index])
+        rng = np.random.default_rng([self.seed, epoch, index])
         spec = self.spec
         skip = int(rng.integers(1, spec.max_skip + 1))
         hflip = bool(rng.random() < spec.hflip_prob)
@@ -214,7 +221,8 @@ class ClipSampler(Sampler[int]):
     """This rank's share of an epoch's clips: a (seed, epoch) permutation, every world_size-th.
 
     Across ranks every clip appears exactly once per epoch (no padding, no overlap), so rank
-    shares differ in length by at most one; the trainer evens out the steps.
+    shares differ in length by at most one; the trainer evens out the steps. With
+    ``with_epoch=True`` it yields ``(epoch, index)`` pairs (see :meth:`ClipDataset.__getitem__`).
     """
 
     def __init__(
@@ -224,11 +232,13 @@ class ClipSampler(Sampler[int]):
         world_size: int = 1,
         shuffle: bool = True,
         seed: int = 0,
+        with_epoch: bool = False,
     ):
         if world_size < 1 or not 0 <= rank < world_size:
             raise ValueError(f"rank {rank} is not in a world of size {world_size}")
         self.num_clips, self.rank, self.world_size = num_clips, rank, world_size
         self.shuffle, self.seed, self.epoch = shuffle, seed, 0
+        self.with_epoch = with_epoch
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
@@ -241,6 +251,8 @@ class ClipSampler(Sampler[int]):
         return order[self.rank :: self.world_size]
 
     def __iter__(self):
+        if self.with_epoch:
+            return iter([(self.epoch, i) for i in self.indices().tolist()])
         return iter(self.indices().tolist())
 
     def __len__(self) -> int:

@@ -1,11 +1,16 @@
-"""Constants of the clip-store format (version 1): schema, path templates, names.
+"""Constants of the clip-store format (version 2): schema, path templates, names.
 
-A store is a directory (or a ``pyarrow.fs`` URI for reading)::
+A store is a directory or a ``pyarrow.fs`` URI (``s3://bucket/store``)::
 
     STORE/manifest.json                              written last, atomically
+    STORE/index/{sequence}/{sha256[:16]}.arrow       per-sequence frame, timestamp, pose (v2)
     STORE/shards/{sequence}/{first:08d}-{last:08d}.arrow   Arrow IPC files, one per shard
 
-One row per frame; a shard holds consecutive frames of one sequence, sorted by ``frame``.
+One row per frame; a shard holds consecutive frames of one sequence, sorted by ``frame``. In
+version 2 each frame is its own record batch, so a reader on object storage fetches one frame
+with one range read (the file footer says where each batch lies), and the index sidecar gives
+a sequence's poses without touching image bytes. Version 1 stores (one batch per shard, no
+index) are still read.
 """
 
 import re
@@ -15,11 +20,19 @@ import numpy as np
 import pyarrow as pa
 
 FORMAT_NAME = "poseconvgru-clip-store"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+
+# Frames per record batch in a version-2 shard: one, so a remote read fetches what a clip needs
+# and nothing more (~250 bytes of IPC framing a frame, against 30-600 KB of image).
+ROWS_PER_BATCH = 1
 
 MANIFEST_NAME = "manifest.json"
 SHARD_DIR = "shards"
 SHARD_TEMPLATE = SHARD_DIR + "/{sequence}/{first:08d}-{last:08d}.arrow"
+INDEX_DIR = "index"
+# Named for its content: a sequence being replaced keeps its old index (listed by the old
+# manifest) until the new manifest lands, so a reader never sees a store that does not check.
+INDEX_TEMPLATE = INDEX_DIR + "/{sequence}/{digest}.arrow"
 TMP_SUFFIX = ".tmp"
 
 ENCODINGS = ("png", "jpeg", "raw")
@@ -40,6 +53,12 @@ SCHEMA = pa.schema(
         pa.field("pose", pa.list_(pa.float64(), 12), nullable=True),
     ],
     metadata={"format": FORMAT_NAME, "format_version": str(FORMAT_VERSION)},
+)
+
+# The index sidecar of a sequence: the small columns of every stored row, in row order.
+INDEX_SCHEMA = pa.schema(
+    [SCHEMA.field("frame"), SCHEMA.field("timestamp_ns"), SCHEMA.field("pose")],
+    metadata={"format": FORMAT_NAME + "-index", "format_version": str(FORMAT_VERSION)},
 )
 
 # The fixed-size part of a row as :func:`row_checksums` hashes it (little-endian, packed).

@@ -9,13 +9,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import time
 from dataclasses import asdict, dataclass, field
-from pathlib import Path
 
 from core.errors import ChecksumError, FormatVersionError, StoreError
-from core.store.format import FORMAT_NAME, FORMAT_VERSION, MANIFEST_NAME, TMP_SUFFIX
+from core.store.format import FORMAT_NAME, FORMAT_VERSION, MANIFEST_NAME
 
 
 @dataclass(frozen=True)
@@ -30,11 +28,22 @@ class ShardInfo:
     num_bytes: int
     sha256: str
     rows_crc32: list[int] | None = None  # per row, of everything but the image (format.py)
+    rows_per_batch: int | None = None  # v2: rows per record batch; None: one batch (v1)
 
     @property
     def dense(self) -> bool:
         """True when the shard holds every frame of its range (row = frame - first_frame)."""
         return self.num_rows == self.last_frame - self.first_frame + 1
+
+
+@dataclass(frozen=True)
+class IndexInfo:
+    """A sequence's index sidecar (format v2): its rows' frame, timestamp and pose, no images."""
+
+    path: str  # relative to the store root
+    num_rows: int
+    num_bytes: int
+    sha256: str
 
 
 @dataclass
@@ -58,6 +67,7 @@ class Manifest:
 
     sequences: dict[str, SequenceMeta] = field(default_factory=dict)
     shards: list[ShardInfo] = field(default_factory=list)
+    indexes: dict[str, IndexInfo] = field(default_factory=dict)  # v2; v1 stores have none
     format: str = FORMAT_NAME
     format_version: int = FORMAT_VERSION
     created_unix_s: float = 0.0
@@ -78,6 +88,8 @@ class Manifest:
             "sequences": {k: asdict(v) for k, v in sorted(self.sequences.items())},
             "shards": [asdict(s) for s in sorted(self.shards, key=_shard_key)],
         }
+        if self.format_version >= 2:
+            body["indexes"] = {k: asdict(v) for k, v in sorted(self.indexes.items())}
         body["checksum"] = _body_checksum(body)
         return json.dumps(body, indent=1, sort_keys=True) + "\n"
 
@@ -105,6 +117,7 @@ class Manifest:
             return cls(
                 sequences={k: SequenceMeta(**v) for k, v in body["sequences"].items()},
                 shards=[ShardInfo(**s) for s in body["shards"]],
+                indexes={k: IndexInfo(**v) for k, v in body.get("indexes", {}).items()},
                 format=body["format"],
                 format_version=version,
                 created_unix_s=float(body.get("created_unix_s", 0.0)),
@@ -122,25 +135,12 @@ def _body_checksum(body: dict) -> str:
     return hashlib.sha256(canonical.encode()).hexdigest()
 
 
-def write_manifest(root: str | Path, manifest: Manifest) -> Path:
-    """Write ``root/manifest.json`` atomically: a reader sees the old one or the new one."""
-    root = Path(root)
+def write_manifest(root, manifest: Manifest) -> str:
+    """Write ``root/manifest.json`` atomically: a reader sees the old one or the new one.
+    ``root`` is a local folder, a URI or a :class:`core.store.location.Location`."""
+    from core.store.location import Location
+
+    loc = root if isinstance(root, Location) else Location(root)
     manifest.created_unix_s = manifest.created_unix_s or time.time()
-    final = root / MANIFEST_NAME
-    tmp = root / (MANIFEST_NAME + TMP_SUFFIX)
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(manifest.to_json())
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, final)
-    _fsync_dir(root)
-    return final
-
-
-def _fsync_dir(path: Path) -> None:
-    # The rename is only durable once the directory entry is on disk.
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+    loc.put_bytes(MANIFEST_NAME, manifest.to_json().encode("utf-8"))
+    return loc.path(MANIFEST_NAME)

@@ -1,9 +1,14 @@
-"""Reading a store: memory-mapped Arrow IPC shards, O(1) random access by (sequence, frame).
+"""Reading a store: Arrow IPC shards, O(1) random access by (sequence, frame).
 
 Opening checks the manifest's own checksum, its format version, and that every listed shard
-exists with its recorded size (cheap: one ``stat`` each). ``verify=True`` (or :meth:`verify`)
-also re-hashes every shard; ``ingest verify`` does that. Shards are opened lazily and kept in a
-small LRU of memory maps, so resident memory is bounded by a few shards, not the store's size.
+exists with its recorded size (one ``stat`` each locally; one listing on object storage).
+``verify=True`` (or :meth:`verify`) also re-hashes every shard; ``ingest verify`` does that.
+Shards are opened lazily and kept in a small LRU, so resident memory is bounded by a few
+shards, not the store's size. Local shards are memory-mapped. Remote shards (``s3://``...) are
+read a record batch at a time by range reads through a bounded on-disk cache per node
+(``core.store.remote``): a version-2 shard holds one frame per batch, so a clip fetches its
+frames and nothing else. Poses, timestamps and frame numbers come from each sequence's index
+sidecar (version 2) without touching image bytes.
 """
 
 from __future__ import annotations
@@ -19,8 +24,16 @@ import pyarrow.fs as pafs
 
 from core.errors import ChecksumError, ClipRangeError, FormatVersionError, StoreError
 from core.store.codec import decode_image
-from core.store.format import FORMAT_VERSION, MANIFEST_NAME, SCHEMA, row_checksums
+from core.store.format import (
+    FORMAT_VERSION,
+    INDEX_SCHEMA,
+    MANIFEST_NAME,
+    SCHEMA,
+    row_checksums,
+)
+from core.store.location import resolve as _resolve
 from core.store.manifest import Manifest, SequenceMeta, ShardInfo
+from core.store.remote import RangeFile, ShardCache
 from core.store.slices import parse_sequence
 
 # Memory maps kept open per reader (per DataLoader worker): 16 shards of 64 frames map as many
@@ -57,17 +70,59 @@ class _SequenceIndex:
         return self.shards[k], pos - int(self.row_starts[k])
 
 
-class ClipStore:
-    """A complete store, opened read-only. Safe to pickle into DataLoader workers."""
+class _OpenShard:
+    """One opened shard. Local: every batch of the memory map (zero-copy), checked when opened.
+    Remote: the IPC reader (footer parsed); each batch is fetched when a row of it is read and
+    checked then."""
 
-    def __init__(self, uri: str, manifest: Manifest, max_open_shards: int = DEFAULT_OPEN_SHARDS):
+    def __init__(
+        self,
+        info: ShardInfo,
+        path: str,
+        reader: pa.ipc.RecordBatchFileReader | None = None,
+        batches: list[pa.RecordBatch] | None = None,
+    ):
+        self.info, self.path, self.reader, self.batches = info, path, reader, batches
+        self.rows = info.rows_per_batch or info.num_rows  # rows per batch (v1: one batch)
+        self.checked: set[int] = set()  # remote batches whose row checksums were compared
+
+    def row(self, r: int) -> tuple[pa.RecordBatch, int]:
+        k, i = divmod(r, self.rows)
+        if self.batches is not None:
+            return self.batches[k], i
+        try:
+            batch = self.reader.get_batch(k)
+        except (OSError, pa.ArrowInvalid) as exc:
+            raise StoreError(
+                f"{self.path}: unreadable record batch {k} ({exc}); run `ingest verify`"
+            ) from None
+        if k not in self.checked:
+            _check_rows(self.info, self.path, batch, k * self.rows)
+            self.checked.add(k)
+        return batch, i
+
+
+class ClipStore:
+    """A complete store, opened read-only. Safe to pickle into DataLoader workers.
+
+    ``cache`` is the on-disk cache remote shards are read through (None: the default one,
+    ``$POSECONVGRU_CACHE``; local stores use none)."""
+
+    def __init__(
+        self,
+        uri: str,
+        manifest: Manifest,
+        max_open_shards: int = DEFAULT_OPEN_SHARDS,
+        cache: ShardCache | None = None,
+    ):
         self.uri = uri
         self.manifest = manifest
         self.max_open_shards = max_open_shards
         self._fs, self._root = _resolve(uri)
         self._local = isinstance(self._fs, pafs.LocalFileSystem)
+        self.cache = None if self._local else (cache or ShardCache())
         self._index = {n: _SequenceIndex(manifest.shards_of(n)) for n in manifest.sequences}
-        self._open: OrderedDict[str, pa.RecordBatch] = OrderedDict()
+        self._open: OrderedDict[str, _OpenShard] = OrderedDict()
         self._columns: dict[str, dict[str, np.ndarray]] = {}
 
     # -- opening -------------------------------------------------------------------------------
@@ -98,14 +153,16 @@ class ClipStore:
         return store
 
     def _check_sizes(self) -> None:
-        paths = [f"{self._root}/{s.path}" for s in self.manifest.shards]
-        infos = self._fs.get_file_info(paths) if paths else []
+        files = [(s.path, s.num_bytes) for s in self.manifest.shards]
+        files += [(x.path, x.num_bytes) for x in self.manifest.indexes.values()]
+        sizes = self._sizes([p for p, _ in files])
         problems = []
-        for s, info in zip(self.manifest.shards, infos, strict=True):
-            if info.type != pafs.FileType.File:
-                problems.append(f"{s.path}: missing")
-            elif info.size != s.num_bytes:
-                problems.append(f"{s.path}: {info.size} bytes, manifest says {s.num_bytes}")
+        for path, num_bytes in files:
+            size = sizes.get(path)
+            if size is None:
+                problems.append(f"{path}: missing")
+            elif size != num_bytes:
+                problems.append(f"{path}: {size} bytes, manifest says {num_bytes}")
         if problems:
             raise ChecksumError(
                 f"{self.uri}: {len(problems)} shard(s) do not match the manifest: "
@@ -114,10 +171,31 @@ class ClipStore:
                 + ". Re-run the ingest that wrote the store."
             )
 
+    def _sizes(self, paths: list[str]) -> dict[str, int]:
+        """Size of each present file of ``paths`` (relative to the root)."""
+        if not paths:
+            return {}
+        if self._local:
+            infos = self._fs.get_file_info([f"{self._root}/{p}" for p in paths])
+            return {
+                p: i.size for p, i in zip(paths, infos, strict=True) if i.type == pafs.FileType.File
+            }
+        # Object storage: one listing per top folder (a request per 1000 objects), not a HEAD
+        # request per shard.
+        found = {}
+        for top in sorted({p.split("/", 1)[0] for p in paths}):
+            selector = pafs.FileSelector(
+                f"{self._root}/{top}", recursive=True, allow_not_found=True
+            )
+            for info in self._fs.get_file_info(selector):
+                if info.type == pafs.FileType.File:
+                    found[info.path[len(self._root) + 1 :]] = info.size
+        return {p: found[p] for p in paths if p in found}
+
     def verify(self) -> int:
         """Re-hash every shard against the manifest; returns the bytes checked."""
         problems, total = [], 0
-        for s in self.manifest.shards:
+        for s in [*self.manifest.shards, *self.manifest.indexes.values()]:
             digest = hashlib.sha256()
             with self._fs.open_input_stream(f"{self._root}/{s.path}") as f:
                 while chunk := f.read(1 << 22):
@@ -134,11 +212,16 @@ class ClipStore:
         return total
 
     def __getstate__(self) -> dict:
-        # Memory maps are per process: a worker reopens what it reads.
-        return {"uri": self.uri, "manifest": self.manifest, "max_open": self.max_open_shards}
+        # Memory maps and remote files are per process: a worker reopens what it reads.
+        return {
+            "uri": self.uri,
+            "manifest": self.manifest,
+            "max_open": self.max_open_shards,
+            "cache": self.cache,
+        }
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["uri"], state["manifest"], state["max_open"])
+        self.__init__(state["uri"], state["manifest"], state["max_open"], state.get("cache"))
 
     # -- metadata ------------------------------------------------------------------------------
 
@@ -257,64 +340,125 @@ class ClipStore:
                 f"position {pos} is past its end"
             )
         shard, row = idx.locate(pos + start)
-        return self._batch(shard), row
+        return self._shard(shard).row(row)
 
-    def _batch(self, shard: ShardInfo) -> pa.RecordBatch:
-        batch = self._open.get(shard.path)
-        if batch is not None:
+    def _shard(self, shard: ShardInfo) -> _OpenShard:
+        opened = self._open.get(shard.path)
+        if opened is not None:
             self._open.move_to_end(shard.path)
-            return batch
-        batch = self._read_shard(shard)
-        self._open[shard.path] = batch
+            return opened
+        opened = self._open_shard(shard)
+        self._open[shard.path] = opened
         while len(self._open) > self.max_open_shards:
             self._open.popitem(last=False)  # drops the memory map with its last reference
-        return batch
+        return opened
 
-    def _read_shard(self, shard: ShardInfo) -> pa.RecordBatch:
+    def _open_shard(self, shard: ShardInfo) -> _OpenShard:
         path = f"{self._root}/{shard.path}"
         try:
-            source = pa.memory_map(path, "r") if self._local else self._fs.open_input_file(path)
+            if self._local:
+                source = pa.memory_map(path, "r")
+            else:
+                source = RangeFile(self._fs, path, shard.num_bytes, shard.sha256, self.cache)
             reader = pa.ipc.open_file(source)
             version = (reader.schema.metadata or {}).get(b"format_version", b"0")
             if int(version) > FORMAT_VERSION:
                 raise FormatVersionError(f"{path}: shard of format version {version.decode()}")
-            if reader.num_record_batches == 1:
-                batch = reader.get_batch(0)
-            else:
-                batch = reader.read_all().combine_chunks().to_batches()[0]
+            if not reader.schema.equals(SCHEMA):
+                raise StoreError(
+                    f"{path}: shard of schema {reader.schema.names}; expected {SCHEMA.names}"
+                )
+            batches = reader.num_record_batches
+            if shard.rows_per_batch is not None:
+                expected = -(-shard.num_rows // shard.rows_per_batch)
+                if batches != expected:
+                    raise StoreError(
+                        f"{path}: shard holds {batches} record batches; the manifest says "
+                        f"{shard.num_rows} rows of {shard.rows_per_batch} a batch"
+                    )
+                if not self._local:
+                    return _OpenShard(shard, path, reader=reader)
+                table = reader.read_all()  # batches view the memory map: nothing is copied
+                parts = table.to_batches()
+            else:  # version 1: one batch for the whole shard (read whole: it is all one range)
+                table = reader.read_all()
+                parts = (
+                    [table.combine_chunks().to_batches()[0]] if batches > 1 else table.to_batches()
+                )
         except (OSError, pa.ArrowInvalid) as exc:
             raise StoreError(f"{path}: unreadable shard ({exc}); run `ingest verify`") from None
-        if batch.num_rows != shard.num_rows or not batch.schema.equals(SCHEMA):
+        if table.num_rows != shard.num_rows:
             raise StoreError(
-                f"{path}: shard holds {batch.num_rows} rows of schema {batch.schema.names}; "
-                f"manifest says {shard.num_rows} rows of {SCHEMA.names}"
+                f"{path}: shard holds {table.num_rows} rows; manifest says {shard.num_rows}"
             )
-        if shard.rows_crc32 is not None:  # stores written before these checksums have none
-            got = row_checksums(batch)
-            bad = [i for i, (a, b) in enumerate(zip(got, shard.rows_crc32, strict=True)) if a != b]
-            if bad:
-                raise ChecksumError(
-                    f"{path}: frame {shard.first_frame + bad[0] if shard.dense else '?'} (row "
-                    f"{bad[0]}{f' and {len(bad) - 1} more' if len(bad) > 1 else ''}): its pose, "
-                    "timestamp or frame number differ from what was written at ingest: the "
-                    "shard's bytes changed on disk. Run `ingest verify` on the store and "
-                    "ingest the sequence again"
-                )
-        return batch
+        # every row's metadata checked once, when the shard opens (~0.1 ms for 64 rows)
+        small = table.drop_columns(["image"]).combine_chunks().to_batches()[0]
+        _check_rows(shard, path, small, 0)
+        return _OpenShard(shard, path, batches=parts)
 
     def _small_column(self, sequence: str, name: str) -> np.ndarray:
         base, start, stop = self._span(sequence)
         if base != sequence:
             return self._small_column(base, name)[start:stop]
-        cached = self._columns.setdefault(sequence, {})
-        if name not in cached:
-            parts = [self._batch(s).column(name) for s in self._index[sequence].shards]
-            if name == "pose":
-                parts = [_poses_to_array(p) for p in parts]
-            else:
-                parts = [p.to_numpy() for p in parts]
-            cached[name] = np.concatenate(parts)
+        cached = self._columns.get(sequence)
+        if cached is None:
+            cached = self._columns[sequence] = self._read_small_columns(sequence)
         return cached[name]
+
+    def _read_small_columns(self, sequence: str) -> dict[str, np.ndarray]:
+        """frame, timestamp_ns and pose of every row: from the index sidecar (version 2), else
+        (a version-1 sequence) from the shards themselves."""
+        info = self.manifest.indexes.get(sequence)
+        if info is None:
+            shards = [self._shard(s) for s in self._index[sequence].shards]
+            batches = [sh.row(r)[0] for sh in shards for r in range(0, sh.info.num_rows, sh.rows)]
+            table = pa.Table.from_batches(batches, SCHEMA)
+        else:
+            table = self._read_index(sequence, info)
+        return {
+            "frame": table.column("frame").to_numpy(),
+            "timestamp_ns": table.column("timestamp_ns").to_numpy(),
+            "pose": _poses_to_array(table.column("pose").combine_chunks()),
+        }
+
+    def _read_index(self, sequence: str, info) -> pa.Table:
+        path = f"{self._root}/{info.path}"
+        try:
+            with self._fs.open_input_stream(path) as f:
+                data = f.read()
+        except OSError as exc:
+            raise StoreError(f"{path}: unreadable index ({exc}); run `ingest verify`") from None
+        if hashlib.sha256(data).hexdigest() != info.sha256:
+            raise ChecksumError(
+                f"{path}: the index of sequence {sequence} does not match its sha256 in the "
+                "manifest: it changed after ingest. Run `ingest verify` and ingest the sequence "
+                "again"
+            )
+        table = pa.ipc.open_file(pa.py_buffer(data)).read_all()
+        if table.num_rows != info.num_rows or not table.schema.equals(INDEX_SCHEMA):
+            raise StoreError(
+                f"{path}: index holds {table.num_rows} rows of {table.schema.names}; the "
+                f"manifest says {info.num_rows} rows of {INDEX_SCHEMA.names}"
+            )
+        return table
+
+
+def _check_rows(shard: ShardInfo, path: str, rows: pa.RecordBatch, first: int) -> None:
+    """Compare rows ``first``... of ``shard`` (those of ``rows``: a batch, the image column
+    optional) with their ingest checksums."""
+    if shard.rows_crc32 is None:  # stores written before these checksums have none
+        return
+    got = row_checksums(rows)
+    want = shard.rows_crc32[first : first + len(got)]
+    bad = [first + i for i, (a, b) in enumerate(zip(got, want, strict=True)) if a != b]
+    if bad:
+        raise ChecksumError(
+            f"{path}: frame {shard.first_frame + bad[0] if shard.dense else '?'} (row "
+            f"{bad[0]}{f' and {len(bad) - 1} more' if len(bad) > 1 else ''}): its pose, "
+            "timestamp or frame number differ from what was written at ingest: the "
+            "shard's bytes changed on disk. Run `ingest verify` on the store and "
+            "ingest the sequence again"
+        )
 
 
 def _to_matrix(values: np.ndarray) -> np.ndarray:
@@ -334,10 +478,3 @@ def _poses_to_array(column: pa.FixedSizeListArray) -> np.ndarray:
     if column.null_count:
         out[~column.is_valid().to_numpy(zero_copy_only=False)] = np.nan
     return out
-
-
-def _resolve(uri: str) -> tuple[pafs.FileSystem, str]:
-    if "://" in uri:
-        fs, path = pafs.FileSystem.from_uri(uri)
-        return fs, path.rstrip("/")
-    return pafs.LocalFileSystem(), str(Path(uri).resolve())

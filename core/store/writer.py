@@ -1,8 +1,11 @@
-"""Writing a store: shards first (each to a temporary name, then renamed), the manifest last.
+"""Writing a store: shards first, then each sequence's index, the manifest last.
 
-A process killed at any moment leaves either the previous complete store or shards that no
-manifest lists, which readers never see. ``write_shard`` is a pure function so that parallel
-ingest workers can write shards independently and one process commits the manifest.
+A process killed at any moment leaves either the previous complete store or files that no
+manifest lists, which readers never see. Locally each file goes to a temporary name, is fsynced
+and renamed; on object storage (a ``pyarrow.fs`` URI) each is uploaded to its final name, where
+it appears only once whole (``core.store.location``). ``write_shard`` is a pure function so
+that parallel ingest workers (processes or Ray tasks on other nodes) write, or upload, shards
+independently and one process commits the manifest.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ import hashlib
 import io
 import os
 import shutil
+import tempfile
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -21,7 +25,12 @@ import pyarrow as pa
 from core.errors import StoreError
 from core.store.format import (
     ENCODINGS,
+    FORMAT_VERSION,
+    INDEX_DIR,
+    INDEX_SCHEMA,
+    INDEX_TEMPLATE,
     MANIFEST_NAME,
+    ROWS_PER_BATCH,
     SCHEMA,
     SEQUENCE_NAME,
     SHARD_DIR,
@@ -29,7 +38,8 @@ from core.store.format import (
     TMP_SUFFIX,
     row_checksums,
 )
-from core.store.manifest import Manifest, SequenceMeta, ShardInfo, write_manifest
+from core.store.location import Location
+from core.store.manifest import IndexInfo, Manifest, SequenceMeta, ShardInfo, write_manifest
 
 # 64 frames (6 MB at 640x192 PNG, 50 MB at KITTI's 1241x376): a shard is also the ingest's unit
 # of work, and with 256 the last few shards of a run left a worker idle (2 workers: 1.4x one;
@@ -93,14 +103,27 @@ def write_shard(
     )
     first, last = span if span is not None else (frames[0], frames[-1])
     rel = SHARD_TEMPLATE.format(sequence=sequence, first=first, last=last)
-    final = Path(root) / rel
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.with_name(final.name + TMP_SUFFIX)
-    # The IPC stream goes straight to the file through a hashing wrapper: one pass, no copy.
-    with open(tmp, "wb") as f:
-        hashing = _HashingWriter(f)
-        with pa.ipc.new_file(pa.PythonFile(hashing, mode="w"), SCHEMA) as w:
-            w.write_batch(batch)
+    loc = _location(root)
+    if loc.local:
+        final = loc.local_path(rel)
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = final.with_name(final.name + TMP_SUFFIX)
+    else:  # staged on local disk, then uploaded by this process (no shared filesystem)
+        fd, staged = tempfile.mkstemp(prefix="shard-", suffix=".arrow")
+        os.close(fd)
+        tmp = Path(staged)
+    try:
+        # The IPC stream goes straight to the file through a hashing wrapper: one pass, no
+        # copy. One record batch a frame: a remote reader fetches a frame with one range read.
+        with open(tmp, "wb") as f:
+            hashing = _HashingWriter(f)
+            with pa.ipc.new_file(pa.PythonFile(hashing, mode="w"), SCHEMA) as w:
+                w.write_table(pa.Table.from_batches([batch]), max_chunksize=ROWS_PER_BATCH)
+        if not loc.local:
+            loc.put_file(tmp, rel)
+    finally:
+        if not loc.local:
+            tmp.unlink(missing_ok=True)
     info = ShardInfo(
         path=rel,
         sequence=sequence,
@@ -110,19 +133,66 @@ def write_shard(
         num_bytes=hashing.size,
         sha256=hashing.digest.hexdigest(),
         rows_crc32=row_checksums(batch),
+        rows_per_batch=ROWS_PER_BATCH,
     )
     if finish:
         finish_shard(root, info)
     return info
 
 
+def index_table(rows: dict[str, list]) -> pa.Table:
+    """The index rows (frame, timestamp_ns, pose) of a shard's ``rows`` (write_shard's)."""
+    poses = [_pose_row(p, "", f) for p, f in zip(rows["pose"], rows["frame"], strict=True)]
+    return pa.table(
+        [
+            pa.array([int(f) for f in rows["frame"]], pa.int64()),
+            pa.array(rows["timestamp_ns"], pa.int64()),
+            pa.array(poses, INDEX_SCHEMA.field("pose").type),
+        ],
+        schema=INDEX_SCHEMA,
+    )
+
+
+def write_index(root, sequence: str, parts: list[pa.Table]) -> IndexInfo:
+    """Write a sequence's index sidecar from its shards' :func:`index_table` s, in row order.
+    Named for its sha256, so the index of a sequence being replaced stays until the manifest
+    that lists the new one is committed."""
+    table = pa.concat_tables(parts).combine_chunks() if parts else INDEX_SCHEMA.empty_table()
+    sink = pa.BufferOutputStream()
+    with pa.ipc.new_file(sink, INDEX_SCHEMA) as w:
+        w.write_table(table)
+    data = sink.getvalue().to_pybytes()
+    digest = hashlib.sha256(data).hexdigest()
+    rel = INDEX_TEMPLATE.format(sequence=sequence, digest=digest[:16])
+    _location(root).put_bytes(rel, data)
+    return IndexInfo(path=rel, num_rows=table.num_rows, num_bytes=len(data), sha256=digest)
+
+
+def remove_unlisted_indexes(root, manifest: Manifest, sequences) -> None:
+    """Delete index files of ``sequences`` that ``manifest`` does not list (replaced ones)."""
+    loc = _location(root)
+    listed = {x.path for x in manifest.indexes.values()}
+    for name in sequences:
+        for rel in loc.list(f"{INDEX_DIR}/{name}"):
+            if rel not in listed:
+                loc.delete(rel)
+
+
+def _location(root) -> Location:
+    return root if isinstance(root, Location) else Location(root)
+
+
 def finish_shard(root: str | Path, info: ShardInfo) -> None:
     """Make a shard written with ``finish=False`` durable (fsync) and visible (rename).
 
     Split from :func:`write_shard` so the ingest engine can wait for the disk on a thread of
-    its own while workers decode the next chunk.
+    its own while workers decode the next chunk. On object storage there is nothing to do:
+    the worker's upload made the shard whole and visible.
     """
-    final = Path(root) / info.path
+    loc = _location(root)
+    if not loc.local:
+        return
+    final = loc.local_path(info.path)
     tmp = final.with_name(final.name + TMP_SUFFIX)
     fd = os.open(tmp, os.O_RDONLY)
     try:
@@ -171,13 +241,17 @@ def _pose_row(pose, sequence: str, frame: int) -> list[float] | None:
     return arr.tolist()
 
 
-def shard_info_from_file(root: str | Path, rel: str, sequence: str) -> ShardInfo:
-    """Rebuild the manifest entry of a shard already on disk (a resumed ingest reuses it)."""
-    path = Path(root) / rel
-    data = path.read_bytes()
-    table = pa.ipc.open_file(pa.py_buffer(data)).read_all()
+def shard_info_from_file(root, rel: str, sequence: str) -> tuple[ShardInfo, pa.Table]:
+    """Rebuild the manifest entry and index rows of a shard already written (a resumed ingest
+    reuses it). A version-2 shard (one batch a frame) is recognised by its batches."""
+    data = _location(root).read_bytes(rel)
+    if data is None:
+        raise FileNotFoundError(rel)
+    reader = pa.ipc.open_file(pa.py_buffer(data))
+    table = reader.read_all()
     frames = table.column("frame").to_numpy()
-    return ShardInfo(
+    per_batch = ROWS_PER_BATCH if reader.num_record_batches == table.num_rows else None
+    info = ShardInfo(
         path=rel,
         sequence=sequence,
         first_frame=int(frames[0]),
@@ -186,31 +260,48 @@ def shard_info_from_file(root: str | Path, rel: str, sequence: str) -> ShardInfo
         num_bytes=len(data),
         sha256=hashlib.sha256(data).hexdigest(),
         rows_crc32=row_checksums(table.combine_chunks().to_batches()[0]),
+        rows_per_batch=per_batch,
     )
+    index = table.select(["frame", "timestamp_ns", "pose"]).cast(INDEX_SCHEMA)
+    return info, index
 
 
 def commit_sequences(
-    root: str | Path, sequences: dict[str, SequenceMeta], shards: list[ShardInfo]
+    root,
+    sequences: dict[str, SequenceMeta],
+    shards: list[ShardInfo],
+    indexes: dict[str, IndexInfo] | None = None,
 ) -> Manifest:
-    """Add (or replace) whole sequences in the store's manifest, atomically."""
-    root = Path(root)
-    manifest = load_existing(root)
+    """Add (or replace) whole sequences, with their index files, in the manifest, atomically;
+    then delete the index files the replaced sequences no longer use."""
+    loc = _location(root)
+    manifest = load_existing(loc)
     manifest.shards = [s for s in manifest.shards if s.sequence not in sequences] + shards
     manifest.sequences.update(sequences)
-    write_manifest(root, manifest)
+    for name in sequences:
+        manifest.indexes.pop(name, None)
+    manifest.indexes.update(indexes or {})
+    write_manifest(loc, manifest)
+    remove_unlisted_indexes(loc, manifest, sequences)
     return manifest
 
 
-def load_existing(root: Path) -> Manifest:
-    """The manifest of a store being extended, or an empty one for a new store."""
-    path = root / MANIFEST_NAME
-    if path.is_file():
-        return Manifest.from_json(path.read_text(encoding="utf-8"), where=str(path))
-    return Manifest()
+def load_existing(root) -> Manifest:
+    """The manifest of a store being extended (a version-1 store becomes version 2: its
+    sequences keep one batch a shard and no index, which readers still read), or an empty one
+    for a new store."""
+    loc = _location(root)
+    text = loc.read_bytes(MANIFEST_NAME)
+    if text is None:
+        return Manifest()
+    manifest = Manifest.from_json(text.decode("utf-8"), where=loc.path(MANIFEST_NAME))
+    manifest.format_version = FORMAT_VERSION
+    return manifest
 
 
 class StoreWriter:
-    """Append sequences to a store, frame by frame, cutting shards of ``frames_per_shard``.
+    """Append sequences to a store (a local folder or a URI), frame by frame, cutting shards of
+    ``frames_per_shard``; each sequence's index is written when it ends.
 
     Use as a context manager: the manifest is committed on a clean exit only. Adding a sequence
     that the store already holds raises unless ``replace=True``.
@@ -224,21 +315,16 @@ class StoreWriter:
     ):
         if frames_per_shard < 1:
             raise StoreError(f"frames_per_shard must be >= 1, got {frames_per_shard}")
-        if "://" in str(root) or str(root).startswith(("s3:", "gs:", "hdfs:")):
-            # Path() would fold "s3://b/s" into a local folder "s3:/b/s" and report success.
-            raise StoreError(
-                f"{root}: stores are written to local folders only (reading one from a URI "
-                "works); write it locally, then upload the folder (e.g. aws s3 sync) and "
-                "train with --store s3://..."
-            )
-        self.root = Path(root)
-        self.root.mkdir(parents=True, exist_ok=True)
+        self.root = Location(root)
+        self.root.ensure_root()
         self.frames_per_shard = frames_per_shard
         self.replace = replace
         self.manifest = load_existing(self.root)
         self._sequence: str | None = None
         self._rows: dict[str, list] = empty_rows()
         self._new_shards: list[ShardInfo] = []
+        self._index_parts: list[pa.Table] = []
+        self._new_indexes: dict[str, IndexInfo] = {}
         # Shards are encoded, hashed, written and fsynced on one background thread (all of it
         # releases the GIL) while the caller decodes the next frames; at most two shards wait.
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="shard-writer")
@@ -254,7 +340,7 @@ class StoreWriter:
             self.abort()
 
     def abort(self) -> None:
-        """Forget everything since the last commit: unlisted shards are deleted, the manifest
+        """Forget everything since the last commit: unlisted files are deleted, the manifest
         (the last complete state of the store) is left as it was."""
         while self._pending:
             try:
@@ -262,8 +348,10 @@ class StoreWriter:
             except Exception:  # noqa: BLE001 - aborting anyway; the original error propagates
                 pass
         for shard in self._new_shards:
-            (self.root / shard.path).unlink(missing_ok=True)
-        self._new_shards = []
+            self.root.delete(shard.path)
+        for index in self._new_indexes.values():
+            self.root.delete(index.path)
+        self._new_shards, self._new_indexes, self._index_parts = [], {}, []
         self._rows = empty_rows()
         self._sequence = None
 
@@ -281,12 +369,19 @@ class StoreWriter:
             # from here on leaves a complete store without it, never a mix of old and new.
             del self.manifest.sequences[name]
             self.manifest.shards = [s for s in self.manifest.shards if s.sequence != name]
+            self.manifest.indexes.pop(name, None)
             write_manifest(self.root, self.manifest)
-        # Whatever lies in the sequence's folder now is listed by no manifest: leftovers of an
-        # interrupted run, or the replaced sequence's shards.
-        shutil.rmtree(self.root / SHARD_DIR / name, ignore_errors=True)
+        # Whatever lies in the sequence's folders now is listed by no manifest: leftovers of an
+        # interrupted run, or the replaced sequence's files.
+        if self.root.local:
+            shutil.rmtree(self.root.local_path(f"{SHARD_DIR}/{name}"), ignore_errors=True)
+            shutil.rmtree(self.root.local_path(f"{INDEX_DIR}/{name}"), ignore_errors=True)
+        else:
+            self.root.delete_dir(f"{SHARD_DIR}/{name}")
+            self.root.delete_dir(f"{INDEX_DIR}/{name}")
         self.manifest.sequences[name] = meta
         self._sequence = name
+        self._index_parts = []
 
     def add_frame(
         self,
@@ -317,16 +412,23 @@ class StoreWriter:
         self._drain()
         name = self._sequence
         self._sequence = None
-        if name is not None and not any(s.sequence == name for s in self._new_shards):
+        if name is None:
+            return
+        if not any(s.sequence == name for s in self._new_shards):
             raise StoreError(f"sequence {name}: no frames were written")
+        self._new_indexes[name] = write_index(self.root, name, self._index_parts)
+        self._index_parts = []
 
     def commit(self) -> Manifest:
         """Write the manifest listing every shard; the store is complete after this returns."""
         if self._sequence is not None:
             self.end_sequence()
         self.manifest.shards = self.manifest.shards + self._new_shards
-        self._new_shards = []
+        self.manifest.indexes.update(self._new_indexes)
+        written = list(self._new_indexes)
+        self._new_shards, self._new_indexes = [], {}
         write_manifest(self.root, self.manifest)
+        remove_unlisted_indexes(self.root, self.manifest, written)
         return self.manifest
 
     def _flush(self) -> None:
@@ -336,7 +438,16 @@ class StoreWriter:
             self._pending.append(
                 self._pool.submit(write_shard, self.root, self._sequence, self._rows)
             )
+            # checked by write_shard on the pool thread; a bad pose raises there first
+            self._index_parts.append(self._pending_index(self._rows))
             self._rows = empty_rows()
+
+    @staticmethod
+    def _pending_index(rows: dict[str, list]) -> pa.Table:
+        try:
+            return index_table(rows)
+        except StoreError:
+            return INDEX_SCHEMA.empty_table()  # write_shard reports the row (and the frame)
 
     def _drain(self) -> None:
         while self._pending:
