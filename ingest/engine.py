@@ -384,9 +384,7 @@ def _json_or_none(data: bytes):
         return None
 
 
-def _ingest_sequences(
-    source, root: Location, plans, fps: int, pool, bar, report, on_done
-) -> None:
+def _ingest_sequences(source, root: Location, plans, fps: int, pool, bar, report, on_done) -> None:
     """All sequences' missing chunks go through one pool (so short sequences and the tail of
     a long one keep every worker busy); each sequence is committed when its last chunk lands."""
     chunks = {p.name: chunks_of(p, fps) for p in plans}
