@@ -40,9 +40,12 @@ def _add_export(sub) -> None:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("checkpoint", type=Path, help="checkpoint directory (RUN_DIR/epoch_NNNN)")
+    # str, not Path: Path() would fold a URI's "//"
+    p.add_argument("checkpoint", help="checkpoint directory or URI (RUN_DIR/epoch_NNNN)")
     p.add_argument("--format", choices=["torchscript", "onnx"], required=True)
-    p.add_argument("--out", type=Path, required=True, help="package directory to create")
+    p.add_argument(
+        "--out", required=True, help="package directory to create (or a URI: s3://bucket/models/x)"
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     p.set_defaults(run=_run_export)
 
@@ -50,12 +53,15 @@ def _add_export(sub) -> None:
 def _run_export(args) -> int:
     from deploy.export import export_model
     from deploy.package import read_package
+    from deploy.remote import local_out
 
-    path = export_model(args.checkpoint, args.format, args.out, args.overwrite)
-    m = read_package(path).manifest
+    with local_out(args.out, package=True, overwrite=args.overwrite) as out:
+        path = export_model(args.checkpoint, args.format, out, args.overwrite)
+        m = read_package(path).manifest
     w, h = m["input"]["width"], m["input"]["height"]
+    where = args.out if "://" in args.out else path
     print(
-        f"wrote {path}/ ({m['runtime']}, {m['bytes'] / 1e6:.1f} MB, {w}x{h} input, "
+        f"wrote {where}/ ({m['runtime']}, {m['bytes'] / 1e6:.1f} MB, {w}x{h} input, "
         f"{len(m['state'])} state tensor(s), version {m['model_version']})"
     )
     return 0
@@ -78,9 +84,11 @@ def _add_infer(sub) -> None:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("model", type=Path, help="package from `deploy export`, or RUN_DIR/epoch_NNNN")
+    p.add_argument(
+        "model", help="package from `deploy export`, or RUN_DIR/epoch_NNNN (a path or a URI)"
+    )
     p.add_argument("source", help="KITTI sequence folder, *.mcap log, or clip store (path or URI)")
-    p.add_argument("--out", type=Path, required=True, help="folder for the outputs")
+    p.add_argument("--out", required=True, help="folder for the outputs (or a URI: uploaded)")
     p.add_argument("--sequence", help="store or KITTI root: the sequence to run on")
     p.add_argument(
         "--camera",
@@ -117,8 +125,6 @@ def _add_infer(sub) -> None:
 
 
 def _run_infer(args) -> int:
-    from core.pair_table import pair_table
-    from core.text import number, t_rel_words
     from deploy.infer import infer
 
     if args.state == "carry" and args.reset_every:
@@ -127,10 +133,21 @@ def _run_infer(args) -> int:
         )
         return 2
     reset = 0 if args.state == "carry" else args.reset_every
-    r = infer(
+    from deploy.remote import local_out
+
+    with local_out(args.out) as out:
+        r = _infer(infer, args, out, reset)
+    if "://" in args.out:  # name what was uploaded, not the staging folder
+        r.outputs = {k: f"{args.out.rstrip('/')}/{Path(v).name}" for k, v in r.outputs.items()}
+    _print_infer(r)
+    return 0
+
+
+def _infer(infer, args, out: Path, reset):
+    return infer(
         args.model,
         args.source,
-        args.out,
+        out,
         sequence=args.sequence,
         camera=args.camera,
         camera_topic=args.camera_topic,
@@ -142,6 +159,12 @@ def _run_infer(args) -> int:
         fov_deg=args.fov,
         progress=not args.quiet,
     )
+
+
+def _print_infer(r) -> None:
+    from core.pair_table import pair_table
+    from core.text import number, t_rel_words
+
     print(
         f"{r.sequence}: {r.estimated} of {r.frames} frames estimated ({len(r.skipped)} skipped) "
         f"in {r.seconds:.1f} s, {r.fps:.1f} frames/s"
@@ -165,7 +188,6 @@ def _run_infer(args) -> int:
             print(pair_table(r.pairs, first=r.scored_from))
     for kind, path in r.outputs.items():
         print(f"  {kind:8s} {path}")
-    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:

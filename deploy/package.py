@@ -85,8 +85,12 @@ class ModelPackage:
 
 def model_version(checkpoint: str | Path, meta: dict) -> str:
     """``RUN-epochNNNN-<first 8 hex of the checkpoint's sha256>``: names a model the same way
-    whether it runs from its package or straight from the checkpoint."""
-    return f"{Path(checkpoint).resolve().parent.name}-epoch{meta['epoch']:04d}-{meta['sha256'][:8]}"
+    whether it runs from its package or straight from the checkpoint (a URI's run too)."""
+    from trainer import checkpoint as ckpt
+
+    c = str(checkpoint)
+    run = ckpt.name(ckpt.parent(c)) if ckpt.is_uri(c) else Path(c).resolve().parent.name
+    return f"{run}-epoch{meta['epoch']:04d}-{meta['sha256'][:8]}"
 
 
 def software_version() -> str:

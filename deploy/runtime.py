@@ -123,7 +123,16 @@ class OpenedModel:
 
 def open_model(path: str | Path, threads: int | None = None) -> OpenedModel:
     """``path``: a package from ``deploy export`` (TorchScript or ONNX), or a checkpoint directory
-    (``RUN_DIR/epoch_NNNN``, run eagerly in PyTorch)."""
+    (``RUN_DIR/epoch_NNNN``, run eagerly in PyTorch); either may be a URI (s3://...): a package
+    is downloaded first, a checkpoint read where it is."""
+    from trainer import checkpoint as ckpt
+
+    if ckpt.is_uri(path):
+        if ckpt.exists(ckpt.join(str(path), ckpt.META)):
+            return _open_checkpoint(str(path))
+        from deploy.remote import local_package
+
+        path = local_package(str(path))
     d = Path(path)
     if (d / "model.json").is_file():
         pkg = read_package(d)
@@ -137,25 +146,29 @@ def open_model(path: str | Path, threads: int | None = None) -> OpenedModel:
             pkg.manifest,
             pkg.camera,
         )
-    from trainer import checkpoint as ckpt
-
     if (d / ckpt.META).is_file():
-        from deploy.evaluate.checkpoint import load_model
-        from deploy.streaming import StepModule
-
-        model, cfg = load_model(d)
-        step = StepModule(model).eval()
-        meta = ckpt.read_meta(d)
-        return OpenedModel(
-            TorchRunner(step, step.state_shapes, "eager"),
-            (cfg.model.image_width, cfg.model.image_height),
-            cfg.data.clip_length - 1,
-            str(d),
-            model_version(d, meta),
-            {"config": cfg},
-            cfg.model.camera,
-        )
+        return _open_checkpoint(d)
     raise PackageError(
         f"{d}: neither a model package (no model.json) nor a checkpoint directory (no meta.json); "
         "give the --out of `deploy export` or a RUN_DIR/epoch_NNNN"
+    )
+
+
+def _open_checkpoint(d) -> OpenedModel:
+    """A checkpoint directory or URI, run eagerly in PyTorch."""
+    from deploy.evaluate.checkpoint import load_model
+    from deploy.streaming import StepModule
+    from trainer import checkpoint as ckpt
+
+    model, cfg = load_model(d)
+    step = StepModule(model).eval()
+    meta = ckpt.read_meta(d)
+    return OpenedModel(
+        TorchRunner(step, step.state_shapes, "eager"),
+        (cfg.model.image_width, cfg.model.image_height),
+        cfg.data.clip_length - 1,
+        str(d),
+        model_version(d, meta),
+        {"config": cfg},
+        cfg.model.camera,
     )

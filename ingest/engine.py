@@ -262,7 +262,7 @@ class _LocalPool:
 
 
 # Environment the Ray tasks need to reach object storage as the driver does.
-_FORWARDED_ENV = ("AWS_", "POSECONVGRU_CACHE")
+_FORWARDED_ENV = ("AWS_",)
 
 
 class _RayPool:

@@ -53,3 +53,65 @@ def test_kuberay_raycluster_and_storage():
     }
     pvc = yaml.safe_load((ROOT / "deploy/k8s/storage.yaml").read_text())
     assert pvc["metadata"]["name"] in claims and pvc["spec"]["accessModes"] == ["ReadWriteMany"]
+
+
+def _dockerfile():
+    parse = pytest.importorskip("dockerfile_parse", reason="dockerfile-parse is a dev dependency")
+    df = parse.DockerfileParser(path=str(ROOT / "Dockerfile"))
+    return df, df.structure
+
+
+def test_the_dockerfile_builds_the_image_the_manifests_name_with_the_pinned_versions():
+    """No container runtime can pull rayproject/ray here: what can be checked without one is."""
+    import re
+    import tomllib
+
+    import ray
+
+    df, steps = _dockerfile()
+    args = {}
+    for s in steps:
+        if s["instruction"] == "ARG":
+            k, _, v = s["value"].partition("=")
+            args[k] = v
+    froms = [s["value"] for s in steps if s["instruction"] == "FROM"]
+    assert froms == ["rayproject/ray:${RAY_VERSION}-py311-gpu"]  # the official image, CUDA
+    ray_version = args["RAY_VERSION"]
+    # The Ray the tests run is the Ray of the image, of every manifest, and of pyproject's pin.
+    assert ray.__version__ == ray_version
+    for name in ("deploy/k8s/raycluster.yaml", "deploy/k8s/rayjob-train.yaml"):
+        doc = yaml.safe_load((ROOT / name).read_text())
+        spec = doc["spec"].get("rayClusterSpec", doc["spec"])
+        assert spec["rayVersion"] == ray_version, name
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    assert f"ray[default,train]>={ray_version.rsplit('.', 1)[0]}" in project["dependencies"]
+    assert project["requires-python"] == ">=3.11"  # py311 in the tag satisfies it
+    # torch: the same pin as scripts/bootstrap.sh, installed before the project, as there.
+    boot = (ROOT / "scripts/bootstrap.sh").read_text()
+    assert f"TORCH_SPEC=${{TORCH_SPEC:-{args['TORCH_SPEC']}}}" in boot
+    runs = [s["value"] for s in steps if s["instruction"] == "RUN"]
+    torch_at = next(i for i, r in enumerate(runs) if '"${TORCH_SPEC}"' in r)
+    project_at = next(
+        i for i, r in enumerate(runs) if re.search(r"pip install [^\n]*\s\.(\s|$)", r)
+    )
+    assert torch_at < project_at
+    check = re.search(r"-c '(import core[^']*)'", boot).group(1)
+    assert check in runs[project_at]  # the bootstrap's import check fails the build too
+    # The image holds the project where the RayJob runs it, and every manifest names one tag:
+    # the one the Dockerfile's and docs/deploy.md's build command makes.
+    workdir = [s["value"] for s in steps if s["instruction"] == "WORKDIR"]
+    job = yaml.safe_load((ROOT / "deploy/k8s/rayjob-train.yaml").read_text())
+    head = job["spec"]["rayClusterSpec"]["headGroupSpec"]["template"]["spec"]["containers"][0]
+    assert workdir == [head["workingDir"]] == ["/opt/poseconvgru"]
+    tag = re.search(r"docker build -t (\S+) \.", df.content).group(1)
+    assert f"docker build -t {tag} ." in (ROOT / "docs/deploy.md").read_text()
+    images = set()
+    for name in ("deploy/k8s/raycluster.yaml", "deploy/k8s/rayjob-train.yaml",
+                 "deploy/nightly/k8s-cronjob.yaml"):  # fmt: skip
+        images |= set(re.findall(r"image: (ghcr\.io/\S+)", (ROOT / name).read_text()))
+    assert images == {tag}
+    # COPY . . takes the tree but what .dockerignore leaves out: no venv, no outputs.
+    ignored = {line for line in (ROOT / ".dockerignore").read_text().splitlines() if line}
+    assert {".venv", ".git", "demo-out", "long-out", "bench-out"} <= ignored
+    for pkg in ("core", "ingest", "trainer", "deploy", "configs"):
+        assert (ROOT / pkg).is_dir() and pkg not in ignored

@@ -116,6 +116,10 @@ class ScalingConfig:
     """One GPU per worker and NCCL; off: CPU workers and gloo."""
     cpus_per_worker: float = 1.0
     """CPUs Ray reserves per worker (its DataLoader workers run inside that reservation)."""
+    resources_per_worker: dict[str, float] = field(default_factory=dict)
+    """Custom Ray resources each worker also needs: ``{trainer_slot = 1}`` places at most one
+    worker on each node started with ``ray start --resources '{"trainer_slot": 1}'`` (one rank
+    per node, or ranks kept off the head)."""
 
 
 @dataclass
@@ -195,6 +199,11 @@ def _coerce(value: Any, typ: Any, name: str) -> Any:
         if not isinstance(value, dict):
             raise ConfigError(f"config field {name} must be a table, got {value!r}")
         return _build(typ, value, name)
+    if origin is dict:
+        _, inner = typing.get_args(typ)
+        if not isinstance(value, dict):
+            raise ConfigError(f"config field {name} must be a table, got {value!r}")
+        return {str(k): _coerce(v, inner, f"{name}.{k}") for k, v in value.items()}
     if origin is list:
         (inner,) = typing.get_args(typ)
         if not isinstance(value, list):

@@ -24,6 +24,11 @@ from trainer.config import ConfigError, TrainConfig, config_to_dict, save_config
 
 # Measured on Ray 2.61 (FIELD-NOTES): worker prints once, no preemption watcher, a faster
 # health check, no usage stats; several seconds less per fit().
+# Passed on to every Ray worker: how to reach object storage (AWS_ENDPOINT_URL, credentials,
+# region; pyarrow reads them on each node). Not the shard cache's folder: that is each node's
+# own (POSECONVGRU_CACHE in the environment `ray start` ran in, or the default).
+STORAGE_ENV = ("AWS_",)
+
 RAY_ENV = {
     "RAY_TRAIN_ENABLE_PRINT_PATCH": "0",
     "RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0",
@@ -56,6 +61,9 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
     check_against_store(cfg, ClipStore.open(cfg.data.store))  # before Ray: nothing to retry
     write_run_config(cfg)
     env = dict(RAY_ENV)
+    # Object storage as the driver reaches it (endpoint, credentials): the workers and the
+    # eval task may run on nodes started without these variables.
+    env.update({k: v for k, v in os.environ.items() if k.startswith(STORAGE_ENV)})
     if cfg.runtime.threads > cfg.scaling.cpus_per_worker:
         # More torch threads than CPUs per worker: OpenMP's default spin-wait makes the
         # oversubscribed threads burn each other's time (an epoch of the demo took > 5 min
@@ -109,7 +117,11 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
         scaling_config=ScalingConfig(
             num_workers=s.num_workers,
             use_gpu=s.use_gpu,
-            resources_per_worker={"CPU": s.cpus_per_worker, **({"GPU": 1} if s.use_gpu else {})},
+            resources_per_worker={
+                "CPU": s.cpus_per_worker,
+                **({"GPU": 1} if s.use_gpu else {}),
+                **s.resources_per_worker,
+            },
         ),
         run_config=RunConfig(
             name=ckpt.name(run_dir),

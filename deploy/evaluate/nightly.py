@@ -4,18 +4,19 @@ run on the registered eval stores, compare with earlier nights, fail on a regres
 Config (TOML)::
 
     db = "/var/lib/poseconvgru/eval.sqlite"      # the eval database (shared with the service)
-    out = "/var/lib/poseconvgru/nightly"         # NIGHT/ folders: trajectories, summary
+    out = "/var/lib/poseconvgru/nightly"         # NIGHT/ folders: trajectories, summary (or
+                                                 # s3://bucket/nightly: uploaded)
     threshold = 0.05                             # relative worsening that counts as regression
     metrics = ["t_rel", "r_rel"]                 # tracked (lower is better); also ate,
                                                  # t_rel_scale_aligned
 
     [[runs]]
     name = "paper"
-    run_dir = "/shared/runs/paper"
+    run_dir = "/shared/runs/paper"               # or s3://bucket/runs/paper
 
     [[stores]]
     name = "kitti-test"
-    store = "/shared/stores/kitti"
+    store = "/shared/stores/kitti"               # or s3://bucket/stores/kitti
     sequences = ["03", "04", "05", "06", "07", "10"]
 
 Each night's numbers go into the ``nightly`` table of the database (night, run, epoch, sha256,
@@ -33,6 +34,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
+import tempfile
 import time
 import tomllib
 from dataclasses import dataclass, field
@@ -151,7 +154,11 @@ def run_nightly(config: str | Path, night: str | None = None, log=print) -> Nigh
         "SELECT MAX(night) FROM nightly WHERE night < ?", (night,)
     ).fetchone()[0]
     rows, regressions = [], []
-    out_root = Path(cfg.out) / night
+    # Runs and stores may be URIs (s3://...: checkpoints and shards are read through
+    # pyarrow.fs); so may ``out``: the night is written to a local folder, then uploaded.
+    remote_out = ckpt.is_uri(cfg.out)
+    staging = Path(tempfile.mkdtemp(prefix="nightly-")) if remote_out else None
+    out_root = (staging if remote_out else Path(cfg.out)) / night
     for run in cfg.runs:
         found = ckpt.newest_valid(run["run_dir"], log=log)
         if found is None:
@@ -191,7 +198,19 @@ def run_nightly(config: str | Path, night: str | None = None, log=print) -> Nigh
     for run in cfg.runs:
         st = cfg.stores[0]
         write_report(run["run_dir"], cfg.db, st["store"], st.get("sequences"), out_root / run["name"] / "report")  # fmt: skip
+    if remote_out:
+        _upload(out_root, f"{cfg.out.rstrip('/')}/{night}")
+        shutil.rmtree(staging, ignore_errors=True)
+        log(f"nightly: the night's summary, trajectories and reports are in {cfg.out}/{night}")
     return NightResult(night, rows, regressions, previous)
+
+
+def _upload(local: Path, uri: str) -> None:
+    import pyarrow.fs as pafs
+
+    fs, path = pafs.FileSystem.from_uri(uri)
+    fs.create_dir(path, recursive=True)
+    pafs.copy_files(str(local), path, destination_filesystem=fs)
 
 
 def _compare(db: EvalDB, row: dict, previous: str | None, cfg: NightlyConfig) -> list[str]:

@@ -22,7 +22,7 @@ spec:
       spec:
         containers:
           - name: ray-head
-            image: ghcr.io/example/poseconvgru:latest   # the project's image (Ray 2.61, CUDA torch)
+            image: ghcr.io/example/poseconvgru:0.1.0   # the project's image (Ray 2.61, CUDA torch)
             ports:
               - {containerPort: 6379, name: gcs}
               - {containerPort: 8265, name: dashboard}
@@ -47,7 +47,7 @@ spec:
         spec:
           containers:
             - name: ray-worker
-              image: ghcr.io/example/poseconvgru:latest
+              image: ghcr.io/example/poseconvgru:0.1.0
               resources:
                 # 4 GPUs per pod -> 2 pods = 8 Ray Train workers with scaling.use_gpu = true
                 requests: {cpu: "32", memory: 128Gi, nvidia.com/gpu: "4"}

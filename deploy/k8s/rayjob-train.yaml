@@ -28,7 +28,7 @@ spec:
         spec:
           containers:
             - name: ray-head
-              image: ghcr.io/example/poseconvgru:latest
+              image: ghcr.io/example/poseconvgru:0.1.0
               workingDir: /opt/poseconvgru   # the image holds the project (configs/ included)
               resources:
                 requests: {cpu: "8", memory: 32Gi}
@@ -50,7 +50,7 @@ spec:
           spec:
             containers:
               - name: ray-worker
-                image: ghcr.io/example/poseconvgru:latest
+                image: ghcr.io/example/poseconvgru:0.1.0
                 workingDir: /opt/poseconvgru
                 resources:
                   requests: {cpu: "32", memory: 128Gi, nvidia.com/gpu: "4"}

@@ -50,7 +50,7 @@ data:
             spec:
               containers:
                 - name: ray-head
-                  image: ghcr.io/example/poseconvgru:latest   # the project's image
+                  image: ghcr.io/example/poseconvgru:0.1.0   # the project's image
                   resources:
                     requests: {cpu: "4", memory: 16Gi}
                     limits: {cpu: "4", memory: 16Gi, nvidia.com/gpu: "1"}

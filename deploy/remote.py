@@ -1,0 +1,85 @@
+"""``deploy`` on object storage: outputs staged in a local folder and uploaded, model packages
+downloaded before they run. Checkpoints (``s3://.../epoch_NNNN``) and stores are read where
+they are, through ``pyarrow.fs``.
+
+An uploaded package keeps the local guarantee that a package with a ``model.json`` is whole:
+the network file goes up first, the manifest last.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import pyarrow.fs as pafs
+
+from deploy.package import MANIFEST, PackageError
+
+
+def is_uri(where: str | Path) -> bool:
+    return "://" in str(where)
+
+
+def _fs(uri: str) -> tuple[pafs.FileSystem, str]:
+    fs, path = pafs.FileSystem.from_uri(uri)
+    return fs, path.rstrip("/")
+
+
+def remote_exists(uri: str, rel: str = "") -> bool:
+    fs, path = _fs(uri)
+    target = f"{path}/{rel}" if rel else path
+    return fs.get_file_info(target).type != pafs.FileType.NotFound
+
+
+@contextmanager
+def local_out(out: str | Path, package: bool = False, overwrite: bool = True) -> Iterator[Path]:
+    """A local folder to write ``out`` into: ``out`` itself when local; for a URI a temporary
+    folder whose files are uploaded to ``out`` when the block ends without an error (for a
+    ``package``, the manifest last; an existing remote package is refused unless
+    ``overwrite``)."""
+    if not is_uri(out):
+        yield Path(out)
+        return
+    out = str(out).rstrip("/")
+    if package and not overwrite and remote_exists(out, MANIFEST):
+        raise PackageError(f"{out} exists; pass --overwrite to replace it, or choose another --out")
+    staging = Path(tempfile.mkdtemp(prefix="deploy-out-"))
+    try:
+        local = staging / "out"
+        yield local
+        upload_folder(local, out, last=MANIFEST if package else None)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def upload_folder(local: Path, uri: str, last: str | None = None) -> list[str]:
+    """Upload every file under ``local`` to ``uri`` (``last``, a file name, goes up last);
+    returns the URIs written."""
+    fs, root = _fs(uri)
+    files = sorted(p for p in local.rglob("*") if p.is_file())
+    files.sort(key=lambda p: p.name == last)  # stable: ``last`` moves to the end
+    written = []
+    for p in files:
+        rel = p.relative_to(local).as_posix()
+        with open(p, "rb") as src, fs.open_output_stream(f"{root}/{rel}") as dst:
+            shutil.copyfileobj(src, dst, 1 << 22)
+        written.append(f"{uri}/{rel}")
+    return written
+
+
+def local_package(uri: str) -> Path:
+    """Download the model package at ``uri`` to a temporary folder; :class:`PackageError` when
+    ``uri`` holds no ``model.json``."""
+    if not remote_exists(uri, MANIFEST):
+        raise PackageError(
+            f"{uri}: neither a model package (no {MANIFEST}) nor a checkpoint directory (no "
+            "meta.json); give the --out of `deploy export` or a RUN_DIR/epoch_NNNN"
+        )
+    fs, root = _fs(uri)
+    local = Path(tempfile.mkdtemp(prefix="deploy-model-")) / root.rsplit("/", 1)[-1]
+    local.mkdir()
+    pafs.copy_files(root, str(local), source_filesystem=fs)
+    return local

@@ -1,0 +1,170 @@
+"""A two-node Ray cluster on one machine and a real S3 server (moto's) on 127.0.0.1, end to end:
+
+    ingest kitti --ray -> s3://          (chunks as Ray tasks on both nodes, each uploading)
+    ray job submit -- python -m trainer.main --workers 2   (one rank on each node, DDP)
+    evaluate serve s3://.../run --once   (the eval service)
+    evaluate nightly (runs, stores and the night's output on s3://)
+    deploy export -> s3://, deploy infer s3:// model on an s3:// store -> s3://
+
+Each node is its own ``ray start`` with its own temp dir and a custom resource (``slot_a``,
+``slot_b``) so work can be pinned; the nodes are started *without* the S3 endpoint and
+credentials, which reach the tasks and workers only as users pass them (the driver's
+environment, ``ray job submit --runtime-env-json``). Nothing the two nodes run shares a local
+path: the store, the run directory, the night and the model all live in the bucket.
+
+In its own module so that no other Ray instance of the test session is alive meanwhile."""
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from factories import make_kitti
+
+pytestmark = pytest.mark.slow
+ROOT = Path(__file__).resolve().parents[1]
+RAY = Path(sys.executable).with_name("ray")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ports() -> list[str]:
+    # Two raylets on one host: every port Ray would take by default is chosen free.
+    return [f"--dashboard-agent-listen-port={free_port()}",
+            f"--dashboard-agent-grpc-port={free_port()}", f"--metrics-export-port={free_port()}",
+            f"--runtime-env-agent-port={free_port()}", f"--node-manager-port={free_port()}",
+            f"--object-manager-port={free_port()}"]  # fmt: skip
+
+
+def _run(cmd, env, timeout=300, check=True):
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+    if check:
+        assert done.returncode == 0, f"{cmd[:4]}...\n{done.stdout[-3000:]}\n{done.stderr[-3000:]}"
+    return done
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    """Head (slot_a) and a second node (slot_b), 1 CPU and one ``trainer_slot`` each, their
+    own temp dirs, and no AWS_* variables."""
+    if not RAY.exists():
+        pytest.skip(f"{RAY} missing: the ray CLI is not installed beside this Python")
+    base = {k: v for k, v in os.environ.items() if not k.startswith("AWS_")}
+    base["RAY_USAGE_STATS_ENABLED"] = "0"
+    tag = f"{os.getpid() % 100000}"
+    temps = [Path(f"/tmp/rh{tag}"), Path(f"/tmp/rw{tag}")]  # short: they hold Unix sockets
+    gcs, dash = free_port(), free_port()
+    head = [str(RAY), "start", "--head", f"--port={gcs}", "--num-cpus=1",
+            '--resources={"slot_a": 1, "trainer_slot": 1}', f"--dashboard-port={dash}", f"--temp-dir={temps[0]}",
+            "--disable-usage-stats", *_ports()]  # fmt: skip
+    worker = [str(RAY), "start", f"--address=127.0.0.1:{gcs}", "--num-cpus=1",
+              '--resources={"slot_b": 1, "trainer_slot": 1}', f"--temp-dir={temps[1]}", *_ports()]  # fmt: skip
+    caches = [tmp_path_factory.mktemp("cache-a"), tmp_path_factory.mktemp("cache-b")]
+    try:
+        # each node's processes get its own shard cache (POSECONVGRU_CACHE of `ray start`)
+        _run(head, {**base, "POSECONVGRU_CACHE": str(caches[0])}, timeout=120)
+        _run(worker, {**base, "POSECONVGRU_CACHE": str(caches[1])}, timeout=120)
+        env = {**base, "RAY_ADDRESS": f"127.0.0.1:{gcs}"}
+        deadline = time.monotonic() + 60
+        while True:
+            probe = _run([sys.executable, "-c", "import ray; ray.init(); "
+                          "print(sum(n['Alive'] for n in ray.nodes()))"], env, check=False)  # fmt: skip
+            if probe.stdout.strip().endswith("2") or time.monotonic() > deadline:
+                break
+            time.sleep(1)
+        assert probe.stdout.strip().endswith("2"), probe.stdout + probe.stderr
+        yield {"gcs": f"127.0.0.1:{gcs}", "dashboard": f"http://127.0.0.1:{dash}", "env": base,
+               "caches": caches}  # fmt: skip
+    finally:
+        stop = [str(RAY), "stop", "--force"]
+        subprocess.run(stop, env=base, capture_output=True, timeout=120)
+        for t in temps:
+            shutil.rmtree(t, ignore_errors=True)
+
+
+def _nodes_of(dashboard: str, kind: str, name: str) -> set[str]:
+    """Node ids of the tasks (or actors) called ``name``, from Ray's state API."""
+    from ray.util.state import list_actors, list_tasks
+
+    if kind == "task":
+        rows = list_tasks(address=dashboard, filters=[("name", "=", name)], limit=10000)
+    else:
+        rows = list_actors(address=dashboard, filters=[("class_name", "=", name)], limit=1000)
+    return {r.node_id for r in rows if r.node_id}
+
+
+def test_ingest_train_evaluate_export_infer_on_two_nodes_and_s3(cluster, s3, tmp_path):
+    env = {**cluster["env"], **s3.env}  # the user's shell: it has the endpoint and the keys
+    src = make_kitti(tmp_path / "kitti", {"00": 40, "01": 40, "02": 24}, width=72, height=72)
+    store, run = s3.uri("stores/kitti"), s3.uri("runs/gru")
+
+    # 1. ingest --ray: chunks as tasks on both nodes, each uploading its own shards
+    _run([sys.executable, "-m", "ingest.cli", "kitti", str(src), "--out", store,
+          "--frames-per-shard", "4", "--ray", cluster["gcs"], "-q"], env)  # fmt: skip
+    assert len(_nodes_of(cluster["dashboard"], "task", "_run_chunk")) == 2
+    _run([sys.executable, "-m", "ingest.cli", "verify", store], env)
+
+    # 2. ray job submit: 2 DDP workers pinned one per node (slot_a / slot_b)
+    config = tmp_path / "job.toml"
+    config.write_text(
+        f'epochs = 2\nrun_dir = "{run}"\n'
+        f'[data]\nstore = "{store}"\ntrain_sequences = ["00", "01"]\nval_sequences = ["02"]\n'
+        "clip_length = 3\nclip_stride = 2\nmax_skip = 1\nhflip_prob = 0.0\nnum_workers = 0\n"
+        "[model]\nwidth = 0.0625\nimage_width = 72\nimage_height = 72\ndropout = 0.0\n"
+        "[optim]\nbatch_size = 4\n"
+        # one trainer_slot a worker, and each node has one: a rank on each node
+        "[scaling]\nnum_workers = 2\ncpus_per_worker = 0.5\n"
+        "[scaling.resources_per_worker]\ntrainer_slot = 1\n"
+    )
+    secrets = {k: v for k, v in env.items() if k.startswith("AWS_")}
+    job = [str(RAY), "job", "submit", f"--address={cluster['dashboard']}", "--working-dir",
+           str(ROOT), "--runtime-env-json", json.dumps({"env_vars": secrets}), "--",
+           sys.executable, "-m", "trainer.main", "--config", str(config), "-q"]  # fmt: skip
+    done = _run(job, {k: v for k, v in env.items() if not k.startswith("AWS_")}, timeout=600)
+    assert "trainer: done" in done.stdout
+    assert len(_nodes_of(cluster["dashboard"], "actor", "RayTrainWorker")) == 2
+    # each rank read its frames through its own node's cache
+    assert all(any(c.rglob("*-*")) for c in cluster["caches"])
+
+    from trainer import checkpoint as ckpt
+
+    for k, v in s3.env.items():
+        os.environ.setdefault(k, v)  # this process reads the bucket too (s3 fixture's env)
+    assert [ckpt.name(d) for d in ckpt.listed(run)][:1] == ["epoch_0001"]
+
+    # 3. the eval service, once over the run on S3
+    db = tmp_path / "eval.sqlite"
+    _run([sys.executable, "-m", "deploy.evaluate.cli", "serve", run, "--db", str(db),
+          "--store", store, "--sequences", "02", "--once"], env)  # fmt: skip
+
+    # 4. the nightly: runs, stores and the night on S3
+    nightly = tmp_path / "nightly.toml"
+    nightly.write_text(
+        f'db = "{db}"\nout = "{s3.uri("nightly")}"\n'
+        f'[[runs]]\nname = "gru"\nrun_dir = "{run}"\n'
+        f'[[stores]]\nname = "kitti"\nstore = "{store}"\nsequences = ["02"]\n'
+    )
+    _run([sys.executable, "-m", "deploy.evaluate.cli", "nightly", "--config", str(nightly)], env)
+    keys = [o["Key"] for o in s3.client.list_objects_v2(Bucket=s3.bucket, Prefix="nightly/")
+            .get("Contents", [])]  # fmt: skip
+    assert any(k.endswith("/summary.json") for k in keys)
+    assert any(k.endswith("report/report.html") for k in keys)
+
+    # 5. export to S3, infer from S3 on the S3 store to S3
+    model = s3.uri("models/gru")
+    _run([sys.executable, "-m", "deploy.cli", "export", f"{run}/epoch_0001", "--format", "onnx",
+          "--out", model], env)  # fmt: skip
+    out = _run([sys.executable, "-m", "deploy.cli", "infer", model, store, "--sequence", "02",
+                "--out", s3.uri("vo"), "-q"], env)  # fmt: skip
+    assert f"{s3.uri('vo')}/02.txt" in out.stdout
+    poses = s3.client.get_object(Bucket=s3.bucket, Key="vo/02.txt")["Body"].read().decode()
+    assert len(poses.splitlines()) == 24
