@@ -1,6 +1,7 @@
-"""Checkpoints and run directories at ``pyarrow.fs`` URIs: ``file://`` stands in for ``s3://``
-(same code path: staged locally, uploaded state.pt first and meta.json last), and pyarrow's
-in-memory filesystem for a store that is not local (state.pt downloaded to verify and load)."""
+"""Checkpoints and run directories at ``pyarrow.fs`` URIs: ``file://`` (same code path as
+``s3://``: staged locally, uploaded state.pt first and meta.json last), and a real S3 server
+(moto's, on 127.0.0.1) for a checkpoint that is not local (state.pt downloaded to verify and
+load). tests/test_cluster_s3.py runs the whole pipeline on ``s3://``."""
 
 import json
 import shutil
@@ -69,26 +70,27 @@ def test_save_load_list_through_a_file_uri_and_a_truncated_one_is_refused(tmp_pa
     assert ckpt.listed((tmp_path / "none").as_uri()) == []
 
 
-def test_a_checkpoint_off_the_local_disk_is_downloaded_verified_and_loaded():
-    """pyarrow's in-memory filesystem stands in for object storage (Ray's (fs, path) pair)."""
-    fs = pafs._MockFileSystem()
-    run = (fs, "bucket/run")
+def test_a_checkpoint_off_the_local_disk_is_downloaded_verified_and_loaded(s3):
+    """On a real S3 server (moto's on 127.0.0.1), as Ray hands it back: a (filesystem, path)
+    pair."""
+    fs, path = pafs.FileSystem.from_uri(s3.uri("run"))
+    run = (fs, path)
     ckpt.save(ckpt.join(run, "epoch_0003"), _state(3))
     (found,) = ckpt.listed(run)
-    assert found == (fs, "bucket/run/epoch_0003") and ckpt.load(found)["step"] == 30
+    assert found == (fs, f"{path}/epoch_0003") and ckpt.load(found)["step"] == 30
     # A worker restarted by Ray gets the checkpoint back as (filesystem, path).
     ctx = object.__new__(RayContext)
-    c = SimpleNamespace(filesystem=fs, path="bucket/run/epoch_0003")
+    c = SimpleNamespace(filesystem=fs, path=f"{path}/epoch_0003")
     ctx.train = SimpleNamespace(get_checkpoint=lambda: c)
     where, state = _resume_state(ctx, "unused://", log=print)
-    assert ckpt.describe(where) == "mock://bucket/run/epoch_0003" and state["epoch"] == 3
+    assert ckpt.describe(where) == f"s3://{path}/epoch_0003" and state["epoch"] == 3
     # Same size, other bytes: the sha256 of the download refuses it.
-    with fs.open_input_stream("bucket/run/epoch_0003/state.pt") as f:
+    with fs.open_input_stream(f"{path}/epoch_0003/state.pt") as f:
         data = bytearray(f.read())
     data[-30] ^= 0xFF
-    with fs.open_output_stream("bucket/run/epoch_0003/state.pt") as f:
+    with fs.open_output_stream(f"{path}/epoch_0003/state.pt") as f:
         f.write(bytes(data))
-    with pytest.raises(ckpt.CheckpointError, match="mock://bucket/run/epoch_0003/state.pt: sha256"):
+    with pytest.raises(ckpt.CheckpointError, match=f"s3://{path}/epoch_0003/state.pt: sha256"):
         ckpt.load(found)
 
 

@@ -68,3 +68,35 @@ def test_kill_9_then_rerun_to_s3_gives_the_same_store(s3, tmp_path):
     assert "reused from an interrupted run" in rerun.stdout
     assert _digests(s3.uri("s")) == _digests(tmp_path / "whole")
     assert not [k for k in _keys(s3, "s/") if "/.ingest/" in k]
+
+
+def test_deploy_export_and_infer_from_and_to_s3(s3, tmp_path, capsys):
+    """A checkpoint on S3 exported to S3; the package run from S3 on a store on S3, its
+    trajectory uploaded: what the end-to-end cluster test does, without Ray."""
+    from factories import make_store
+    from test_deploy import H, W, tiny_checkpoint
+
+    from deploy.cli import main as deploy
+    from trainer import checkpoint as ckpt
+
+    local = tiny_checkpoint(tmp_path)
+    remote = s3.uri("runs/run/epoch_0003")
+    ckpt.upload(local, remote)
+    make_store(s3.uri("store"), {"a": 12}, width=W, height=H)
+    assert deploy(["export", remote, "--format", "onnx", "--out", s3.uri("models/m")]) == 0
+    assert f"wrote {s3.uri('models/m')}/" in capsys.readouterr().out
+    keys = _keys(s3, "models/m/")
+    assert keys[-1:] != [] and {k.rsplit("/", 1)[1] for k in keys} == {"model.onnx", "model.json"}
+    # a second export to the same place is refused unless --overwrite, as locally
+    assert deploy(["export", remote, "--format", "onnx", "--out", s3.uri("models/m")]) == 1
+    assert "exists; pass --overwrite" in capsys.readouterr().err
+    args = ["infer", s3.uri("models/m"), s3.uri("store"), "--sequence", "a", "--out", s3.uri("vo")]
+    assert deploy([*args, "-q"]) == 0
+    out = capsys.readouterr().out
+    assert f"{s3.uri('vo')}/a.txt" in out
+    text = s3.client.get_object(Bucket=s3.bucket, Key="vo/a.txt")["Body"].read().decode()
+    assert len(text.splitlines()) == 12
+    # the checkpoint itself runs from S3 too (eagerly), named as its package is
+    assert deploy(["infer", remote, s3.uri("store"), "--sequence", "a", "--out",
+                   str(tmp_path / "vo"), "-q"]) == 0  # fmt: skip
+    assert (tmp_path / "vo" / "a.txt").is_file()
