@@ -85,10 +85,41 @@ def cluster(tmp_path_factory):
         yield {"gcs": f"127.0.0.1:{gcs}", "dashboard": f"http://127.0.0.1:{dash}", "env": base,
                "caches": caches}  # fmt: skip
     finally:
-        stop = [str(RAY), "stop", "--force"]
-        subprocess.run(stop, env=base, capture_output=True, timeout=120)
-        for t in temps:
-            shutil.rmtree(t, ignore_errors=True)
+        _stop(temps)
+
+
+def _stop(temps: list[Path]) -> None:
+    """Stop this cluster's processes only (every one names its node's temp dir in its command
+    line, or has a parent that does): `ray stop` would stop every Ray on the machine."""
+    import psutil
+
+    ours = []
+    for p in psutil.process_iter(["cmdline"]):
+        try:
+            line = " ".join(p.info["cmdline"] or [])
+        except (psutil.Error, TypeError):
+            continue
+        if any(str(t) in line for t in temps):
+            ours.append(p)
+    procs = {p.pid: p for p in ours}
+    for p in ours:
+        try:
+            procs.update({c.pid: c for c in p.children(recursive=True)})
+        except psutil.Error:
+            pass
+    for p in procs.values():
+        try:
+            p.terminate()
+        except psutil.Error:
+            pass
+    _, alive = psutil.wait_procs(list(procs.values()), timeout=15)
+    for p in alive:
+        try:
+            p.kill()
+        except psutil.Error:
+            pass
+    for t in temps:
+        shutil.rmtree(t, ignore_errors=True)
 
 
 def _nodes_of(dashboard: str, kind: str, name: str) -> set[str]:

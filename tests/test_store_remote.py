@@ -150,3 +150,18 @@ def test_a_version_1_store_still_reads_locally_and_from_s3(s3, tmp_path):
         assert store.manifest.format_version == 1 and not store.manifest.indexes
         assert np.array_equal(store.poses("a"), expected.poses("a"))
         assert np.array_equal(store.image("a", 13), expected.image("a", 13))
+
+
+def test_a_default_cache_sent_to_another_node_is_that_nodes_own(s3, tmp_path, monkeypatch):
+    """The driver's store reaches the workers pickled: a worker on another node must use its
+    node's cache folder ($POSECONVGRU_CACHE there), not the driver's."""
+    import pickle
+
+    make_store(s3.uri("store"), {"a": 8})
+    store = ClipStore.open(s3.uri("store"))
+    assert store.cache.root == tmp_path / "shard-cache"  # the s3 fixture's, for this process
+    monkeypatch.setenv("POSECONVGRU_CACHE", str(tmp_path / "other-node"))
+    assert pickle.loads(pickle.dumps(store)).cache.root == tmp_path / "other-node"
+    given = ClipStore.open(s3.uri("store"), cache=ShardCache(tmp_path / "mine", 1000))
+    again = pickle.loads(pickle.dumps(given)).cache
+    assert (again.root, again.max_bytes) == (tmp_path / "mine", 1000)  # an explicit one stays

@@ -37,6 +37,18 @@ RAY_ENV = {
 }
 
 
+def _job_env_vars() -> dict:
+    """The env_vars of the Ray job this driver runs in (``ray job submit --runtime-env-json``),
+    or {} outside a job."""
+    raw = os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR")
+    if not raw:
+        return {}
+    try:
+        return json.loads(raw).get("runtime_env", {}).get("env_vars", {}) or {}
+    except (ValueError, AttributeError):
+        return {}
+
+
 def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
     """Train with Ray Train; returns the ``ray.train.Result``. ``train_fn`` replaces the
     per-worker function (tests wrap :func:`trainer.loop.run` to look inside the ranks)."""
@@ -62,8 +74,13 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
     write_run_config(cfg)
     env = dict(RAY_ENV)
     # Object storage as the driver reaches it (endpoint, credentials): the workers and the
-    # eval task may run on nodes started without these variables.
-    env.update({k: v for k, v in os.environ.items() if k.startswith(STORAGE_ENV)})
+    # eval task may run on nodes started without these variables. Not those the Ray job was
+    # submitted with (ray job submit --runtime-env-json): its workers inherit them, and Ray
+    # refuses to merge a variable given twice.
+    given = _job_env_vars()
+    env.update(
+        {k: v for k, v in os.environ.items() if k.startswith(STORAGE_ENV) and k not in given}
+    )
     if cfg.runtime.threads > cfg.scaling.cpus_per_worker:
         # More torch threads than CPUs per worker: OpenMP's default spin-wait makes the
         # oversubscribed threads burn each other's time (an epoch of the demo took > 5 min
@@ -112,7 +129,12 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
         # Ray's worker processes may predate them.
         train_loop_config={
             "config": config_to_dict(cfg),
-            "env": {k: v for k, v in os.environ.items() if k.startswith("POSECONVGRU_")},
+            # Not the shard cache's folder and bound: each node's are its own.
+            "env": {
+                k: v
+                for k, v in os.environ.items()
+                if k.startswith("POSECONVGRU_") and not k.startswith("POSECONVGRU_CACHE")
+            },
         },
         scaling_config=ScalingConfig(
             num_workers=s.num_workers,

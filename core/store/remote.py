@@ -65,13 +65,16 @@ class ShardCache:
     process tracks what it adds and trims the folder when its count passes the bound)."""
 
     def __init__(self, root: str | Path | None = None, max_bytes: int | None = None):
+        self._given = (root, max_bytes)
         self.root = Path(root) if root is not None else default_cache_dir()
         self.max_bytes = default_cache_bytes() if max_bytes is None else int(max_bytes)
         self._size: int | None = None  # bytes in the folder, as this process last counted
         self._lock = threading.Lock()
 
     def __getstate__(self) -> dict:
-        return {"root": self.root, "max_bytes": self.max_bytes}
+        # What was given, not what it resolved to: a default cache sent to a worker on another
+        # node is that node's default ($POSECONVGRU_CACHE there), not this one's folder.
+        return {"root": self._given[0], "max_bytes": self._given[1]}
 
     def __setstate__(self, state: dict) -> None:
         self.__init__(state["root"], state["max_bytes"])
