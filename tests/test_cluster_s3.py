@@ -143,6 +143,12 @@ def test_ingest_train_evaluate_export_infer_on_two_nodes_and_s3(cluster, s3, tmp
           "--frames-per-shard", "4", "--ray", cluster["gcs"], "-q"], env)  # fmt: skip
     assert len(_nodes_of(cluster["dashboard"], "task", "_run_chunk")) == 2
     _run([sys.executable, "-m", "ingest.cli", "verify", store], env)
+    # a plain local --out on a two-node cluster: refused before anything is written (each
+    # task would write onto its own node's disk)
+    local = _run([sys.executable, "-m", "ingest.cli", "kitti", str(src), "--out",
+                  str(tmp_path / "local"), "--ray", cluster["gcs"], "-q"], env, check=False)  # fmt: skip
+    assert local.returncode == 1 and "the Ray cluster has 2 nodes" in local.stderr
+    assert not (tmp_path / "local" / "manifest.json").exists()
 
     # 2. ray job submit: 2 DDP workers pinned one per node (slot_a / slot_b)
     config = tmp_path / "job.toml"

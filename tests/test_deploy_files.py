@@ -55,6 +55,20 @@ def test_kuberay_raycluster_and_storage():
     assert pvc["metadata"]["name"] in claims and pvc["spec"]["accessModes"] == ["ReadWriteMany"]
 
 
+def test_every_ray_pod_gets_the_s3_variables_as_the_two_node_test_needs_them():
+    """tests/test_cluster_s3.py proves the nodes need nothing but the AWS_* variables (and the
+    store and run on s3://): every head and worker container of the KubeRay manifests gets them
+    from the poseconvgru-s3 Secret."""
+    for name in ("deploy/k8s/raycluster.yaml", "deploy/k8s/rayjob-train.yaml"):
+        doc = yaml.safe_load((ROOT / name).read_text())
+        spec = doc["spec"].get("rayClusterSpec", doc["spec"])
+        groups = [spec["headGroupSpec"], *spec["workerGroupSpecs"]]
+        for g in groups:
+            for c in g["template"]["spec"]["containers"]:
+                refs = [e["secretRef"]["name"] for e in c.get("envFrom", []) if "secretRef" in e]
+                assert refs == ["poseconvgru-s3"], (name, c["name"])
+
+
 def _dockerfile():
     parse = pytest.importorskip("dockerfile_parse", reason="dockerfile-parse is a dev dependency")
     df = parse.DockerfileParser(path=str(ROOT / "Dockerfile"))

@@ -2,6 +2,7 @@
 # ReadWriteMany volume (eval database, reports; or the store itself on NFS/EFS/Filestore).
 #   kubectl create secret generic poseconvgru-s3 --from-literal=AWS_ACCESS_KEY_ID=... \
 #       --from-literal=AWS_SECRET_ACCESS_KEY=... --from-literal=AWS_DEFAULT_REGION=eu-central-1
+#       [--from-literal=AWS_ENDPOINT_URL=http://minio.minio:9000]   # MinIO or another S3 server
 # (or leave the Secret empty and give the pods' service account an IAM role: pyarrow's S3
 # filesystem picks up either, as the AWS SDK does).
 apiVersion: v1
