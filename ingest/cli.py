@@ -23,6 +23,7 @@ examples:
   ingest kitti /data/kitti/odometry --out shards/ --sequences 00 01 02 08 09 --resize 640x192
   ingest kitti /data/kitti/odometry --out shards/ --encoding jpeg --workers 8
   ingest kitti /data/kitti/odometry --out shards/ --ray auto      # chunks as Ray tasks
+  ingest kitti /data/kitti/odometry --out s3://bucket/shards --ray HEAD:6379   # each task uploads
   ingest mcap drive.mcap --list-topics
   ingest mcap drive.mcap --out shards/ --camera-topic /camera/image --pose-topic /odom
   ingest mcap a.mcap b.mcap --out shards/ --poses gt.tum --salvage
