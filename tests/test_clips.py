@@ -144,3 +144,24 @@ def test_dataloader_workers_give_the_same_clips(store):
     (batch,) = list(loader)
     torch.testing.assert_close(batch["frames"], direct["frames"])
     torch.testing.assert_close(batch["poses"], direct["poses"])
+
+
+def test_persistent_workers_draw_each_epochs_augmentations(store):
+    """The training loader's workers persist across epochs and never see set_epoch: the
+    sampler says the epoch with each index, so epoch 1 through persistent workers is epoch 1
+    as the dataset draws it in this process (and differs from epoch 0)."""
+    spec = ClipSpec(clip_length=4, max_skip=3, hflip_prob=0.5, tflip_prob=0.5)
+    ds = ClipDataset(store, spec=spec, seed=3)
+    sampler = ClipSampler(len(ds), seed=3, with_epoch=True)
+    loader = DataLoader(ds, batch_size=len(ds), sampler=sampler, num_workers=1,
+                        collate_fn=collate_clips, persistent_workers=True)  # fmt: skip
+    got = []
+    for epoch in (0, 1):
+        sampler.set_epoch(epoch)
+        (batch,) = list(loader)
+        ds.set_epoch(epoch)
+        direct = collate_clips([ds[i] for _, i in sampler])
+        torch.testing.assert_close(batch["poses"], direct["poses"])
+        torch.testing.assert_close(batch["skip"], direct["skip"])
+        got.append(batch)
+    assert not torch.equal(got[0]["skip"], got[1]["skip"])  # other draws in another epoch
