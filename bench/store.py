@@ -134,6 +134,8 @@ def s3_epochs(store_dir, local: ClipStore) -> list[tuple[str, float]]:
     import pyarrow.fs as pafs
     from moto.server import ThreadedMotoServer
 
+    from core.store.location import filesystem_from_uri
+
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
@@ -150,7 +152,7 @@ def s3_epochs(store_dir, local: ClipStore) -> list[tuple[str, float]]:
     rows = []
     try:
         boto3.client("s3", endpoint_url=f"http://127.0.0.1:{port}").create_bucket(Bucket="bench")
-        s3, _ = pafs.FileSystem.from_uri("s3://bench/store")
+        s3, _ = filesystem_from_uri("s3://bench/store")
         pafs.copy_files(str(store_dir), "bench/store", destination_filesystem=s3)
         encoded = sum(s.num_bytes for s in local.manifest.shards)
         cache_root = Path(tempfile.mkdtemp(prefix="bench-cache-"))

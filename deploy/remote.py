@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pyarrow.fs as pafs
 
+from core.store.location import filesystem_from_uri
 from deploy.package import MANIFEST, PackageError
 
 
@@ -24,7 +25,7 @@ def is_uri(where: str | Path) -> bool:
 
 
 def _fs(uri: str) -> tuple[pafs.FileSystem, str]:
-    fs, path = pafs.FileSystem.from_uri(uri)
+    fs, path = filesystem_from_uri(uri)
     return fs, path.rstrip("/")
 
 

@@ -50,7 +50,10 @@ def s3(s3_endpoint, monkeypatch, tmp_path):
     }
     for k, v in env.items():
         monkeypatch.setenv(k, v)
-    bucket = f"test-{next(_buckets)}-{tmp_path.name[-20:].lower().replace('_', '-')}".rstrip("-")
+    import re
+
+    name = re.sub(r"[^a-z0-9]+", "-", tmp_path.name[-20:].lower()).strip("-")
+    bucket = f"test-{next(_buckets)}-{name}"
     boto3.client("s3", endpoint_url=s3_endpoint).create_bucket(Bucket=bucket)
     return SimpleNamespace(
         endpoint=s3_endpoint,

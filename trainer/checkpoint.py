@@ -32,6 +32,7 @@ import pyarrow.fs as pafs
 import torch
 
 from core.errors import PoseConvGRUError
+from core.store.location import filesystem_from_uri
 
 FORMAT = 1
 STATE = "state.pt"
@@ -71,7 +72,7 @@ def resolve(location: Location) -> tuple[pafs.FileSystem, str]:
         fs, path = location
         return fs, path.rstrip("/")
     if is_uri(location):
-        fs, path = pafs.FileSystem.from_uri(location)
+        fs, path = filesystem_from_uri(location)
         return fs, path.rstrip("/")
     return pafs.LocalFileSystem(), str(Path(location).resolve())
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 
 import pyarrow.fs as pafs
 
@@ -26,12 +27,29 @@ def is_uri(where: str | Path) -> bool:
     return "://" in str(where)
 
 
+def filesystem_from_uri(uri: str) -> tuple[pafs.FileSystem, str]:
+    """``pyarrow.fs.FileSystem.from_uri``, except that an ``s3://`` URI with an endpoint in the
+    environment (``AWS_ENDPOINT_URL_S3`` or ``AWS_ENDPOINT_URL``: MinIO, a local server) and none
+    in its query goes to that endpoint with the environment's region (``AWS_REGION``,
+    ``AWS_DEFAULT_REGION``, else us-east-1). from_uri would first ask AWS itself for the bucket's
+    region (a HeadBucket to amazonaws.com), which fails where AWS is not reachable."""
+    split = urlsplit(uri)
+    endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
+    query = dict(parse_qsl(split.query))
+    if split.scheme == "s3" and endpoint and not {"endpoint_override", "region"} & set(query):
+        ep = urlsplit(endpoint if "://" in endpoint else f"https://{endpoint}")
+        region = os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION") or "us-east-1"
+        query.update(endpoint_override=ep.netloc, scheme=ep.scheme or "https", region=region)
+        uri = urlunsplit(split._replace(query=urlencode(query)))
+    return pafs.FileSystem.from_uri(uri)
+
+
 def resolve(where: str | Path) -> tuple[pafs.FileSystem, str]:
     """(filesystem, root path in it) of a local path or URI; local paths made absolute."""
     where = str(where)
     if is_uri(where):
         try:
-            fs, path = pafs.FileSystem.from_uri(where)
+            fs, path = filesystem_from_uri(where)
         except (ValueError, OSError) as e:  # pyarrow's ArrowInvalid is a ValueError
             raise StoreError(f"{where}: not a usable storage URI ({e})") from None
         return fs, path.rstrip("/")

@@ -208,7 +208,9 @@ def run_nightly(config: str | Path, night: str | None = None, log=print) -> Nigh
 def _upload(local: Path, uri: str) -> None:
     import pyarrow.fs as pafs
 
-    fs, path = pafs.FileSystem.from_uri(uri)
+    from core.store.location import filesystem_from_uri
+
+    fs, path = filesystem_from_uri(uri)
     fs.create_dir(path, recursive=True)
     pafs.copy_files(str(local), path, destination_filesystem=fs)
 
