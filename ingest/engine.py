@@ -161,8 +161,20 @@ def _write(root: str, chunk: Chunk, rows: dict) -> Written | None:
     return info, index_table(rows)
 
 
-def _run_chunk(source: Source, root: str, chunk: Chunk) -> tuple[Written | None, list[str]]:
-    """One chunk on a worker process or Ray task: read, then write."""
+def _storage_env() -> dict[str, str]:
+    """The variables that say how to reach object storage, as this process has them now."""
+    return {k: v for k, v in os.environ.items() if k.startswith(_FORWARDED_ENV)}
+
+
+def _run_chunk(
+    source: Source, root: str, chunk: Chunk, env: dict[str, str] | None = None
+) -> tuple[Written | None, list[str]]:
+    """One chunk on a worker process or Ray task: read, then write. ``env``: the driver's
+    object-storage variables at submission. A forkserver's workers carry the environment the
+    server started with, which in a long-lived process (a notebook, a test session) may predate
+    the endpoint and credentials."""
+    if env:
+        os.environ.update(env)
     rows, notes = _read(source, chunk)
     return _write(root, chunk, rows), notes
 
@@ -250,7 +262,7 @@ class _LocalPool:
         yield from _bounded(
             chunks,
             lambda c: self.pool.submit(
-                _run_chunk, source.job(c.sequence, c.first, c.last), root, c
+                _run_chunk, source.job(c.sequence, c.first, c.last), root, c, _storage_env()
             ),
             next_done,
             2 * self.workers,
@@ -275,7 +287,7 @@ class _RayPool:
         if not ray.is_initialized():
             # The tasks upload to object storage from their own nodes: they get the driver's
             # endpoint and credentials (a cluster's own, e.g. an IAM role, work as well).
-            env = {k: v for k, v in os.environ.items() if k.startswith(_FORWARDED_ENV)}
+            env = _storage_env()
             ray.init(
                 address=address,
                 log_to_driver=False,
@@ -302,8 +314,10 @@ class _RayPool:
             (ref,), _ = ray.wait(list(running), num_returns=1)
             return ref, ray.get(ref)
 
+        env = _storage_env()
+
         def submit(c: Chunk):
-            return self.task.remote(source.job(c.sequence, c.first, c.last), root, c)
+            return self.task.remote(source.job(c.sequence, c.first, c.last), root, c, env)
 
         yield from _bounded(chunks, submit, next_done, self.limit)
 
