@@ -81,8 +81,10 @@ class _OpenShard:
         path: str,
         reader: pa.ipc.RecordBatchFileReader | None = None,
         batches: list[pa.RecordBatch] | None = None,
+        verified: bool = False,
     ):
         self.info, self.path, self.reader, self.batches = info, path, reader, batches
+        self.verified = verified  # every row's checksum already compared in this process
         self.rows = info.rows_per_batch or info.num_rows  # rows per batch (v1: one batch)
         self.checked: set[int] = set()  # remote batches whose row checksums were compared
 
@@ -96,7 +98,7 @@ class _OpenShard:
             raise StoreError(
                 f"{self.path}: unreadable record batch {k} ({exc}); run `ingest verify`"
             ) from None
-        if k not in self.checked:
+        if not self.verified and k not in self.checked:
             _check_rows(self.info, self.path, batch, k * self.rows)
             self.checked.add(k)
         return batch, i
@@ -123,6 +125,7 @@ class ClipStore:
         self.cache = None if self._local else (cache or ShardCache())
         self._index = {n: _SequenceIndex(manifest.shards_of(n)) for n in manifest.sequences}
         self._open: OrderedDict[str, _OpenShard] = OrderedDict()
+        self._verified: set[str] = set()  # local shards whose rows this process has checked
         self._columns: dict[str, dict[str, np.ndarray]] = {}
 
     # -- opening -------------------------------------------------------------------------------
@@ -378,6 +381,11 @@ class ClipStore:
                     )
                 if not self._local:
                     return _OpenShard(shard, path, reader=reader)
+                if shard.path in self._verified:
+                    # Reopened after the LRU dropped it: its rows were checked when this
+                    # process first opened it, so only the footer is read (as bare pyarrow
+                    # does); a batch is parsed when one of its rows is read.
+                    return _OpenShard(shard, path, reader=reader, verified=True)
                 table = reader.read_all()  # batches view the memory map: nothing is copied
                 parts = table.to_batches()
             else:  # version 1: one batch for the whole shard (read whole: it is all one range)
@@ -394,6 +402,7 @@ class ClipStore:
         # every row's metadata checked once, when the shard opens (~0.1 ms for 64 rows)
         small = table.drop_columns(["image"]).combine_chunks().to_batches()[0]
         _check_rows(shard, path, small, 0)
+        self._verified.add(shard.path)
         return _OpenShard(shard, path, batches=parts)
 
     def _small_column(self, sequence: str, name: str) -> np.ndarray:
