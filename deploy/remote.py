@@ -16,23 +16,8 @@ from pathlib import Path
 
 import pyarrow.fs as pafs
 
-from core.store.location import filesystem_from_uri
+from core.store.location import Location, is_uri
 from deploy.package import MANIFEST, PackageError
-
-
-def is_uri(where: str | Path) -> bool:
-    return "://" in str(where)
-
-
-def _fs(uri: str) -> tuple[pafs.FileSystem, str]:
-    fs, path = filesystem_from_uri(uri)
-    return fs, path.rstrip("/")
-
-
-def remote_exists(uri: str, rel: str = "") -> bool:
-    fs, path = _fs(uri)
-    target = f"{path}/{rel}" if rel else path
-    return fs.get_file_info(target).type != pafs.FileType.NotFound
 
 
 @contextmanager
@@ -45,7 +30,7 @@ def local_out(out: str | Path, package: bool = False, overwrite: bool = True) ->
         yield Path(out)
         return
     out = str(out).rstrip("/")
-    if package and not overwrite and remote_exists(out, MANIFEST):
+    if package and not overwrite and Location(out).exists(MANIFEST):
         raise PackageError(f"{out} exists; pass --overwrite to replace it, or choose another --out")
     staging = Path(tempfile.mkdtemp(prefix="deploy-out-"))
     try:
@@ -59,14 +44,13 @@ def local_out(out: str | Path, package: bool = False, overwrite: bool = True) ->
 def upload_folder(local: Path, uri: str, last: str | None = None) -> list[str]:
     """Upload every file under ``local`` to ``uri`` (``last``, a file name, goes up last);
     returns the URIs written."""
-    fs, root = _fs(uri)
+    loc = Location(uri)
     files = sorted(p for p in local.rglob("*") if p.is_file())
     files.sort(key=lambda p: p.name == last)  # stable: ``last`` moves to the end
     written = []
     for p in files:
         rel = p.relative_to(local).as_posix()
-        with open(p, "rb") as src, fs.open_output_stream(f"{root}/{rel}") as dst:
-            shutil.copyfileobj(src, dst, 1 << 22)
+        loc.put_file(p, rel)
         written.append(f"{uri}/{rel}")
     return written
 
@@ -74,13 +58,13 @@ def upload_folder(local: Path, uri: str, last: str | None = None) -> list[str]:
 def local_package(uri: str) -> Path:
     """Download the model package at ``uri`` to a temporary folder; :class:`PackageError` when
     ``uri`` holds no ``model.json``."""
-    if not remote_exists(uri, MANIFEST):
+    loc = Location(uri)
+    if not loc.exists(MANIFEST):
         raise PackageError(
             f"{uri}: neither a model package (no {MANIFEST}) nor a checkpoint directory (no "
             "meta.json); give the --out of `deploy export` or a RUN_DIR/epoch_NNNN"
         )
-    fs, root = _fs(uri)
-    local = Path(tempfile.mkdtemp(prefix="deploy-model-")) / root.rsplit("/", 1)[-1]
+    local = Path(tempfile.mkdtemp(prefix="deploy-model-")) / loc.root.rsplit("/", 1)[-1]
     local.mkdir()
-    pafs.copy_files(root, str(local), source_filesystem=fs)
+    pafs.copy_files(loc.root, str(local), source_filesystem=loc.fs)
     return local

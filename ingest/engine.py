@@ -44,11 +44,10 @@ from core.store.writer import (
     DEFAULT_FRAMES_PER_SHARD,
     commit_sequences,
     finish_shard,
-    index_table,
     load_existing,
     shard_info_from_file,
     write_index,
-    write_shard,
+    write_indexed_shard,
 )
 from ingest.errors import IngestError
 
@@ -157,8 +156,9 @@ def _write(root: str, chunk: Chunk, rows: dict) -> Written | None:
     notes say why)."""
     if not rows["frame"]:
         return None
-    info = write_shard(root, chunk.sequence, rows, span=(chunk.first, chunk.last), finish=False)
-    return info, index_table(rows)
+    return write_indexed_shard(
+        root, chunk.sequence, rows, span=(chunk.first, chunk.last), finish=False
+    )
 
 
 def _storage_env() -> dict[str, str]:
@@ -340,7 +340,7 @@ def run_ingest(
     """Plan, write every missing shard, commit each sequence; see the module docstring."""
     if frames_per_shard < 1:
         raise IngestError(f"--frames-per-shard must be >= 1, got {frames_per_shard}")
-    root = out if isinstance(out, Location) else Location(out)
+    root = Location.of(out)
     root.ensure_root()
     report = IngestReport(store=str(root))
     t0 = time.perf_counter()

@@ -70,6 +70,11 @@ class Location:
         self.fs, self.root = resolve(where)
         self.local = isinstance(self.fs, pafs.LocalFileSystem)
 
+    @classmethod
+    def of(cls, where: str | Path | Location) -> Location:
+        """``where`` itself when it is a Location already, else the Location of it."""
+        return where if isinstance(where, Location) else cls(where)
+
     def __repr__(self) -> str:
         return f"Location({self.uri!r})"
 

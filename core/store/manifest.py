@@ -140,7 +140,7 @@ def write_manifest(root, manifest: Manifest) -> str:
     ``root`` is a local folder, a URI or a :class:`core.store.location.Location`."""
     from core.store.location import Location
 
-    loc = root if isinstance(root, Location) else Location(root)
+    loc = Location.of(root)
     manifest.created_unix_s = manifest.created_unix_s or time.time()
     loc.put_bytes(MANIFEST_NAME, manifest.to_json().encode("utf-8"))
     return loc.path(MANIFEST_NAME)

@@ -31,6 +31,7 @@ from core.store.format import (
     SCHEMA,
     row_checksums,
 )
+from core.store.location import Location
 from core.store.location import resolve as _resolve
 from core.store.manifest import Manifest, SequenceMeta, ShardInfo
 from core.store.remote import RangeFile, ShardCache
@@ -185,14 +186,9 @@ class ClipStore:
             }
         # Object storage: one listing per top folder (a request per 1000 objects), not a HEAD
         # request per shard.
-        found = {}
+        loc, found = Location(self.uri), {}
         for top in sorted({p.split("/", 1)[0] for p in paths}):
-            selector = pafs.FileSelector(
-                f"{self._root}/{top}", recursive=True, allow_not_found=True
-            )
-            for info in self._fs.get_file_info(selector):
-                if info.type == pafs.FileType.File:
-                    found[info.path[len(self._root) + 1 :]] = info.size
+            found.update(loc.list(top))
         return {p: found[p] for p in paths if p in found}
 
     def verify(self) -> int:

@@ -62,7 +62,20 @@ def write_shard(
     span: tuple[int, int] | None = None,
     finish: bool = True,
 ) -> ShardInfo:
-    """Write one shard of ``sequence`` and return its manifest entry.
+    """Write one shard of ``sequence`` and return its manifest entry; see
+    :func:`write_indexed_shard`."""
+    return write_indexed_shard(root, sequence, rows, span, finish)[0]
+
+
+def write_indexed_shard(
+    root: str | Path,
+    sequence: str,
+    rows: dict[str, list],
+    span: tuple[int, int] | None = None,
+    finish: bool = True,
+) -> tuple[ShardInfo, pa.Table]:
+    """Write one shard of ``sequence``; return its manifest entry and its index rows (frame,
+    timestamp_ns, pose: what :func:`write_index` gathers into the sequence's sidecar).
 
     The file is named for ``span`` (first, last) when given (a planned chunk, so a resumed
     ingest finds it whatever frames it turned out to hold), else for its first and last frame.
@@ -103,7 +116,7 @@ def write_shard(
     )
     first, last = span if span is not None else (frames[0], frames[-1])
     rel = SHARD_TEMPLATE.format(sequence=sequence, first=first, last=last)
-    loc = _location(root)
+    loc = Location.of(root)
     if loc.local:
         final = loc.local_path(rel)
         final.parent.mkdir(parents=True, exist_ok=True)
@@ -137,24 +150,16 @@ def write_shard(
     )
     if finish:
         finish_shard(root, info)
-    return info
+    return info, _index_rows(pa.Table.from_batches([batch]))
 
 
-def index_table(rows: dict[str, list]) -> pa.Table:
-    """The index rows (frame, timestamp_ns, pose) of a shard's ``rows`` (write_shard's)."""
-    poses = [_pose_row(p, "", f) for p, f in zip(rows["pose"], rows["frame"], strict=True)]
-    return pa.table(
-        [
-            pa.array([int(f) for f in rows["frame"]], pa.int64()),
-            pa.array(rows["timestamp_ns"], pa.int64()),
-            pa.array(poses, INDEX_SCHEMA.field("pose").type),
-        ],
-        schema=INDEX_SCHEMA,
-    )
+def _index_rows(table: pa.Table) -> pa.Table:
+    """The index columns of shard rows (a view: nothing is copied)."""
+    return table.select(["frame", "timestamp_ns", "pose"]).cast(INDEX_SCHEMA)
 
 
 def write_index(root, sequence: str, parts: list[pa.Table]) -> IndexInfo:
-    """Write a sequence's index sidecar from its shards' :func:`index_table` s, in row order.
+    """Write a sequence's index sidecar from its shards' index rows, in row order.
     Named for its sha256, so the index of a sequence being replaced stays until the manifest
     that lists the new one is committed."""
     table = pa.concat_tables(parts).combine_chunks() if parts else INDEX_SCHEMA.empty_table()
@@ -164,22 +169,18 @@ def write_index(root, sequence: str, parts: list[pa.Table]) -> IndexInfo:
     data = sink.getvalue().to_pybytes()
     digest = hashlib.sha256(data).hexdigest()
     rel = INDEX_TEMPLATE.format(sequence=sequence, digest=digest[:16])
-    _location(root).put_bytes(rel, data)
+    Location.of(root).put_bytes(rel, data)
     return IndexInfo(path=rel, num_rows=table.num_rows, num_bytes=len(data), sha256=digest)
 
 
 def remove_unlisted_indexes(root, manifest: Manifest, sequences) -> None:
     """Delete index files of ``sequences`` that ``manifest`` does not list (replaced ones)."""
-    loc = _location(root)
+    loc = Location.of(root)
     listed = {x.path for x in manifest.indexes.values()}
     for name in sequences:
         for rel in loc.list(f"{INDEX_DIR}/{name}"):
             if rel not in listed:
                 loc.delete(rel)
-
-
-def _location(root) -> Location:
-    return root if isinstance(root, Location) else Location(root)
 
 
 def finish_shard(root: str | Path, info: ShardInfo) -> None:
@@ -189,7 +190,7 @@ def finish_shard(root: str | Path, info: ShardInfo) -> None:
     its own while workers decode the next chunk. On object storage there is nothing to do:
     the worker's upload made the shard whole and visible.
     """
-    loc = _location(root)
+    loc = Location.of(root)
     if not loc.local:
         return
     final = loc.local_path(info.path)
@@ -244,7 +245,7 @@ def _pose_row(pose, sequence: str, frame: int) -> list[float] | None:
 def shard_info_from_file(root, rel: str, sequence: str) -> tuple[ShardInfo, pa.Table]:
     """Rebuild the manifest entry and index rows of a shard already written (a resumed ingest
     reuses it). A version-2 shard (one batch a frame) is recognised by its batches."""
-    data = _location(root).read_bytes(rel)
+    data = Location.of(root).read_bytes(rel)
     if data is None:
         raise FileNotFoundError(rel)
     reader = pa.ipc.open_file(pa.py_buffer(data))
@@ -262,8 +263,7 @@ def shard_info_from_file(root, rel: str, sequence: str) -> tuple[ShardInfo, pa.T
         rows_crc32=row_checksums(table.combine_chunks().to_batches()[0]),
         rows_per_batch=per_batch,
     )
-    index = table.select(["frame", "timestamp_ns", "pose"]).cast(INDEX_SCHEMA)
-    return info, index
+    return info, _index_rows(table)
 
 
 def commit_sequences(
@@ -274,7 +274,7 @@ def commit_sequences(
 ) -> Manifest:
     """Add (or replace) whole sequences, with their index files, in the manifest, atomically;
     then delete the index files the replaced sequences no longer use."""
-    loc = _location(root)
+    loc = Location.of(root)
     manifest = load_existing(loc)
     manifest.shards = [s for s in manifest.shards if s.sequence not in sequences] + shards
     manifest.sequences.update(sequences)
@@ -290,7 +290,7 @@ def load_existing(root) -> Manifest:
     """The manifest of a store being extended (a version-1 store becomes version 2: its
     sequences keep one batch a shard and no index, which readers still read), or an empty one
     for a new store."""
-    loc = _location(root)
+    loc = Location.of(root)
     text = loc.read_bytes(MANIFEST_NAME)
     if text is None:
         return Manifest()
@@ -344,7 +344,7 @@ class StoreWriter:
         (the last complete state of the store) is left as it was."""
         while self._pending:
             try:
-                self._new_shards.append(self._pending.popleft().result())
+                self._new_shards.append(self._pending.popleft().result()[0])
             except Exception:  # noqa: BLE001 - aborting anyway; the original error propagates
                 pass
         for shard in self._new_shards:
@@ -434,24 +434,20 @@ class StoreWriter:
     def _flush(self) -> None:
         if self._rows["frame"]:
             while len(self._pending) >= 2:
-                self._new_shards.append(self._pending.popleft().result())
+                self._collect(self._pending.popleft())
             self._pending.append(
-                self._pool.submit(write_shard, self.root, self._sequence, self._rows)
+                self._pool.submit(write_indexed_shard, self.root, self._sequence, self._rows)
             )
-            # checked by write_shard on the pool thread; a bad pose raises there first
-            self._index_parts.append(self._pending_index(self._rows))
             self._rows = empty_rows()
 
-    @staticmethod
-    def _pending_index(rows: dict[str, list]) -> pa.Table:
-        try:
-            return index_table(rows)
-        except StoreError:
-            return INDEX_SCHEMA.empty_table()  # write_shard reports the row (and the frame)
+    def _collect(self, future: Future) -> None:
+        info, index = future.result()
+        self._new_shards.append(info)
+        self._index_parts.append(index)
 
     def _drain(self) -> None:
         while self._pending:
-            self._new_shards.append(self._pending.popleft().result())
+            self._collect(self._pending.popleft())
 
 
 def empty_rows() -> dict[str, list]:

@@ -199,20 +199,12 @@ def run_nightly(config: str | Path, night: str | None = None, log=print) -> Nigh
         st = cfg.stores[0]
         write_report(run["run_dir"], cfg.db, st["store"], st.get("sequences"), out_root / run["name"] / "report")  # fmt: skip
     if remote_out:
-        _upload(out_root, f"{cfg.out.rstrip('/')}/{night}")
+        from deploy.remote import upload_folder
+
+        upload_folder(out_root, f"{cfg.out.rstrip('/')}/{night}")
         shutil.rmtree(staging, ignore_errors=True)
         log(f"nightly: the night's summary, trajectories and reports are in {cfg.out}/{night}")
     return NightResult(night, rows, regressions, previous)
-
-
-def _upload(local: Path, uri: str) -> None:
-    import pyarrow.fs as pafs
-
-    from core.store.location import filesystem_from_uri
-
-    fs, path = filesystem_from_uri(uri)
-    fs.create_dir(path, recursive=True)
-    pafs.copy_files(str(local), path, destination_filesystem=fs)
 
 
 def _compare(db: EvalDB, row: dict, previous: str | None, cfg: NightlyConfig) -> list[str]:
