@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
+import numpy as np
 
 from core.camera import CameraError, Pinhole
 from core.store import SequenceMeta
@@ -28,13 +29,14 @@ from ingest.engine import IngestReport, SequencePlan, run_ingest
 from ingest.errors import IngestError
 from ingest.kitti import (
     KittiSequence,
+    decode_frame,
     is_grayscale_png,
     list_sequences,
     open_sequence,
     read_frame,
 )
 
-__all__ = ["IngestReport", "KittiSource", "ingest_kitti", "parse_size"]
+__all__ = ["IngestReport", "KittiChunk", "KittiSource", "ingest_kitti", "parse_size"]
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -158,37 +160,113 @@ class KittiSource:
             h.update(seq.poses.tobytes())
         return h.hexdigest()
 
-    def job(self, sequence: str, first: int, last: int) -> KittiSource:
-        return self  # a few paths: each worker opens (and caches) the sequence itself
+    def job(self, sequence: str, first: int, last: int, carry: bool = False):
+        """Itself (a few paths: each local worker opens, and caches, the sequence); with
+        ``carry``, a :class:`KittiChunk` holding the chunk's frame files, for a worker on
+        another machine, which cannot see this folder."""
+        if not carry:
+            return self
+        seq = self._sequence(sequence)
+        paths = seq.image_paths[first : last + 1]
+        data = []
+        for path in paths:
+            try:
+                data.append(path.read_bytes())
+            except OSError as exc:
+                raise IngestError(f"{path}: cannot read image ({exc.strerror})") from None
+        return KittiChunk(
+            sequence,
+            first,
+            [str(p) for p in paths],
+            data,
+            seq.times_s[first : last + 1].copy(),
+            None if seq.poses is None else seq.poses[first : last + 1].copy(),
+            self.resize,
+            self.encoding,
+        )
 
     def read_chunk(self, sequence: str, first: int, last: int) -> dict[str, list]:
         seq = self._sequence(sequence)
-        width, height = None, None
-        rows = empty_rows()
-        passthrough = self.encoding == "png" and self.resize is None
-        for i in range(first, last + 1):
-            path = seq.image_paths[i]
-            data, img = read_frame(path, rgb=not passthrough)
-            if width is None:
-                height, width = img.shape[:2]
-            blob = data
-            if passthrough and is_grayscale_png(data):
-                # The store holds RGB frames (docs/store-format.md): a grayscale camera's PNG
-                # (image_0 / image_1) is stored with its channel repeated, not as it came.
-                blob = encode_image(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), "png")
-            elif not passthrough:
-                if self.resize is not None:
-                    img = cv2.resize(img, self.resize, interpolation=cv2.INTER_AREA)
-                blob = encode_image(img, self.encoding)
-            h, w = img.shape[:2]
-            rows["frame"].append(i)
-            rows["timestamp_ns"].append(int(round(seq.times_s[i] * 1e9)))
-            rows["image"].append(blob)
-            rows["encoding"].append(self.encoding)
-            rows["width"].append(w)
-            rows["height"].append(h)
-            rows["pose"].append(None if seq.poses is None else seq.poses[i])
-        return rows
+        return _rows(
+            (
+                (i, *read_frame(path, rgb=not self._passthrough), seq.times_s[i])
+                for i, path in zip(
+                    range(first, last + 1), seq.image_paths[first : last + 1], strict=True
+                )
+            ),
+            None if seq.poses is None else seq.poses[first : last + 1],
+            self.resize,
+            self.encoding,
+        )
+
+    @property
+    def _passthrough(self) -> bool:
+        return _passthrough(self.encoding, self.resize)
+
+
+def _passthrough(encoding: str, resize) -> bool:
+    """PNG frames kept at their size are stored byte for byte (decoded only to prove them)."""
+    return encoding == "png" and resize is None
+
+
+@dataclass
+class KittiChunk:
+    """Frames ``first..first + len(data) - 1`` of one sequence with their files' bytes, times
+    (s) and poses (camera-to-world, or None): what a Ray task on another node needs to write
+    the chunk's shard without seeing the source folder. ``paths`` name the files in errors."""
+
+    sequence: str
+    first: int
+    paths: list[str]
+    data: list[bytes]
+    times_s: np.ndarray
+    poses: np.ndarray | None
+    resize: tuple[int, int] | None
+    encoding: str
+
+    def read_chunk(self, sequence: str, first: int, last: int) -> dict[str, list]:
+        a, b = first - self.first, last - self.first + 1
+        if sequence != self.sequence or a < 0 or b > len(self.data):
+            raise IngestError(
+                f"chunk {sequence} {first}..{last} asked of the frames {self.sequence} "
+                f"{self.first}..{self.first + len(self.data) - 1} carried"
+            )
+        rgb = not _passthrough(self.encoding, self.resize)
+        return _rows(
+            (
+                (self.first + k, d, decode_frame(d, self.paths[k], rgb), t)
+                for k, d, t in zip(range(a, b), self.data[a:b], self.times_s[a:b], strict=True)
+            ),
+            None if self.poses is None else self.poses[a:b],
+            self.resize,
+            self.encoding,
+        )
+
+
+def _rows(frames, poses, resize, encoding: str) -> dict[str, list]:
+    """write_shard's columns for ``frames``: (frame index, file bytes, image decoded as
+    :func:`read_frame` does for the options, time s) each; ``poses`` one per frame or None."""
+    rows = empty_rows()
+    passthrough = _passthrough(encoding, resize)
+    for k, (i, data, img, t) in enumerate(frames):
+        blob = data
+        if passthrough and is_grayscale_png(data):
+            # The store holds RGB frames (docs/store-format.md): a grayscale camera's PNG
+            # (image_0 / image_1) is stored with its channel repeated, not as it came.
+            blob = encode_image(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), "png")
+        elif not passthrough:
+            if resize is not None:
+                img = cv2.resize(img, resize, interpolation=cv2.INTER_AREA)
+            blob = encode_image(img, encoding)
+        h, w = img.shape[:2]
+        rows["frame"].append(i)
+        rows["timestamp_ns"].append(int(round(t * 1e9)))
+        rows["image"].append(blob)
+        rows["encoding"].append(encoding)
+        rows["width"].append(w)
+        rows["height"].append(h)
+        rows["pose"].append(None if poses is None else poses[k])
+    return rows
 
 
 def ingest_kitti(

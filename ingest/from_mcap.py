@@ -214,13 +214,16 @@ class McapSource:
             h.update(f"fov={o.fov_deg!r}".encode())
         return h.hexdigest()
 
-    def job(self, sequence: str, first: int, last: int) -> McapSource:
-        """Just what a worker needs to read frames first..last (sent with each chunk)."""
+    def job(self, sequence: str, first: int, last: int, carry: bool = False) -> McapSource:
+        """Just what a worker needs to read frames first..last (sent with each chunk): the
+        scan's window of them, and with ``carry`` the bytes of the chunks they are in, for a
+        worker on another machine, which cannot see the log."""
         log = self.logs[sequence]
+        window = log.window(first, last)
         return McapSource(
             [],
             self.options,
-            logs={sequence: log.window(first, last)},
+            logs={sequence: window.carry() if carry else window},
             poses={sequence: self.poses[sequence][first - log.base : last - log.base + 1]},
         )
 

@@ -178,10 +178,16 @@ def read_frame(path: Path, rgb: bool = True) -> tuple[bytes, np.ndarray]:
         data = path.read_bytes()
     except OSError as exc:
         raise IngestError(f"{path}: cannot read image ({exc.strerror})") from None
+    return data, decode_frame(data, path, rgb)
+
+
+def decode_frame(data: bytes, path: Path | str, rgb: bool = True) -> np.ndarray:
+    """:func:`read_frame`'s decode of a frame's file bytes already read (``path`` names the file
+    in the error)."""
     bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     if bgr is None:
         raise IngestError(f"{path}: not a decodable image (empty, truncated or not a PNG)")
-    return data, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB) if rgb else bgr
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB) if rgb else bgr
 
 
 def read_image(path: Path) -> np.ndarray:

@@ -10,7 +10,9 @@ Each node is its own ``ray start`` with its own temp dir and a custom resource (
 ``slot_b``) so work can be pinned; the nodes are started *without* the S3 endpoint and
 credentials, which reach the tasks and workers only as users pass them (the driver's
 environment, ``ray job submit --runtime-env-json``). Nothing the two nodes run shares a local
-path: the store, the run directory, the night and the model all live in the bucket.
+path: the store, the run directory, the night and the model all live in the bucket, and each
+node runs in a mount namespace of its own where the other's folders are empty (the second node
+cannot see the ingest source, which only the head's driver reads).
 
 In its own module so that no other Ray instance of the test session is alive meanwhile."""
 
@@ -21,6 +23,7 @@ import socket
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -69,6 +72,15 @@ def cluster(tmp_path_factory):
     worker = [str(RAY), "start", f"--address=127.0.0.1:{gcs}", "--num-cpus=1",
               '--resources={"slot_b": 1, "trainer_slot": 1}', f"--temp-dir={temps[1]}", *_ports()]  # fmt: skip
     caches = [tmp_path_factory.mktemp("cache-a"), tmp_path_factory.mktemp("cache-b")]
+    head_only = tmp_path_factory.mktemp("head-only")  # the ingest source: the head's disk only
+    hides = _can_hide()
+    if hides:  # each node's processes see an empty folder where the other's files are
+        head = _hiding([caches[1]], head)
+        worker = _hiding([caches[0], head_only], worker)
+    else:
+        warnings.warn(
+            "unshare --mount is not permitted here: the nodes see each other's files", stacklevel=1
+        )
     try:
         # each node's processes get its own shard cache (POSECONVGRU_CACHE of `ray start`)
         _run(head, {**base, "POSECONVGRU_CACHE": str(caches[0])}, timeout=120)
@@ -83,9 +95,39 @@ def cluster(tmp_path_factory):
             time.sleep(1)
         assert probe.stdout.strip().endswith("2"), probe.stdout + probe.stderr
         yield {"gcs": f"127.0.0.1:{gcs}", "dashboard": f"http://127.0.0.1:{dash}", "env": base,
-               "caches": caches}  # fmt: skip
+               "caches": caches, "head_only": head_only, "hides": hides}  # fmt: skip
     finally:
         _stop(temps)
+
+
+def _can_hide() -> bool:
+    """Whether this machine lets a process start in a mount namespace of its own (root, or
+    unprivileged user namespaces)."""
+    probe = [shutil.which("unshare") or "unshare", "--mount", "--propagation", "private", "true"]
+    try:
+        return subprocess.run(probe, capture_output=True, timeout=10).returncode == 0
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+
+
+def _hiding(folders: list[Path], cmd: list[str]) -> list[str]:
+    """``cmd`` in a mount namespace of its own where each of ``folders`` is an empty tmpfs: a
+    node's processes (``ray start`` daemonises them, and they stay in the namespace) cannot see
+    what is on the other node's disk, as on two machines."""
+    mounts = " && ".join(f'mount -t tmpfs -o size=1m none "{f}"' for f in folders)
+    return ["unshare", "--mount", "--propagation", "private", "sh", "-c",
+            f'{mounts} && exec "$@"', "sh", *cmd]  # fmt: skip
+
+
+def _visible_on(cluster: dict, resource: str, path: Path) -> bool:
+    """Whether a task on the node holding ``resource`` sees ``path``."""
+    code = (
+        "import os, ray; ray.init(log_to_driver=False)\n"
+        f"f = ray.remote(num_cpus=0, resources={{{resource!r}: 0.01}})(os.path.exists)\n"
+        f"print('visible', ray.get(f.remote({str(path)!r})))"
+    )
+    done = _run([sys.executable, "-c", code], {**cluster["env"], "RAY_ADDRESS": cluster["gcs"]})
+    return "visible True" in done.stdout
 
 
 def _stop(temps: list[Path]) -> None:
@@ -135,10 +177,14 @@ def _nodes_of(dashboard: str, kind: str, name: str) -> set[str]:
 
 def test_ingest_train_evaluate_export_infer_on_two_nodes_and_s3(cluster, s3, tmp_path):
     env = {**cluster["env"], **s3.env}  # the user's shell: it has the endpoint and the keys
-    src = make_kitti(tmp_path / "kitti", {"00": 40, "01": 40, "02": 24}, width=72, height=72)
+    src = make_kitti(cluster["head_only"] / "kitti", {"00": 40, "01": 40, "02": 24}, width=72,
+                     height=72)  # fmt: skip
     store, run = s3.uri("stores/kitti"), s3.uri("runs/gru")
+    if cluster["hides"]:  # the second node cannot see the source folder (nor the head's cache)
+        assert _visible_on(cluster, "slot_a", src) and not _visible_on(cluster, "slot_b", src)
 
-    # 1. ingest --ray: chunks as tasks on both nodes, each uploading its own shards
+    # 1. ingest --ray: chunks as tasks on both nodes, each uploading its own shards, the tasks
+    # on the second node from the source bytes the driver sent with them
     _run([sys.executable, "-m", "ingest.cli", "kitti", str(src), "--out", store,
           "--frames-per-shard", "4", "--ray", cluster["gcs"], "-q"], env)  # fmt: skip
     assert len(_nodes_of(cluster["dashboard"], "task", "_run_chunk")) == 2

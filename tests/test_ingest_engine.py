@@ -126,12 +126,27 @@ def test_inspect_and_verify(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_ray_tasks_write_what_local_workers_write(tmp_path):
+    """KITTI and MCAP through Ray tasks (which get their chunk's source bytes with the task)
+    and through one local worker (which reads the files): the same shards."""
     ray = pytest.importorskip("ray")
+    from factories import make_poses
+    from test_ingest_mcap import smooth_frames, stamps
+
+    from ingest.from_mcap import ingest_mcap
+    from ingest.mcap.writer import write_camera_log
+
     src = make_kitti(tmp_path / "kitti", {"00": 10})
+    log = tmp_path / "drive.mcap"
+    write_camera_log(log, smooth_frames(20), stamps(20), poses=make_poses(20), encoding="ros2",
+                     image_format="png", chunk_size=20_000)  # fmt: skip
     ingest_kitti(src, tmp_path / "local", progress=False, frames_per_shard=3, workers=1)
+    ingest_mcap([log], tmp_path / "local-mcap", progress=False, frames_per_shard=6, workers=1)
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         ingest_kitti(src, tmp_path / "ray", progress=False, frames_per_shard=3, ray_address="auto")
+        ingest_mcap([log], tmp_path / "ray-mcap", progress=False, frames_per_shard=6,
+                    ray_address="auto")  # fmt: skip
     finally:
         ray.shutdown()
     assert shard_digests(tmp_path / "ray") == shard_digests(tmp_path / "local")
+    assert shard_digests(tmp_path / "ray-mcap") == shard_digests(tmp_path / "local-mcap")

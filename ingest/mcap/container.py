@@ -283,6 +283,17 @@ def read_container(f, offset: int, file_size: int) -> list:
     raise ChunkDamage(offset, f"expected a Chunk or Message record, found {_opcode_name(op)}")
 
 
+def record_bytes(f, offset: int, file_size: int) -> bytes:
+    """The bytes of the record at ``offset`` as :func:`read_container` reads them: header and
+    body, cut at the end of the file for a record that claims to run past it."""
+    f.seek(offset)
+    head = f.read(_PREFIX)
+    if len(head) < _PREFIX:
+        return head
+    length = struct.unpack_from("<Q", head, 1)[0]
+    return head + f.read(max(0, min(length, file_size - offset - _PREFIX)))
+
+
 def _index_counts(f, ci: ChunkIndex, file_size: int) -> dict[int, int] | None:
     """Messages per channel in a chunk, from its message indexes (None when there are none)."""
     if not ci.message_index_offsets:

@@ -39,6 +39,7 @@ from ingest.mcap.container import (
     StreamState,
     read_container,
     read_summary,
+    record_bytes,
     walk_indexed,
     walk_stream,
 )
@@ -101,7 +102,8 @@ class CameraLog:
     ``base``: the scan index of the first frame held (0, or ``first`` of a :meth:`window`).
     ``frame_ids`` (N,) int64: each frame's number in the log, its position among the camera
     topic's messages; equal to 0..N-1 unless a salvage skipped a chunk whose message index said
-    how many frames it held (those numbers are then left out, not reused).
+    how many frames it held (those numbers are then left out, not reused). ``carried``: byte
+    offset -> the bytes of the record there (see :meth:`carry`), read instead of the file.
     """
 
     path: str
@@ -122,6 +124,7 @@ class CameraLog:
     file_size: int = 0
     frame_ids: np.ndarray | None = None
     base: int = 0
+    carried: dict[int, bytes] | None = None
 
     def __post_init__(self) -> None:
         if self.frame_ids is None:
@@ -148,6 +151,21 @@ class CameraLog:
             base=first,
         )
 
+    def carry(self) -> CameraLog:
+        """This scan with the bytes of every chunk (or message record) its frames are in, read
+        from the file now: what a Ray task on another node needs to read the frames without the
+        file. A record that runs past the end of the file is carried as far as the file goes,
+        so that reading it fails there as it would here."""
+        carried = {}
+        with _Opened(self.path) as o:
+            if o.size != self.file_size:
+                raise IngestError(
+                    f"{self.path}: the file is {o.size} bytes but was {self.file_size} when scanned; it changed since the scan, scan it again"
+                )
+            for off in np.unique(self.frame_offsets).tolist():
+                carried[off] = record_bytes(o.f, off, o.size)
+        return replace(self, carried=carried)
+
 
 @dataclass
 class FramePayload:
@@ -168,6 +186,33 @@ class FramePayload:
 
 # ------------------------------------------------------------------------------------------------
 # Opening and topics
+
+
+class _Carried:
+    """The carried records of a :class:`CameraLog` as the file :func:`read_container` reads:
+    ``seek`` to a record's offset, then ``read`` on through that record only."""
+
+    def __init__(self, log: CameraLog):
+        self.path, self.size, self.records = log.path, log.file_size, log.carried
+        self.f, self._data, self._pos = self, b"", 0
+
+    def seek(self, offset: int) -> None:
+        if offset not in self.records:
+            raise IngestError(
+                f"{self.path}: byte {offset} was not carried with this chunk of the scan"
+            )
+        self._data, self._pos = self.records[offset], 0
+
+    def read(self, n: int) -> bytes:
+        out = self._data[self._pos : self._pos + n]
+        self._pos += len(out)
+        return out
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        pass
 
 
 class _Opened:
@@ -517,7 +562,7 @@ def read_frames(
         )
     parser = MessageParser()
     cache: dict[int, dict[int, Message] | ChunkDamage] = {}
-    with _Opened(log.path) as o:
+    with _Carried(log) if log.carried is not None else _Opened(log.path) as o:
         if o.size != log.file_size:
             raise IngestError(
                 f"{log.path}: the file is {o.size} bytes but was {log.file_size} when scanned; it changed since the scan, scan it again"
