@@ -1,7 +1,9 @@
 """Clip reading from the store against a bare pyarrow + OpenCV loop over the same files.
 
 Both read the same clips (T frames each, in the same shuffled order) from the same memory-mapped
-Arrow shards and decode every image with OpenCV. The store's reader adds what training needs:
+Arrow shards and decode every image with OpenCV; each pass runs in a fresh process. The bare
+loop runs twice: stacking the decoded frames (what a plain loop does), and converting each into
+its slot of the clip's array (what the store does); the store is gated against the faster. The store's reader adds what training needs:
 shard lookup, relative poses, augmentation bookkeeping, tensors. Target: >= 90 % of the bare
 loop's clips/s. Then peak RSS of a reader process over stores of 1x and 3x the size: it must
 not grow with store size (shards are memory-mapped through a small LRU).
@@ -59,8 +61,10 @@ def run_store(store: ClipStore, order: list[int]) -> tuple[float, int]:
     return time.perf_counter() - t0, nbytes
 
 
-def run_bare(store_dir, ds: ClipDataset, order: list[int]) -> float:
-    """Memory-map every shard with plain pyarrow, decode each clip's images with OpenCV."""
+def run_bare(store_dir, ds: ClipDataset, order: list[int], into: bool = False) -> float:
+    """Memory-map every shard with plain pyarrow, decode each clip's images with OpenCV and
+    stack them; ``into``: convert each straight into its slot of the clip's array instead (as
+    the store does), which saves a copy of the clip and a fresh allocation."""
     manifest = json.loads((store_dir / "manifest.json").read_text())
     shards = {}
     for s in manifest["shards"]:
@@ -69,14 +73,42 @@ def run_bare(store_dir, ds: ClipDataset, order: list[int]) -> float:
     t0 = time.perf_counter()
     for i in order:
         name, start = ds._starts[i]
-        frames = []
-        for pos in range(start, start + T):
+        frames, out = [], None
+        for k, pos in enumerate(range(start, start + T)):
             first, reader = shards[name][pos // FPS]  # ingest cut shards of FPS frames
             buf = reader.get_batch(pos - first).column(3)[0].as_buffer()  # a batch a frame
             img = cv2.imdecode(np.frombuffer(buf, np.uint8), cv2.IMREAD_COLOR)
-            frames.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
-        np.stack(frames)
+            if into:
+                if out is None:
+                    out = np.empty((T, *img.shape), np.uint8)
+                cv2.cvtColor(img, cv2.COLOR_BGR2RGB, dst=out[k])
+            else:
+                frames.append(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
+        if not into:
+            np.stack(frames)
     return time.perf_counter() - t0
+
+
+def unchecked(store_dir) -> ClipStore:
+    """The store read without the row checksums."""
+    opened = ClipStore.open(store_dir)
+    m = dataclasses.replace(
+        opened.manifest,
+        shards=[dataclasses.replace(sh, rows_crc32=None) for sh in opened.manifest.shards],
+    )
+    return ClipStore(opened.uri, m)
+
+
+def time_child(kind: str, store_dir: str) -> None:
+    """One timed pass of one reader (store, bare or nocheck): prints its seconds."""
+    store_dir = Path(store_dir)
+    ds = ClipDataset(ClipStore.open(store_dir), spec=ClipSpec(clip_length=T, clip_stride=T - 1))
+    order = clip_order(ds)
+    if kind in ("bare", "bare-into"):
+        print(run_bare(store_dir, ds, order, into=kind == "bare-into"))
+    else:
+        opened = ClipStore.open(store_dir) if kind == "store" else unchecked(store_dir)
+        print(run_store(opened, order)[0])
 
 
 def peak_rss_child(store_dir: str, sequences: list[str]) -> None:
@@ -202,7 +234,10 @@ def main() -> None:
     p.add_argument("--rounds", type=int, default=5)
     p.add_argument("--no-s3", action="store_true", help="skip the object-storage part")
     p.add_argument("--rss-child", nargs="+", help=argparse.SUPPRESS)
+    p.add_argument("--time-child", nargs=2, help=argparse.SUPPRESS)
     args = p.parse_args()
+    if args.time_child:
+        return time_child(*args.time_child)
     if args.rss_child:
         return peak_rss_child(args.rss_child[0], args.rss_child[1:])
     w, h = (int(v) for v in args.size.split("x"))
@@ -221,26 +256,23 @@ def main() -> None:
     encoded = sum(s.num_bytes for s in store.manifest.shards)
     frames_read = len(order) * T
     mean_frame_bytes = encoded / sum(store.num_frames(n) for n in store.sequences)
-    store_t, bare_t, nocheck_t = [], [], []
 
-    def unchecked() -> ClipStore:  # the same store read without the row checksums
-        opened = ClipStore.open(store_dir)
-        m = dataclasses.replace(
-            opened.manifest,
-            shards=[dataclasses.replace(sh, rows_crc32=None) for sh in opened.manifest.shards],
-        )
-        return ClipStore(opened.uri, m)
-
-    for r in range(args.rounds):  # alternate, so drifting machine load hits both alike
-        store_t.append(run_store(ClipStore.open(store_dir), order)[0])
-        bare_t.append(run_bare(store_dir, ds, order))
-        nocheck_t.append(run_store(unchecked(), order)[0])
-        print(
-            f"round {r}: store {len(order) / store_t[-1]:.1f} clips/s, bare {len(order) / bare_t[-1]:.1f} clips/s, store without row checks {len(order) / nocheck_t[-1]:.1f}",
-            flush=True,
-        )
-    s, b = common.median(store_t), common.median(bare_t)
-    nc = common.median(nocheck_t)
+    # Each pass in a fresh process, the readers alternating (so drifting machine load hits
+    # them alike): within one process the allocator's state left by one reader (glibc's mmap
+    # threshold moves with what was freed) changed the next one's rate by up to 20 %.
+    readers = ["store", "bare", "nocheck", "bare-into"]
+    times = {k: [] for k in readers}
+    for r in range(args.rounds):
+        for kind in readers[r % 4 :] + readers[: r % 4]:
+            out = subprocess.run(
+                [sys.executable, __file__, "--time-child", kind, str(store_dir)],
+                check=True, capture_output=True, text=True,
+            )  # fmt: skip
+            times[kind].append(float(out.stdout.strip().splitlines()[-1]))
+        print(f"round {r}: " + ", ".join(f"{k} {len(order) / v[-1]:.1f} clips/s"
+                                          for k, v in times.items()), flush=True)  # fmt: skip
+    s, b = common.median(times["store"]), common.median(times["bare"])
+    nc, bi = common.median(times["nocheck"]), common.median(times["bare-into"])
     mb = frames_read * mean_frame_bytes / 1e6
     print()
     print(
@@ -248,11 +280,17 @@ def main() -> None:
     )
     print(common.table([
         ["reader", "clips/s", "MB/s (encoded)", "ratio"],
-        ["bare pyarrow mmap + cv2", f"{len(order) / b:.1f}", f"{mb / b:.1f}", "1.00"],
+        ["bare pyarrow mmap + cv2, np.stack", f"{len(order) / b:.1f}", f"{mb / b:.1f}", "1.00"],
+        ["  the same, decoded into the clip's array", f"{len(order) / bi:.1f}",
+         f"{mb / bi:.1f}", f"{b / bi:.2f}"],
         ["ClipDataset (store)", f"{len(order) / s:.1f}", f"{mb / s:.1f}", f"{b / s:.2f}"],
         ["  the same, row checksums off", f"{len(order) / nc:.1f}", f"{mb / nc:.1f}",
          f"{b / nc:.2f}"],
     ]))  # fmt: skip
+    # Gated against the faster bare loop: the store's own overhead, whichever way a plain loop
+    # is written.
+    best = min(b, bi)
+    print(f"store against the faster bare loop: {best / s:.2f}")
     # What the reader's row checksums (shard metadata against the manifest's CRC-32s, once per
     # shard opened) cost inside the store side's time above.
     batches = []
@@ -279,7 +317,8 @@ def main() -> None:
     print(f"peak RSS ratio 3x store / 1x store: {growth:.2f}")
     print(f"bench: store_row_checks ratio={nc / s:.3f} target=0.98 "
           f"{'pass' if nc / s >= 0.98 else 'FAIL'}")  # fmt: skip
-    print(f"bench: store_read ratio={b / s:.2f} target=0.90 {'pass' if b / s >= 0.9 else 'FAIL'}")
+    print(f"bench: store_read ratio={best / s:.2f} target=0.90 "
+          f"{'pass' if best / s >= 0.9 else 'FAIL'}")  # fmt: skip
     print(
         f"bench: store_rss_3x ratio={growth:.2f} target=1.10 {'pass' if growth <= 1.1 else 'FAIL'}"
     )

@@ -197,6 +197,12 @@ def _is_resize(src: Pinhole, dst: Pinhole) -> bool:
     return True
 
 
+def resamples_unchanged(src: Pinhole, dst: Pinhole) -> bool:
+    """True when :func:`resample` from ``src`` into ``dst`` returns a frame of ``src``'s size as
+    it is (the store already holds frames in the model's camera)."""
+    return src.size == dst.size and _is_resize(src, dst)
+
+
 def resample(img: np.ndarray, src: Pinhole, dst: Pinhole) -> np.ndarray:
     """``img`` (H, W, 3) uint8 seen by camera ``src``, re-projected into camera ``dst`` (same
     optical centre and axes): an (dst.height, dst.width, 3) uint8 image.
@@ -218,9 +224,9 @@ def resample(img: np.ndarray, src: Pinhole, dst: Pinhole) -> np.ndarray:
             f"resample: the image is {img.shape[1]}x{img.shape[0]} but its camera is "
             f"{src.width}x{src.height}; the calibration does not belong to these frames"
         )
+    if resamples_unchanged(src, dst):
+        return img
     if _is_resize(src, dst):
-        if src.size == dst.size:
-            return img
         return cv2.resize(img, dst.size, interpolation=cv2.INTER_AREA)
     # Anti-aliasing: area-shrink each axis the map shrinks to where its scale is about 1.
     inner_w = src.width

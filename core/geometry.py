@@ -142,16 +142,15 @@ def first_non_rigid(T: np.ndarray, tol: float) -> tuple[int, str] | None:
     one rigidity check: the SE(3) functions and the pose-file readers both use it."""
     if T.size == 0:
         return None
-    flat = T.reshape(-1, 4, 4)
-    bottom = np.abs(flat[:, 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
-    R = flat[:, :3, :3]
-    ortho = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(axis=(1, 2))
-    det = np.abs(np.linalg.det(R) - 1.0)
     found = None
-    for values, what in (
-        (bottom, "bottom row differs from [0, 0, 0, 1] by"),
-        (ortho, "3x3 part is not orthonormal: |R^T R - I| ="),
-        (det, "3x3 part is not a proper rotation: |det R - 1| ="),
+    for values, what in zip(
+        _rigidity_errors(T),
+        (
+            "bottom row differs from [0, 0, 0, 1] by",
+            "3x3 part is not orthonormal: |R^T R - I| =",
+            "3x3 part is not a proper rotation: |det R - 1| =",
+        ),
+        strict=True,
     ):
         bad = np.flatnonzero(~(values <= tol))  # NaN counts as bad
         if bad.size and (found is None or bad[0] < found[0]):
@@ -161,6 +160,32 @@ def first_non_rigid(T: np.ndarray, tol: float) -> tuple[int, str] | None:
                 f"{what} {values[i]:.3g} > tolerance {tol:g} ({bad.size} bad of {values.size})",
             )
     return found
+
+
+def _rigidity_errors(T: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per matrix of ``(..., 4, 4)`` ``T`` (flattened): how far its bottom row is from
+    [0, 0, 0, 1], max |R^T R - I| and |det R - 1|."""
+    flat = T.reshape(-1, 4, 4)
+    bottom = np.abs(flat[:, 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=1)
+    R = flat[:, :3, :3]
+    ortho = np.abs(np.swapaxes(R, -1, -2) @ R - np.eye(3)).max(axis=(1, 2))
+    det = np.abs(np.linalg.det(R) - 1.0)
+    return bottom, ortho, det
+
+
+def rigid_mask(T, tol: float = INPUT_TOLERANCE) -> np.ndarray:
+    """``(N,)`` bool of ``(N, 4, 4)`` ``T``: which matrices are finite rigid transforms within
+    ``tol`` (the test of :func:`first_non_rigid`, one answer a matrix instead of the first
+    failure). Checking a sequence's poses once this way is what lets
+    :func:`relative_pose6` skip the checks clip by clip."""
+    T = _as_array(T, "T")
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise GeometryError(f"T: expected shape (N, 4, 4), got {T.shape}")
+    ok = np.isfinite(T).all(axis=(1, 2))
+    if ok.any():
+        bottom, ortho, det = _rigidity_errors(T[ok])
+        ok[ok] = (bottom <= tol) & (ortho <= tol) & (det <= tol)
+    return ok
 
 
 def _rigidity_problem(T: np.ndarray, tol: float) -> str | None:
@@ -283,6 +308,27 @@ def relative_poses(poses) -> np.ndarray:
     rel = _invert(P[:-1]) @ P[1:]
     rel[:, 3, :] = (0.0, 0.0, 0.0, 1.0)
     return rel
+
+
+def relative_pose6(poses: np.ndarray, reverse: bool = False, mirror: bool = False) -> np.ndarray:
+    """``(N, 4, 4)`` absolute poses, already known rigid (:func:`rigid_mask`) -> the ``(N - 1,
+    6)`` pose6 of their relative motions, time-reversed (:func:`reverse_relative`) and/or
+    mirrored (:func:`mirror_x`) as a clip's augmentations ask: the training targets of one clip.
+
+    Equal, bit for bit, to ``matrix_to_pose6(mirror_x(reverse_relative(relative_poses(P))))``
+    without each step's input checks (the same operations, in the same order): a clip is read
+    ~100 times an epoch per sequence, and its poses were checked when the sequence was."""
+    rel = _invert(poses[:-1]) @ poses[1:]
+    rel[:, 3, :] = (0.0, 0.0, 0.0, 1.0)
+    if reverse:
+        rel = _invert(rel[::-1, :, :])
+    if mirror:
+        rel = rel * _MIRROR_MATRIX_SIGNS
+    out = np.zeros((rel.shape[0], 6))
+    out[:, :3] = rel[:, :3, 3]
+    if rel.shape[0]:
+        out[:, 3:] = Rotation.from_matrix(rel[:, :3, :3]).as_euler("xyz")
+    return out
 
 
 def compose(rel, start=None) -> np.ndarray:

@@ -165,3 +165,58 @@ def test_persistent_workers_draw_each_epochs_augmentations(store):
         torch.testing.assert_close(batch["skip"], direct["skip"])
         got.append(batch)
     assert not torch.equal(got[0]["skip"], got[1]["skip"])  # other draws in another epoch
+
+
+def _clip_as_before(ds, name, positions, hflip, tflip):
+    """The clip as ClipDataset made it before frames were decoded into the clip's array and
+    the poses checked once per sequence: np.stack of each image, the checked pose chain."""
+    from core.store.clips import canonical_frame
+
+    poses = ds.store.poses(name)
+    rel = geometry.relative_poses(poses[positions])
+    images = [ds.store.image(name, int(p)) for p in positions]
+    if ds.spec.camera is not None:
+        src = ds._cameras[name]
+        images = [canonical_frame(img, src, ds.spec.camera, "") for img in images]
+    if tflip:
+        images, rel = images[::-1], geometry.reverse_relative(rel)
+    if hflip:
+        images, rel = [img[:, ::-1] for img in images], geometry.mirror_x(rel)
+    return np.stack(images), geometry.matrix_to_pose6(rel).astype(np.float32)
+
+
+@pytest.mark.parametrize(
+    "encoding,camera",
+    [("png", None), ("raw", None), ("png", "same"), ("jpeg", "other")],
+)
+def test_clips_are_bit_for_bit_what_stacking_the_images_gave(tmp_path, encoding, camera):
+    from core.camera import Pinhole
+
+    make_store(tmp_path, {"a": 30, "b": 21}, width=40, height=24, encoding=encoding)
+    cam = {None: None, "same": Pinhole.kitti(40, 24), "other": Pinhole.kitti(20, 12)}[camera]
+    ds = ClipDataset(
+        ClipStore.open(tmp_path),
+        spec=ClipSpec(clip_length=4, clip_stride=2, max_skip=2, camera=cam),
+    )
+    for name, start in ds._starts[::3]:
+        for hflip in (False, True):
+            for tflip in (False, True):
+                positions = start + np.arange(4)
+                got = ds._make(name, positions, 1, hflip, tflip)
+                frames, poses = _clip_as_before(ds, name, positions, hflip, tflip)
+                assert got["frames"].is_contiguous()
+                np.testing.assert_array_equal(got["frames"].numpy(), frames)
+                np.testing.assert_array_equal(got["poses"].numpy(), poses)
+
+
+def test_a_non_rigid_pose_names_its_position_when_a_clip_reads_it(tmp_path):
+    make_store(tmp_path, {"a": 12}, encoding="raw")
+    store = ClipStore.open(tmp_path)
+    ds = ClipDataset(store, spec=ClipSpec(clip_length=3, clip_stride=2))
+    poses, _ = ds._sequence_poses("a")
+    bent = poses.copy()
+    bent[5, :3, :3] *= 1.1  # scaled: not a rotation
+    ds._poses["a"] = (bent, geometry.rigid_mask(bent))
+    ds._make("a", np.array([0, 1, 2]), 1, False, False)  # clips without it still read
+    with pytest.raises(StoreError, match="sequence a position 5: .*not a rigid transform"):
+        ds._make("a", np.array([4, 5, 6]), 1, False, False)

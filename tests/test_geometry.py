@@ -540,3 +540,32 @@ def test_torch_gradients():
 def test_torch_bad_shapes_raise(fn, arg, expected):
     with pytest.raises(GeometryError, match=expected):
         fn(arg)
+
+
+def test_relative_pose6_is_the_checked_chain_bit_for_bit():
+    rng = np.random.default_rng(3)
+    for n in (2, 5, 11):
+        P = g.pose6_to_matrix(rng.normal(size=(n, 6)) * [3, 0.3, 3, 0.2, 1.0, 0.2])
+        for reverse in (False, True):
+            for mirror in (False, True):
+                rel = g.relative_poses(P)
+                if reverse:
+                    rel = g.reverse_relative(rel)
+                if mirror:
+                    rel = g.mirror_x(rel)
+                np.testing.assert_array_equal(
+                    g.relative_pose6(P, reverse=reverse, mirror=mirror),
+                    g.matrix_to_pose6(rel),
+                )
+
+
+def test_rigid_mask_marks_each_matrix():
+    P = g.pose6_to_matrix(np.random.default_rng(0).normal(size=(6, 6)))
+    P[1, 0, 0] = np.nan
+    P[2, :3, :3] *= 1.01  # not orthonormal
+    P[3, 3, 0] = 0.5  # bottom row
+    P[4, :3, 0] *= -1  # a reflection: det -1
+    np.testing.assert_array_equal(g.rigid_mask(P), [True, False, False, False, False, True])
+    assert g.rigid_mask(np.zeros((0, 4, 4))).shape == (0,)
+    with pytest.raises(GeometryError, match=r"expected shape \(N, 4, 4\)"):
+        g.rigid_mask(np.eye(4))

@@ -21,12 +21,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
 from core import geometry
-from core.camera import CameraError, Pinhole, canonical_frame
+from core.camera import CameraError, Pinhole, canonical_frame, resamples_unchanged
 from core.errors import ClipRangeError, StoreError
 from core.store.reader import ClipStore
 
@@ -95,7 +96,9 @@ class ClipDataset(Dataset):
                 continue
             starts += [(name, s) for s in self._valid_starts(poses, store.frame_ids(name))]
         self._starts = starts
-        self._poses = {n: store.poses(n) for n in {s[0] for s in starts}}
+        self._poses = {}
+        for n in sorted({s[0] for s in starts}):
+            self._sequence_poses(n)
         # Every sequence's calibration is checked here, before any worker starts reading.
         self._cameras = {}
         if self.spec.camera is not None:
@@ -160,30 +163,55 @@ class ClipDataset(Dataset):
         return self._make(sequence, positions, skip, hflip, tflip)
 
     def _make(self, name, positions, skip, hflip, tflip) -> dict:
-        poses = self._poses.get(name)
-        if poses is None:
-            poses = self._poses[name] = self.store.poses(name)
-        rel = geometry.relative_poses(poses[positions])
-        if not np.isfinite(rel).all():
-            raise StoreError(f"{self.store.uri}: sequence {name} lacks poses at {positions}")
-        images = [self._image(name, int(p)) for p in positions]
+        poses, usable = self._sequence_poses(name)
+        ok = usable[positions]
+        if not ok.all():
+            bad = int(positions[~ok][0])
+            raise StoreError(
+                f"{self.store.uri}: sequence {name} position {bad}: no pose, or a pose that is "
+                f"not a rigid transform (within {geometry.INPUT_TOLERANCE}); a clip needs a "
+                "rigid pose at every frame (check the source's poses, re-ingest)"
+            )
+        targets = geometry.relative_pose6(poses[positions], reverse=tflip, mirror=hflip)
         if tflip:
-            images = images[::-1]
             positions = positions[::-1]
-            rel = geometry.reverse_relative(rel)
+        frames = self._frames(name, positions)
         if hflip:
-            images = [img[:, ::-1] for img in images]
-            rel = geometry.mirror_x(rel)
-        frames = np.stack(images)
+            for f in frames:  # in place: the clip is copied once, when decoded
+                cv2.flip(f, 1, dst=f)
         return {
-            "frames": torch.from_numpy(np.ascontiguousarray(frames)),
-            "poses": torch.from_numpy(geometry.matrix_to_pose6(rel).astype(np.float32)),
+            "frames": torch.from_numpy(frames),
+            "poses": torch.from_numpy(targets.astype(np.float32)),
             "sequence": name,
             "positions": torch.from_numpy(np.ascontiguousarray(positions, dtype=np.int64)),
             "skip": skip,
             "hflip": hflip,
             "tflip": tflip,
         }
+
+    def _sequence_poses(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """The sequence's (N, 4, 4) poses and which are usable (finite and rigid), checked
+        once per sequence here instead of clip by clip."""
+        got = self._poses.get(name)
+        if got is None:
+            poses = self.store.poses(name)
+            got = self._poses[name] = (poses, geometry.rigid_mask(poses))
+        return got
+
+    def _frames(self, name: str, positions) -> np.ndarray:
+        """The clip's (T, H, W, 3) uint8 frames in the model's camera, C-contiguous. Frames
+        already in it (or kept as stored) are decoded straight into the clip's array."""
+        camera = self.spec.camera
+        if camera is None:
+            return self.store.images(name, positions)
+        src = self._cameras.get(name)
+        if src is None:
+            src = self._cameras[name] = sequence_camera(self.store, name)
+        if resamples_unchanged(src, camera):
+            frames = self.store.images(name, positions)
+            if frames.shape[1:3] == (camera.height, camera.width):
+                return frames
+        return np.stack([self._image(name, int(p)) for p in positions])
 
     def _image(self, name: str, pos: int) -> np.ndarray:
         img = self.store.image(name, pos)
@@ -281,7 +309,7 @@ def target_stats(ds: ClipDataset) -> tuple[list[float], list[float]]:
     spec = ds.spec
     values, weights = [], []
     for name in sorted({n for n, _ in ds._starts}):
-        poses = ds._poses[name]
+        poses = ds._sequence_poses(name)[0]
         starts = np.array([s for n, s in ds._starts if n == name])
         span = spec.clip_length - 1
         for k in range(1, spec.max_skip + 1):

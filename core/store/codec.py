@@ -26,16 +26,38 @@ def encode_image(rgb: np.ndarray, encoding: str, jpeg_quality: int = JPEG_QUALIT
     return buf.tobytes()
 
 
-def decode_image(data, encoding: str, width: int, height: int, where: str = "") -> np.ndarray:
-    """Decode stored bytes (bytes, memoryview or a pyarrow Buffer) to (H, W, 3) uint8 RGB."""
+def decode_image(
+    data, encoding: str, width: int, height: int, where: str = "", out: np.ndarray | None = None
+) -> np.ndarray:
+    """Decode stored bytes (bytes, memoryview or a pyarrow Buffer) to (H, W, 3) uint8 RGB.
+
+    ``out``: a C-contiguous (H, W, 3) uint8 array to decode into (a slot of a clip's array,
+    saving the copy that stacking the frames would make); returned. Without it, a raw image
+    is a view of ``data``."""
     arr = np.frombuffer(data, dtype=np.uint8)
     if encoding == "raw":
         if arr.size != width * height * 3:
             raise StoreError(
                 f"{where}: raw image holds {arr.size} bytes, expected {width}x{height}x3"
             )
-        return arr.reshape(height, width, 3)
+        img = arr.reshape(height, width, 3)
+        if out is None:
+            return img
+        _fits(out, img.shape, where)
+        np.copyto(out, img)
+        return out
     bgr = cv2.imdecode(arr, cv2.IMREAD_COLOR)
     if bgr is None:
         raise StoreError(f"{where}: {encoding} image bytes do not decode")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    if out is None:
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    _fits(out, bgr.shape, where)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB, dst=out)
+
+
+def _fits(out: np.ndarray, shape: tuple, where: str) -> None:
+    if out.shape != shape:
+        raise StoreError(
+            f"{where}: the image is {shape[1]}x{shape[0]}, but the frames before it in the "
+            f"clip are {out.shape[1]}x{out.shape[0]}: a clip's frames must share one size"
+        )

@@ -282,6 +282,29 @@ class ClipStore:
         # raw images view the memory map; copy so evicting the shard cannot pull them away
         return img.copy() if encoding == "raw" else img
 
+    def images(self, sequence: str, positions) -> np.ndarray:
+        """The decoded images at ``positions``, in that order, as one (T, H, W, 3) uint8 RGB
+        array: each decoded straight into its slot (what ``np.stack`` of :meth:`image` gives,
+        one copy of the clip fewer). Every frame must have the first one's size."""
+        out = None
+        for k, pos in enumerate(positions):
+            pos = int(pos)
+            batch, row = self._row(sequence, pos)
+            width, height = batch.column(5)[row].as_py(), batch.column(6)[row].as_py()
+            if out is None:
+                out = np.empty((len(positions), height, width, 3), np.uint8)
+            decode_image(
+                batch.column(3)[row].as_buffer(),
+                batch.column(4)[row].as_py(),
+                width,
+                height,
+                where=f"{self.uri} sequence {sequence} position {pos}",
+                out=out[k],
+            )
+        if out is None:
+            raise ClipRangeError(f"{self.uri}: sequence {sequence}: no positions asked for")
+        return out
+
     def position_of(self, sequence: str, frame: int) -> int:
         """Position of source frame ``frame``: O(1) for dense shards (the usual case)."""
         name, start, stop = self._span(sequence)
