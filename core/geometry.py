@@ -316,12 +316,22 @@ def relative_pose6(poses: np.ndarray, reverse: bool = False, mirror: bool = Fals
     mirrored (:func:`mirror_x`) as a clip's augmentations ask: the training targets of one clip.
 
     Equal, bit for bit, to ``matrix_to_pose6(mirror_x(reverse_relative(relative_poses(P))))``
-    without each step's input checks (the same operations, in the same order): a clip is read
-    ~100 times an epoch per sequence, and its poses were checked when the sequence was."""
-    rel = _invert(poses[:-1]) @ poses[1:]
+    without each step's input checks (the same operations on each matrix)."""
+    out = pair_pose6(poses[:-1], poses[1:], invert=reverse, mirror=mirror)
+    return out[::-1] if reverse else out
+
+
+def pair_pose6(
+    first: np.ndarray, second: np.ndarray, invert: bool = False, mirror: bool = False
+) -> np.ndarray:
+    """pose6 of ``inv(first_i) @ second_i`` for ``(M, 4, 4)`` poses known rigid, of its inverse
+    with ``invert``, mirrored (:func:`mirror_x`) with ``mirror``: ``(M, 6)``. Each pair on its
+    own, so a table of every pair of a sequence gives any clip's :func:`relative_pose6` by
+    indexing, bit for bit."""
+    rel = _invert(first) @ second
     rel[:, 3, :] = (0.0, 0.0, 0.0, 1.0)
-    if reverse:
-        rel = _invert(rel[::-1, :, :])
+    if invert:
+        rel = _invert(rel)
     if mirror:
         rel = rel * _MIRROR_MATRIX_SIGNS
     out = np.zeros((rel.shape[0], 6))

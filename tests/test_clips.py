@@ -1,5 +1,7 @@
 """The clip dataset: targets, augmentations, determinism and rank sharding."""
 
+import itertools
+
 import numpy as np
 import pytest
 import torch
@@ -198,15 +200,18 @@ def test_clips_are_bit_for_bit_what_stacking_the_images_gave(tmp_path, encoding,
         ClipStore.open(tmp_path),
         spec=ClipSpec(clip_length=4, clip_stride=2, max_skip=2, camera=cam),
     )
-    for name, start in ds._starts[::3]:
-        for hflip in (False, True):
-            for tflip in (False, True):
-                positions = start + np.arange(4)
-                got = ds._make(name, positions, 1, hflip, tflip)
-                frames, poses = _clip_as_before(ds, name, positions, hflip, tflip)
-                assert got["frames"].is_contiguous()
-                np.testing.assert_array_equal(got["frames"].numpy(), frames)
-                np.testing.assert_array_equal(got["poses"].numpy(), poses)
+    n = {name: ds.store.num_frames(name) for name in ("a", "b")}
+    for (name, start), skip, hflip, tflip in itertools.product(
+        ds._starts[::3], (1, 2), (False, True), (False, True)
+    ):
+        positions = start + skip * np.arange(4)
+        if positions[-1] >= n[name]:
+            continue
+        got = ds._make(name, positions, skip, hflip, tflip)
+        frames, poses = _clip_as_before(ds, name, positions, hflip, tflip)
+        assert got["frames"].is_contiguous() and got["poses"].is_contiguous()
+        np.testing.assert_array_equal(got["frames"].numpy(), frames)
+        np.testing.assert_array_equal(got["poses"].numpy(), poses)
 
 
 def test_a_non_rigid_pose_names_its_position_when_a_clip_reads_it(tmp_path):

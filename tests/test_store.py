@@ -84,6 +84,28 @@ def test_open_shards_are_bounded(tmp_path):
         assert len(store._open) <= 3
 
 
+def test_memory_maps_are_bounded_by_the_bytes_read_through_them(tmp_path):
+    """Locally, a shard stays open while the bytes read through the open maps (a frame's share
+    of its file plus the kernel's 64 KiB fault-around, each read) stay under the bound: the
+    resident memory of a reader does not grow with the store."""
+    from core.store.reader import _FAULT_AROUND
+
+    make_store(tmp_path, {"a": 64}, frames_per_shard=4)
+    store = ClipStore.open(tmp_path)
+    per_read = store.manifest.shards[0].num_bytes // 4 + _FAULT_AROUND
+    bound = 10 * per_read
+    store = ClipStore.open(tmp_path, max_mapped_bytes=bound)
+    for k in list(range(64)) * 2:
+        store.image("a", k)
+        assert sum(o.touched for o in store._open.values()) <= bound + per_read
+    assert len(store._open) <= 3  # 10 reads' worth: two shards read whole and one begun
+    roomy = ClipStore.open(tmp_path)  # the default bounds: every shard of this store
+    for k in range(64):
+        roomy.image("a", k)
+    assert len(roomy._open) == 16
+    assert pickle.loads(pickle.dumps(store)).max_mapped_bytes == bound
+
+
 def test_pickle_and_uri(tmp_path):
     make_store(tmp_path)
     store = pickle.loads(pickle.dumps(ClipStore.open(f"file://{tmp_path}")))
@@ -234,3 +256,25 @@ def test_codec_rejects_garbage():
         decode_image(b"garbage", "png", 2, 2, where="here")
     with pytest.raises(StoreError, match="raw image holds"):
         decode_image(b"abc", "raw", 2, 2)
+
+
+def test_one_row_checksums_are_those_of_the_whole_batch(tmp_path):
+    """A remote shard's rows are checked a batch (a frame) at a time, through a scalar fast
+    path: the same CRCs as the column path over the rows together (which ingest records), with
+    and without poses."""
+    import pyarrow as pa
+
+    from core.store.format import row_checksums
+
+    make_store(tmp_path / "p", {"a": 16}, encoding="raw")
+    make_store(tmp_path / "n", {"b": 16}, poses=False)
+    for root in (tmp_path / "p", tmp_path / "n"):
+        store = ClipStore.open(root)
+        for info in store.manifest.shards:
+            table = pa.ipc.open_file(pa.memory_map(str(root / info.path))).read_all()
+            whole = table.combine_chunks().to_batches()[0]
+            assert whole.num_rows > 1
+            assert row_checksums(whole) == info.rows_crc32
+            assert [row_checksums(whole.slice(i, 1))[0] for i in range(whole.num_rows)] == (
+                info.rows_crc32
+            )

@@ -97,6 +97,7 @@ class ClipDataset(Dataset):
             starts += [(name, s) for s in self._valid_starts(poses, store.frame_ids(name))]
         self._starts = starts
         self._poses = {}
+        self._targets: dict[tuple, np.ndarray] = {}
         for n in sorted({s[0] for s in starts}):
             self._sequence_poses(n)
         # Every sequence's calibration is checked here, before any worker starts reading.
@@ -172,16 +173,17 @@ class ClipDataset(Dataset):
                 f"not a rigid transform (within {geometry.INPUT_TOLERANCE}); a clip needs a "
                 "rigid pose at every frame (check the source's poses, re-ingest)"
             )
-        targets = geometry.relative_pose6(poses[positions], reverse=tflip, mirror=hflip)
+        # the clip's pairs (positions j, j + skip) out of the sequence's table of every pair
+        targets = self._pair_targets(name, skip, tflip, hflip)[positions[:-1]]
         if tflip:
-            positions = positions[::-1]
+            positions, targets = positions[::-1], targets[::-1]
         frames = self._frames(name, positions)
         if hflip:
             for f in frames:  # in place: the clip is copied once, when decoded
                 cv2.flip(f, 1, dst=f)
         return {
             "frames": torch.from_numpy(frames),
-            "poses": torch.from_numpy(targets.astype(np.float32)),
+            "poses": torch.from_numpy(np.ascontiguousarray(targets)),
             "sequence": name,
             "positions": torch.from_numpy(np.ascontiguousarray(positions, dtype=np.int64)),
             "skip": skip,
@@ -197,6 +199,26 @@ class ClipDataset(Dataset):
             poses = self.store.poses(name)
             got = self._poses[name] = (poses, geometry.rigid_mask(poses))
         return got
+
+    def _pair_targets(self, name: str, skip: int, invert: bool, mirror: bool) -> np.ndarray:
+        """``(N - skip, 6)`` float32 targets of every pair (j, j + skip) of the sequence,
+        inverted and/or mirrored (NaN where a pose is unusable): computed once per sequence
+        and augmentation, vectorised, where clip by clip the pose math cost ~2 % of reading
+        the clip (``bench/store.py``). A clip's targets index it (see ``_make``), equal bit
+        for bit to :func:`core.geometry.relative_pose6` of the clip's poses."""
+        key = (name, skip, invert, mirror)
+        table = self._targets.get(key)
+        if table is None:
+            poses, usable = self._sequence_poses(name)
+            n = max(len(poses) - skip, 0)
+            ok = usable[:n] & usable[skip : skip + n]
+            table = np.full((n, 6), np.nan, np.float32)
+            if ok.any():
+                table[ok] = geometry.pair_pose6(
+                    poses[:n][ok], poses[skip : skip + n][ok], invert=invert, mirror=mirror
+                )
+            table = self._targets[key] = table
+        return table
 
     def _frames(self, name: str, positions) -> np.ndarray:
         """The clip's (T, H, W, 3) uint8 frames in the model's camera, C-contiguous. Frames

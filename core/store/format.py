@@ -77,11 +77,13 @@ def row_checksums(batch: pa.RecordBatch) -> list[int]:
     frame, where it would otherwise train on a wrong pose. ~0.1 ms for a 64-frame shard.
     """
     n = batch.num_rows
+    if n == 1:  # a batch a frame (format 2): scalars beat the column conversions 10 to 1
+        return [_one_row_checksum(batch)]
     rows = np.zeros(n, _ROW)
     for name in ("frame", "timestamp_ns", "width", "height"):
         rows[name] = batch.column(name).to_numpy(zero_copy_only=False)
     pose = batch.column("pose")
-    valid = ~np.asarray(pose.is_null().to_numpy(zero_copy_only=False), dtype=bool)
+    valid = _valid(pose)
     rows["has_pose"] = valid
     if n:
         values = np.asarray(pose.flatten().to_numpy(zero_copy_only=False), np.float64)
@@ -94,3 +96,26 @@ def row_checksums(batch: pa.RecordBatch) -> list[int]:
         )
     ]
     return [zlib.crc32(text[i], zlib.crc32(raw[i * size : (i + 1) * size])) for i in range(n)]
+
+
+def _valid(array: pa.Array) -> np.ndarray:
+    """Which entries of ``array`` are not null, from its validity bitmap: ``is_null()`` goes
+    through pyarrow.compute, whose first call in a process costs ~0.4 s (its registry)."""
+    bitmap = array.buffers()[0]
+    if bitmap is None or array.null_count == 0:
+        return np.ones(len(array), bool)
+    bits = np.unpackbits(np.frombuffer(bitmap, np.uint8), bitorder="little")
+    return bits[array.offset : array.offset + len(array)].astype(bool)
+
+
+def _one_row_checksum(batch: pa.RecordBatch) -> int:
+    """:func:`row_checksums` of a one-row batch, the same bytes hashed."""
+    row = np.zeros(1, _ROW)
+    for name in ("frame", "timestamp_ns", "width", "height"):
+        row[name] = batch.column(name)[0].as_py()
+    pose = batch.column("pose")[0]
+    if pose.is_valid:
+        row["has_pose"] = 1
+        row["pose"] = np.asarray(pose.values.to_numpy(zero_copy_only=False), np.float64)
+    text = f"{batch.column('sequence')[0].as_py()}\0{batch.column('encoding')[0].as_py()}"
+    return zlib.crc32(text.encode(), zlib.crc32(row.tobytes()))

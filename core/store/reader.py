@@ -37,9 +37,16 @@ from core.store.manifest import Manifest, SequenceMeta, ShardInfo
 from core.store.remote import RangeFile, ShardCache
 from core.store.slices import parse_sequence
 
-# Memory maps kept open per reader (per DataLoader worker): 16 shards of 64 frames map as many
-# bytes as 4 of 256 did; fewer made random clip order reopen shards (0.89x a bare loop, 0.98x).
-DEFAULT_OPEN_SHARDS = 16
+# Shards kept open per reader (per DataLoader worker), bounded two ways. A local shard is a
+# memory map, and the pages a process reads through a map count in its resident memory until
+# the map closes: maps stay open while the bytes read through them since they opened add up to
+# at most DEFAULT_MAPPED_BYTES. An open shard costs little else (a footer), and a reopen does
+# (the map, the footer parsed again, the pages faulted in again): a bound of 16 shards, whatever
+# they held, reopened a shard for 1 frame read in 9 in random clip order.
+DEFAULT_OPEN_SHARDS = 64
+DEFAULT_MAPPED_BYTES = 128 << 20
+# The kernel maps up to this much of the cached file around a page a read faults on.
+_FAULT_AROUND = 64 << 10
 
 
 @dataclass(frozen=True)
@@ -88,6 +95,10 @@ class _OpenShard:
         self.verified = verified  # every row's checksum already compared in this process
         self.rows = info.rows_per_batch or info.num_rows  # rows per batch (v1: one batch)
         self.checked: set[int] = set()  # remote batches whose row checksums were compared
+        # About what reading a row maps in: its share of the file and the fault-around. A
+        # version-1 shard (one batch, read whole) counts whole.
+        self.frame_bytes = info.num_bytes // max(info.num_rows, 1) + _FAULT_AROUND
+        self.touched = 0 if batches is None else info.num_bytes  # mapped in since it opened
 
     def row(self, r: int) -> tuple[pa.RecordBatch, int]:
         k, i = divmod(r, self.rows)
@@ -117,15 +128,18 @@ class ClipStore:
         manifest: Manifest,
         max_open_shards: int = DEFAULT_OPEN_SHARDS,
         cache: ShardCache | None = None,
+        max_mapped_bytes: int = DEFAULT_MAPPED_BYTES,
     ):
         self.uri = uri
         self.manifest = manifest
         self.max_open_shards = max_open_shards
+        self.max_mapped_bytes = max_mapped_bytes
         self._fs, self._root = _resolve(uri)
         self._local = isinstance(self._fs, pafs.LocalFileSystem)
         self.cache = None if self._local else (cache or ShardCache())
         self._index = {n: _SequenceIndex(manifest.shards_of(n)) for n in manifest.sequences}
         self._open: OrderedDict[str, _OpenShard] = OrderedDict()
+        self._mapped = 0  # bytes read through the open memory maps (``_OpenShard.touched``)
         self._verified: set[str] = set()  # local shards whose rows this process has checked
         self._columns: dict[str, dict[str, np.ndarray]] = {}
 
@@ -216,11 +230,18 @@ class ClipStore:
             "uri": self.uri,
             "manifest": self.manifest,
             "max_open": self.max_open_shards,
+            "max_mapped": self.max_mapped_bytes,
             "cache": self.cache,
         }
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["uri"], state["manifest"], state["max_open"], state.get("cache"))
+        self.__init__(
+            state["uri"],
+            state["manifest"],
+            state["max_open"],
+            state.get("cache"),
+            state.get("max_mapped", DEFAULT_MAPPED_BYTES),
+        )
 
     # -- metadata ------------------------------------------------------------------------------
 
@@ -362,7 +383,14 @@ class ClipStore:
                 f"position {pos} is past its end"
             )
         shard, row = idx.locate(pos + start)
-        return self._shard(shard).row(row)
+        opened = self._shard(shard)
+        got = opened.row(row)
+        if self._local and opened.batches is None:
+            opened.touched += opened.frame_bytes  # a repeated row counts again: an upper bound
+            self._mapped += opened.frame_bytes
+            if self._mapped > self.max_mapped_bytes:
+                self._trim()
+        return got
 
     def _shard(self, shard: ShardInfo) -> _OpenShard:
         opened = self._open.get(shard.path)
@@ -371,9 +399,21 @@ class ClipStore:
             return opened
         opened = self._open_shard(shard)
         self._open[shard.path] = opened
-        while len(self._open) > self.max_open_shards:
-            self._open.popitem(last=False)  # drops the memory map with its last reference
+        if self._local:
+            self._mapped += opened.touched
+        self._trim()
         return opened
+
+    def _trim(self) -> None:
+        """Drop the least recently used shards (a memory map goes with its last reference)
+        while too many are open or, locally, their maps hold too many bytes read; never the
+        most recent one, which is being read."""
+        while len(self._open) > 1 and (
+            len(self._open) > self.max_open_shards or self._mapped > self.max_mapped_bytes
+        ):
+            _, dropped = self._open.popitem(last=False)
+            if self._local:
+                self._mapped -= dropped.touched
 
     def _open_shard(self, shard: ShardInfo) -> _OpenShard:
         path = f"{self._root}/{shard.path}"
@@ -405,8 +445,21 @@ class ClipStore:
                     # process first opened it, so only the footer is read (as bare pyarrow
                     # does); a batch is parsed when one of its rows is read.
                     return _OpenShard(shard, path, reader=reader, verified=True)
+                # First open in this process: every row checked, through a map that is closed
+                # afterwards (reading every batch header maps the pages around each, ~4 MiB of
+                # a 64-frame shard); reads go through a fresh map, footer only.
                 table = reader.read_all()  # batches view the memory map: nothing is copied
-                parts = table.to_batches()
+                if table.num_rows != shard.num_rows:
+                    raise StoreError(
+                        f"{path}: shard holds {table.num_rows} rows; manifest says {shard.num_rows}"
+                    )
+                _check_rows(
+                    shard, path, table.drop_columns(["image"]).combine_chunks().to_batches()[0], 0
+                )
+                del table, reader, source
+                self._verified.add(shard.path)
+                reader = pa.ipc.open_file(pa.memory_map(path, "r"))
+                return _OpenShard(shard, path, reader=reader, verified=True)
             else:  # version 1: one batch for the whole shard (read whole: it is all one range)
                 table = reader.read_all()
                 parts = (
