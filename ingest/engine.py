@@ -9,8 +9,10 @@
    committed with both.
 
 The store is a local folder or a URI (``s3://bucket/store``, ``core.store.location``). On
-object storage each worker uploads its own shards (staged on its own disk), so Ray tasks on
-other nodes need no shared filesystem; the driver writes the indexes and the manifest.
+object storage each worker uploads its own shards (staged on its own disk), and a Ray task
+receives its chunk's input bytes with it (read by the driver), so Ray tasks on other nodes need
+no shared filesystem, for the source or the store; the driver writes the indexes and the
+manifest.
 
 Resumable: the plan of each unfinished sequence is kept in ``STORE/.ingest/NAME.json``. A rerun
 with the same ``source_key`` reuses every shard already renamed into place (its checksum is
@@ -78,9 +80,11 @@ class Source(Protocol):
         """Rows (write_shard's columns) for source frames first..last inclusive."""
         ...
 
-    def job(self, sequence: str, first: int, last: int) -> Source:
+    def job(self, sequence: str, first: int, last: int, carry: bool = False) -> Source:
         """The source a worker receives for one chunk: itself, or a part of it holding only
-        what that chunk needs (so that sending each chunk costs O(chunk), not O(sequence))."""
+        what that chunk needs (so that sending each chunk costs O(chunk), not O(sequence)).
+        ``carry``: the job holds the chunk's input bytes too, read here, for a worker on
+        another machine that cannot see the source's files (a Ray task)."""
         ...
 
 
@@ -317,7 +321,10 @@ class _RayPool:
         env = _storage_env()
 
         def submit(c: Chunk):
-            return self.task.remote(source.job(c.sequence, c.first, c.last), root, c, env)
+            # The source's bytes travel with the task (Ray's object store): no node but this
+            # one needs to see the KITTI folder or the MCAP log.
+            job = source.job(c.sequence, c.first, c.last, carry=True)
+            return self.task.remote(job, root, c, env)
 
         yield from _bounded(chunks, submit, next_done, self.limit)
 

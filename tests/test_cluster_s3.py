@@ -18,6 +18,7 @@ In its own module so that no other Ray instance of the test session is alive mea
 
 import json
 import os
+import secrets
 import shutil
 import socket
 import subprocess
@@ -61,8 +62,12 @@ def cluster(tmp_path_factory):
     own temp dirs, and no AWS_* variables."""
     if not RAY.exists():
         pytest.skip(f"{RAY} missing: the ray CLI is not installed beside this Python")
-    base = {k: v for k, v in os.environ.items() if not k.startswith("AWS_")}
+    base = {k: v for k, v in os.environ.items() if not k.startswith(("AWS_", "RAY_AUTH"))}
     base["RAY_USAGE_STATS_ENABLED"] = "0"
+    # Ray 2.61 turns token authentication on for every cluster: each node and each client
+    # gets the cluster's token as users give it (RAY_AUTH_TOKEN, as KubeRay sets it), not
+    # through a ~/.ray/auth_token that the two nodes would share.
+    base |= {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32)}
     tag = f"{os.getpid() % 100000}"
     temps = [Path(f"/tmp/rh{tag}"), Path(f"/tmp/rw{tag}")]  # short: they hold Unix sockets
     gcs, dash = free_port(), free_port()
@@ -164,15 +169,20 @@ def _stop(temps: list[Path]) -> None:
         shutil.rmtree(t, ignore_errors=True)
 
 
-def _nodes_of(dashboard: str, kind: str, name: str) -> set[str]:
-    """Node ids of the tasks (or actors) called ``name``, from Ray's state API."""
-    from ray.util.state import list_actors, list_tasks
-
+def _nodes_of(cluster: dict, kind: str, name: str) -> set[str]:
+    """Node ids of the tasks (or actors) called ``name``, from Ray's state API, asked by a
+    client of its own that holds the cluster's token (this test process may hold another
+    one, from a local ray.init() of an earlier test)."""
     if kind == "task":
-        rows = list_tasks(address=dashboard, filters=[("name", "=", name)], limit=10000)
+        query = f"list_tasks(address={cluster['dashboard']!r}, filters=[('name', '=', {name!r})], limit=10000)"
     else:
-        rows = list_actors(address=dashboard, filters=[("class_name", "=", name)], limit=1000)
-    return {r.node_id for r in rows if r.node_id}
+        query = f"list_actors(address={cluster['dashboard']!r}, filters=[('class_name', '=', {name!r})], limit=1000)"
+    code = (
+        "import json\nfrom ray.util.state import list_actors, list_tasks\n"
+        f"print(json.dumps(sorted({{r.node_id for r in {query} if r.node_id}})))"
+    )
+    done = _run([sys.executable, "-c", code], cluster["env"])
+    return set(json.loads(done.stdout.strip().splitlines()[-1]))
 
 
 def test_ingest_train_evaluate_export_infer_on_two_nodes_and_s3(cluster, s3, tmp_path):
@@ -187,7 +197,7 @@ def test_ingest_train_evaluate_export_infer_on_two_nodes_and_s3(cluster, s3, tmp
     # on the second node from the source bytes the driver sent with them
     _run([sys.executable, "-m", "ingest.cli", "kitti", str(src), "--out", store,
           "--frames-per-shard", "4", "--ray", cluster["gcs"], "-q"], env)  # fmt: skip
-    assert len(_nodes_of(cluster["dashboard"], "task", "_run_chunk")) == 2
+    assert len(_nodes_of(cluster, "task", "_run_chunk")) == 2
     _run([sys.executable, "-m", "ingest.cli", "verify", store], env)
     # a plain local --out on a two-node cluster: refused before anything is written (each
     # task would write onto its own node's disk)
@@ -208,13 +218,13 @@ def test_ingest_train_evaluate_export_infer_on_two_nodes_and_s3(cluster, s3, tmp
         "[scaling]\nnum_workers = 2\ncpus_per_worker = 0.5\n"
         "[scaling.resources_per_worker]\ntrainer_slot = 1\n"
     )
-    secrets = {k: v for k, v in env.items() if k.startswith("AWS_")}
+    aws_keys = {k: v for k, v in env.items() if k.startswith("AWS_")}
     job = [str(RAY), "job", "submit", f"--address={cluster['dashboard']}", "--working-dir",
-           str(ROOT), "--runtime-env-json", json.dumps({"env_vars": secrets}), "--",
+           str(ROOT), "--runtime-env-json", json.dumps({"env_vars": aws_keys}), "--",
            sys.executable, "-m", "trainer.main", "--config", str(config), "-q"]  # fmt: skip
     done = _run(job, {k: v for k, v in env.items() if not k.startswith("AWS_")}, timeout=600)
     assert "trainer: done" in done.stdout
-    assert len(_nodes_of(cluster["dashboard"], "actor", "RayTrainWorker")) == 2
+    assert len(_nodes_of(cluster, "actor", "RayTrainWorker")) == 2
     # each rank read its frames through its own node's cache
     assert all(any(c.rglob("*-*")) for c in cluster["caches"])
 

@@ -3,6 +3,7 @@
 In its own module so that no other Ray instance of the test session is alive meanwhile."""
 
 import os
+import secrets
 import socket
 import subprocess
 import sys
@@ -33,7 +34,11 @@ def test_ray_job_submit_against_a_started_cluster(tmp_path):
     cfg_path = tmp_path / "job.toml"
     save_config(tiny_config(store, tmp_path / "run", "scaling.num_workers=2"), cfg_path)
     temp = Path(f"/tmp/rj{os.getpid()}")  # short: it holds Unix sockets
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
+    # Ray 2.61 runs every cluster with token authentication: the cluster and its clients
+    # share this token (without it `ray start --head` refuses to start, unless some earlier
+    # local ray.init() happened to leave a ~/.ray/auth_token behind).
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "token",
+           "RAY_AUTH_TOKEN": secrets.token_hex(32)}  # fmt: skip
     dash = free_port()
     # Every port Ray would take by default is chosen free, so a stray Ray elsewhere on the
     # machine cannot make the job agent fail to bind.
