@@ -24,6 +24,37 @@ def test_ray_cluster_launcher_config():
     assert cfg["available_node_types"]["head"]["resources"] == {"CPU": 0}
     assert any("ray start --head" in c for c in cfg["head_start_ray_commands"])
     assert any("$RAY_HEAD_IP:6379" in c for c in cfg["worker_start_ray_commands"])
+    # Ray's own schema: the file is one `ray up` accepts (a misspelt key or mode fails here).
+    from ray.autoscaler._private.util import prepare_config, validate_config
+
+    validate_config(prepare_config(cfg))
+    assert cfg["auth_mode"] == "token"  # `ray up` ships the token to every node
+
+
+def _ray_cluster_specs():
+    """(file, RayClusterSpec) of every Ray cluster the KubeRay manifests start; the nightly's
+    RayJob is a string inside its ConfigMap."""
+    for name in ("deploy/k8s/raycluster.yaml", "deploy/k8s/rayjob-train.yaml"):
+        doc = yaml.safe_load((ROOT / name).read_text())
+        yield name, doc["spec"].get("rayClusterSpec", doc["spec"])
+    name = "deploy/nightly/k8s-cronjob.yaml"
+    docs = list(yaml.safe_load_all((ROOT / name).read_text()))
+    maps = [d for d in docs if d["kind"] == "ConfigMap" and "rayjob.yaml" in d.get("data", {})]
+    yield name, yaml.safe_load(maps[0]["data"]["rayjob.yaml"])["spec"]["rayClusterSpec"]
+
+
+def test_every_ray_cluster_runs_with_the_token_the_docs_tell_users_to_make():
+    """Ray 2.61 runs every cluster with token authentication (a `ray start --head` without a
+    token refuses to start: tests/test_cluster_s3.py gives each node and client the token):
+    every KubeRay cluster takes its token from the one Secret that storage.yaml and
+    docs/deploy.md tell a user to create, so a client can hold it too."""
+    specs = list(_ray_cluster_specs())
+    assert len(specs) == 3
+    for name, spec in specs:
+        assert spec["authOptions"] == {"mode": "token", "secretName": "poseconvgru-ray-token"}, name
+    create = "kubectl create secret generic poseconvgru-ray-token --from-literal=auth_token="
+    assert create in (ROOT / "deploy/k8s/storage.yaml").read_text()
+    assert create in (ROOT / "docs/deploy.md").read_text()
 
 
 def test_kuberay_rayjob_entrypoint_is_a_valid_training_command():

@@ -9,6 +9,10 @@
 # persists each epoch_NNNN there, so no node's disk holds anything the run needs. The nodes get
 # S3 access from the instance profile below (no keys in files). See docs/deploy.md.
 cluster_name: poseconvgru
+# Ray 2.61 runs every cluster with token authentication: `ray up` ships this machine's token
+# (RAY_AUTH_TOKEN, or ~/.ray/auth_token, made if missing) to every node, so the `ray job
+# submit` above, from this machine, holds the cluster's token.
+auth_mode: token
 max_workers: 4
 upscaling_speed: 1.0
 idle_timeout_minutes: 10

@@ -2,6 +2,7 @@
 # `ray job submit` (needs the KubeRay operator, ray.io/v1 CRDs, and the NVIDIA device plugin).
 #   kubectl apply -f deploy/k8s/raycluster.yaml
 #   kubectl port-forward svc/poseconvgru-head-svc 8265:8265
+#   export RAY_AUTH_TOKEN=$(kubectl get secret poseconvgru-ray-token -o jsonpath='{.data.auth_token}' | base64 -d)
 #   RAY_ADDRESS=http://127.0.0.1:8265 ray job submit --working-dir . -- \
 #       python -m trainer.main --config configs/paper.toml --workers 8 --set scaling.use_gpu=true \
 #       --store s3://my-bucket/shards/kitti --run-dir s3://my-bucket/runs/paper
@@ -14,6 +15,9 @@ metadata:
 spec:
   rayVersion: "2.61.0"
   enableInTreeAutoscaling: true
+  # Ray 2.61 runs every cluster with token authentication: KubeRay (>= 1.6) gives every pod
+  # the token of this Secret (storage.yaml says how to make it), and clients use the same one.
+  authOptions: {mode: token, secretName: poseconvgru-ray-token}
   headGroupSpec:
     rayStartParams:
       dashboard-host: "0.0.0.0"

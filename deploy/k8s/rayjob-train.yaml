@@ -21,6 +21,7 @@ spec:
   backoffLimit: 0                 # Ray Train's own FailureConfig retries failed workers
   rayClusterSpec:
     rayVersion: "2.61.0"
+    authOptions: {mode: token, secretName: poseconvgru-ray-token}   # Ray 2.61: every cluster
     headGroupSpec:
       rayStartParams:
         num-cpus: "0"

@@ -44,6 +44,7 @@ data:
       shutdownAfterJobFinishes: true
       ttlSecondsAfterFinished: 3600
       rayClusterSpec:
+        authOptions: {mode: token, secretName: poseconvgru-ray-token}   # Ray 2.61: every cluster
         headGroupSpec:
           rayStartParams: {}
           template:
