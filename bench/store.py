@@ -293,9 +293,16 @@ def main() -> None:
          f"{b / nc:.2f}"],
     ]))  # fmt: skip
     # Gated against the faster bare loop: the store's own overhead, whichever way a plain loop
-    # is written.
-    best = min(b, bi)
-    print(f"store against the faster bare loop: {best / s:.2f}")
+    # is written. Round by round (the four passes of a round run back to back, so the machine's
+    # drift, which moved one reader's rate by ±10 % between rounds, hits them alike), then the
+    # median of the rounds' ratios; the ratio of the medians, from different rounds, is shown
+    # beside it.
+    paired = [min(tb, tbi) / ts for ts, tb, tbi in
+              zip(times["store"], times["bare"], times["bare-into"], strict=True)]  # fmt: skip
+    read_ratio = common.median(paired)
+    print("store against the faster bare loop, round by round: "
+          + " ".join(f"{r:.2f}" for r in paired)
+          + f"; median {read_ratio:.2f} (ratio of the medians: {min(b, bi) / s:.2f})")  # fmt: skip
     # What the reader's row checksums (shard metadata against the manifest's CRC-32s, once per
     # shard opened) cost inside the store side's time above.
     batches = []
@@ -325,8 +332,8 @@ def main() -> None:
     checks = 1 - crc_s / s
     print(f"bench: store_row_checks ratio={checks:.3f} target=0.98 "
           f"{'pass' if checks >= 0.98 else 'FAIL'}")  # fmt: skip
-    print(f"bench: store_read ratio={best / s:.2f} target=0.90 "
-          f"{'pass' if best / s >= 0.9 else 'FAIL'}")  # fmt: skip
+    print(f"bench: store_read ratio={read_ratio:.2f} target=0.90 "
+          f"{'pass' if read_ratio >= 0.9 else 'FAIL'}")  # fmt: skip
     print(
         f"bench: store_rss_3x ratio={growth:.2f} target=1.10 {'pass' if growth <= 1.1 else 'FAIL'}"
     )
