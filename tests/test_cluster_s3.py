@@ -18,9 +18,7 @@ In its own module so that no other Ray instance of the test session is alive mea
 
 import json
 import os
-import secrets
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -29,24 +27,11 @@ from pathlib import Path
 
 import pytest
 from factories import make_kitti
+from ray_nodes import cluster_env, free_port, node_ports, stop_nodes
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
 RAY = Path(sys.executable).with_name("ray")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _ports() -> list[str]:
-    # Two raylets on one host: every port Ray would take by default is chosen free.
-    return [f"--dashboard-agent-listen-port={free_port()}",
-            f"--dashboard-agent-grpc-port={free_port()}", f"--metrics-export-port={free_port()}",
-            f"--runtime-env-agent-port={free_port()}", f"--node-manager-port={free_port()}",
-            f"--object-manager-port={free_port()}"]  # fmt: skip
 
 
 def _run(cmd, env, timeout=300, check=True):
@@ -62,20 +47,16 @@ def cluster(tmp_path_factory):
     own temp dirs, and no AWS_* variables."""
     if not RAY.exists():
         pytest.skip(f"{RAY} missing: the ray CLI is not installed beside this Python")
-    base = {k: v for k, v in os.environ.items() if not k.startswith(("AWS_", "RAY_AUTH"))}
-    base["RAY_USAGE_STATS_ENABLED"] = "0"
-    # Ray 2.61 turns token authentication on for every cluster: each node and each client
-    # gets the cluster's token as users give it (RAY_AUTH_TOKEN, as KubeRay sets it), not
-    # through a ~/.ray/auth_token that the two nodes would share.
-    base |= {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(32)}
+    # Each node and each client holds the cluster's token (ray_nodes.cluster_env).
+    base = cluster_env({k: v for k, v in os.environ.items() if not k.startswith("AWS_")})
     tag = f"{os.getpid() % 100000}"
     temps = [Path(f"/tmp/rh{tag}"), Path(f"/tmp/rw{tag}")]  # short: they hold Unix sockets
     gcs, dash = free_port(), free_port()
     head = [str(RAY), "start", "--head", f"--port={gcs}", "--num-cpus=1",
             '--resources={"slot_a": 1, "trainer_slot": 1}', f"--dashboard-port={dash}", f"--temp-dir={temps[0]}",
-            "--disable-usage-stats", *_ports()]  # fmt: skip
+            "--disable-usage-stats", *node_ports()]  # fmt: skip
     worker = [str(RAY), "start", f"--address=127.0.0.1:{gcs}", "--num-cpus=1",
-              '--resources={"slot_b": 1, "trainer_slot": 1}', f"--temp-dir={temps[1]}", *_ports()]  # fmt: skip
+              '--resources={"slot_b": 1, "trainer_slot": 1}', f"--temp-dir={temps[1]}", *node_ports()]  # fmt: skip
     caches = [tmp_path_factory.mktemp("cache-a"), tmp_path_factory.mktemp("cache-b")]
     head_only = tmp_path_factory.mktemp("head-only")  # the ingest source: the head's disk only
     hides = _can_hide()
@@ -102,7 +83,7 @@ def cluster(tmp_path_factory):
         yield {"gcs": f"127.0.0.1:{gcs}", "dashboard": f"http://127.0.0.1:{dash}", "env": base,
                "caches": caches, "head_only": head_only, "hides": hides}  # fmt: skip
     finally:
-        _stop(temps)
+        stop_nodes(temps, gcs)
 
 
 def _can_hide() -> bool:
@@ -133,40 +114,6 @@ def _visible_on(cluster: dict, resource: str, path: Path) -> bool:
     )
     done = _run([sys.executable, "-c", code], {**cluster["env"], "RAY_ADDRESS": cluster["gcs"]})
     return "visible True" in done.stdout
-
-
-def _stop(temps: list[Path]) -> None:
-    """Stop this cluster's processes only (every one names its node's temp dir in its command
-    line, or has a parent that does): `ray stop` would stop every Ray on the machine."""
-    import psutil
-
-    ours = []
-    for p in psutil.process_iter(["cmdline"]):
-        try:
-            line = " ".join(p.info["cmdline"] or [])
-        except (psutil.Error, TypeError):
-            continue
-        if any(str(t) in line for t in temps):
-            ours.append(p)
-    procs = {p.pid: p for p in ours}
-    for p in ours:
-        try:
-            procs.update({c.pid: c for c in p.children(recursive=True)})
-        except psutil.Error:
-            pass
-    for p in procs.values():
-        try:
-            p.terminate()
-        except psutil.Error:
-            pass
-    _, alive = psutil.wait_procs(list(procs.values()), timeout=15)
-    for p in alive:
-        try:
-            p.kill()
-        except psutil.Error:
-            pass
-    for t in temps:
-        shutil.rmtree(t, ignore_errors=True)
 
 
 def _nodes_of(cluster: dict, kind: str, name: str) -> set[str]:

@@ -1,16 +1,16 @@
-"""``ray start --head`` + ``ray job submit -- python -m trainer.main`` + ``ray stop``, end to end.
+"""``ray start --head`` + ``ray job submit -- python -m trainer.main``, end to end; then the
+test stops the node it started (and no other Ray on the machine).
 
 In its own module so that no other Ray instance of the test session is alive meanwhile."""
 
 import os
-import secrets
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
+from ray_nodes import cluster_env, free_port, node_ports, stop_nodes
 from trainer_setup import tiny_config, tiny_store
 
 from trainer import checkpoint as ckpt
@@ -18,12 +18,6 @@ from trainer.config import save_config
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_ray_job_submit_against_a_started_cluster(tmp_path):
@@ -34,21 +28,16 @@ def test_ray_job_submit_against_a_started_cluster(tmp_path):
     cfg_path = tmp_path / "job.toml"
     save_config(tiny_config(store, tmp_path / "run", "scaling.num_workers=2"), cfg_path)
     temp = Path(f"/tmp/rj{os.getpid()}")  # short: it holds Unix sockets
-    # Ray 2.61 runs every cluster with token authentication: the cluster and its clients
-    # share this token (without it `ray start --head` refuses to start, unless some earlier
-    # local ray.init() happened to leave a ~/.ray/auth_token behind).
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_MODE": "token",
-           "RAY_AUTH_TOKEN": secrets.token_hex(32)}  # fmt: skip
+    env = cluster_env()  # the cluster and its clients hold one token of their own
     dash = free_port()
     # Every port Ray would take by default is chosen free, so a stray Ray elsewhere on the
     # machine cannot make the job agent fail to bind.
-    start = [str(ray_bin), "start", "--head", f"--port={free_port()}", "--num-cpus=2",
-             f"--dashboard-port={dash}", f"--dashboard-agent-listen-port={free_port()}",
-             f"--dashboard-agent-grpc-port={free_port()}", f"--metrics-export-port={free_port()}",
-             f"--runtime-env-agent-port={free_port()}", f"--temp-dir={temp}",
-             "--disable-usage-stats"]  # fmt: skip
-    subprocess.run(start, check=True, env=env, capture_output=True, timeout=120)
+    gcs = free_port()
+    start = [str(ray_bin), "start", "--head", f"--port={gcs}", "--num-cpus=2",
+             f"--dashboard-port={dash}", f"--temp-dir={temp}", "--disable-usage-stats",
+             *node_ports()]  # fmt: skip
     try:
+        subprocess.run(start, check=True, env=env, capture_output=True, timeout=120)
         deadline = time.monotonic() + 90
         while True:  # the job agent comes up a little after `ray start` returns
             job = subprocess.run(
@@ -64,4 +53,4 @@ def test_ray_job_submit_against_a_started_cluster(tmp_path):
         assert "trainer: done" in job.stdout
         assert ckpt.read_meta(tmp_path / "run" / "epoch_0001")["epoch"] == 1
     finally:
-        subprocess.run([str(ray_bin), "stop", "--force"], env=env, capture_output=True, timeout=120)
+        stop_nodes([temp], gcs)
