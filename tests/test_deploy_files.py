@@ -31,12 +31,15 @@ def test_ray_cluster_launcher_config():
     assert cfg["auth_mode"] == "token"  # `ray up` ships the token to every node
 
 
-def _ray_cluster_specs():
-    """(file, RayClusterSpec) of every Ray cluster the KubeRay manifests start; the nightly's
-    RayJob is a string inside its ConfigMap."""
+def _ray_cluster_specs(nightly: bool = True):
+    """(file, RayClusterSpec) of every Ray cluster the KubeRay manifests start: the training
+    RayCluster and RayJob, and with ``nightly`` the nightly's RayJob (a string inside its
+    ConfigMap; a small CPU cluster of its own, without the S3 Secret or a pinned rayVersion)."""
     for name in ("deploy/k8s/raycluster.yaml", "deploy/k8s/rayjob-train.yaml"):
         doc = yaml.safe_load((ROOT / name).read_text())
         yield name, doc["spec"].get("rayClusterSpec", doc["spec"])
+    if not nightly:
+        return
     name = "deploy/nightly/k8s-cronjob.yaml"
     docs = list(yaml.safe_load_all((ROOT / name).read_text()))
     maps = [d for d in docs if d["kind"] == "ConfigMap" and "rayjob.yaml" in d.get("data", {})]
@@ -90,9 +93,7 @@ def test_every_ray_pod_gets_the_s3_variables_as_the_two_node_test_needs_them():
     """tests/test_cluster_s3.py proves the nodes need nothing but the AWS_* variables (and the
     store and run on s3://): every head and worker container of the KubeRay manifests gets them
     from the poseconvgru-s3 Secret."""
-    for name in ("deploy/k8s/raycluster.yaml", "deploy/k8s/rayjob-train.yaml"):
-        doc = yaml.safe_load((ROOT / name).read_text())
-        spec = doc["spec"].get("rayClusterSpec", doc["spec"])
+    for name, spec in _ray_cluster_specs(nightly=False):
         groups = [spec["headGroupSpec"], *spec["workerGroupSpecs"]]
         for g in groups:
             for c in g["template"]["spec"]["containers"]:
@@ -124,9 +125,7 @@ def test_the_dockerfile_builds_the_image_the_manifests_name_with_the_pinned_vers
     ray_version = args["RAY_VERSION"]
     # The Ray the tests run is the Ray of the image, of every manifest, and of pyproject's pin.
     assert ray.__version__ == ray_version
-    for name in ("deploy/k8s/raycluster.yaml", "deploy/k8s/rayjob-train.yaml"):
-        doc = yaml.safe_load((ROOT / name).read_text())
-        spec = doc["spec"].get("rayClusterSpec", doc["spec"])
+    for name, spec in _ray_cluster_specs(nightly=False):
         assert spec["rayVersion"] == ray_version, name
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
     assert f"ray[default,train]>={ray_version.rsplit('.', 1)[0]}" in project["dependencies"]
