@@ -117,19 +117,13 @@ def _visible_on(cluster: dict, resource: str, path: Path) -> bool:
 
 
 def _nodes_of(cluster: dict, kind: str, name: str) -> set[str]:
-    """Node ids of the tasks (or actors) called ``name``, from Ray's state API, asked by a
-    client of its own that holds the cluster's token (this test process may hold another
-    one, from a local ray.init() of an earlier test)."""
-    if kind == "task":
-        query = f"list_tasks(address={cluster['dashboard']!r}, filters=[('name', '=', {name!r})], limit=10000)"
-    else:
-        query = f"list_actors(address={cluster['dashboard']!r}, filters=[('class_name', '=', {name!r})], limit=1000)"
-    code = (
-        "import json\nfrom ray.util.state import list_actors, list_tasks\n"
-        f"print(json.dumps(sorted({{r.node_id for r in {query} if r.node_id}})))"
-    )
-    done = _run([sys.executable, "-c", code], cluster["env"])
-    return set(json.loads(done.stdout.strip().splitlines()[-1]))
+    """Node ids of the ``kind`` ("tasks" or "actors") called ``name``, from `ray list` (Ray's
+    state API), run with the cluster's token (this test process may hold another one, from a
+    local ray.init() of an earlier test)."""
+    key = "name" if kind == "tasks" else "class_name"
+    done = _run([str(RAY), "list", kind, f"--filter={key}={name}", "--limit=10000",
+                 "--format=json", f"--address={cluster['gcs']}"], cluster["env"])  # fmt: skip
+    return {r["node_id"] for r in json.loads(done.stdout) if r.get("node_id")}
 
 
 def test_ingest_train_evaluate_export_infer_on_two_nodes_and_s3(cluster, s3, tmp_path):
@@ -144,7 +138,7 @@ def test_ingest_train_evaluate_export_infer_on_two_nodes_and_s3(cluster, s3, tmp
     # on the second node from the source bytes the driver sent with them
     _run([sys.executable, "-m", "ingest.cli", "kitti", str(src), "--out", store,
           "--frames-per-shard", "4", "--ray", cluster["gcs"], "-q"], env)  # fmt: skip
-    assert len(_nodes_of(cluster, "task", "_run_chunk")) == 2
+    assert len(_nodes_of(cluster, "tasks", "_run_chunk")) == 2
     _run([sys.executable, "-m", "ingest.cli", "verify", store], env)
     # a plain local --out on a two-node cluster: refused before anything is written (each
     # task would write onto its own node's disk)
@@ -171,7 +165,7 @@ def test_ingest_train_evaluate_export_infer_on_two_nodes_and_s3(cluster, s3, tmp
            sys.executable, "-m", "trainer.main", "--config", str(config), "-q"]  # fmt: skip
     done = _run(job, {k: v for k, v in env.items() if not k.startswith("AWS_")}, timeout=600)
     assert "trainer: done" in done.stdout
-    assert len(_nodes_of(cluster, "actor", "RayTrainWorker")) == 2
+    assert len(_nodes_of(cluster, "actors", "RayTrainWorker")) == 2
     # each rank read its frames through its own node's cache
     assert all(any(c.rglob("*-*")) for c in cluster["caches"])
 
