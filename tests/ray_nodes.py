@@ -1,5 +1,6 @@
 """Helpers for the tests that start Ray nodes with `ray start` (test_cluster_s3, test_trainer_job):
-free ports, the cluster's token, and stopping only the nodes a test started."""
+free ports, the cluster's token, starting a node (again, where it did not come up), and stopping
+only the nodes a test started."""
 
 from __future__ import annotations
 
@@ -8,6 +9,9 @@ import re
 import secrets
 import shutil
 import socket
+import subprocess
+import time
+import warnings
 from pathlib import Path
 
 
@@ -39,22 +43,58 @@ def cluster_env(base: dict[str, str] | None = None) -> dict[str, str]:
                   "RAY_AUTH_TOKEN": secrets.token_hex(32)}  # fmt: skip
 
 
-def stop_nodes(temps: list[Path], gcs_port: int) -> None:
+def start_node(
+    cmd: list[str], env: dict[str, str], temp: Path, attempts: int = 3, pause_s: float = 5
+) -> None:
+    """Run `ray start` (``cmd``, whose node keeps its files in ``temp``) until the node comes up.
+
+    `ray start` gives a node's raylet a fixed 30 s to register with the GCS (ray/_private/node.py)
+    and fails otherwise; on a loaded 2-core machine a second node started right after the head
+    has missed that (CI of stop 22). A failed try's processes are stopped and it is tried again,
+    with a warning that carries the node's own logs; the last failure fails with them."""
+    for attempt in range(1, attempts + 1):
+        done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+        if done.returncode == 0:
+            return
+        said = f"{done.stdout[-1500:]}\n{done.stderr[-1500:]}\n{node_logs(temp)}"
+        stop_nodes([temp])  # this node's processes only: the head of a cluster stays up
+        if attempt == attempts:
+            raise AssertionError(f"{cmd[:3]}... failed {attempts} times; the last:\n{said}")
+        warnings.warn(f"`ray start` try {attempt} failed, trying again:\n{said}", stacklevel=2)
+        time.sleep(pause_s * attempt)
+
+
+def node_logs(temp: Path, chars: int = 2000) -> str:
+    """The ends of the raylet's and the GCS's logs of the node that keeps its files in ``temp``."""
+    logs = temp / "session_latest" / "logs"
+    out = []
+    for name in ("raylet.out", "raylet.err", "gcs_server.out", "gcs_server.err"):
+        try:
+            text = (logs / name).read_text(errors="replace")
+        except OSError:
+            continue
+        if text.strip():
+            out.append(f"--- {logs / name} (end) ---\n{text[-chars:]}")
+    return "\n".join(out) or f"(no raylet or GCS log under {logs})"
+
+
+def stop_nodes(temps: list[Path], gcs_port: int | None = None) -> None:
     """Stop the processes of the cluster whose nodes were started with these temp dirs and
     whose GCS listens on ``gcs_port``, and only those, then remove the dirs: `ray stop` would
     stop every Ray on the machine. A node's processes name its temp dir in their command line,
     or have a parent that does; the Ray client server, which `ray start --head` daemonises on
-    its own, names only the GCS address."""
+    its own, names only the GCS address. Without ``gcs_port``, only the processes that name
+    these temp dirs (a worker node's)."""
     import psutil
 
-    gcs = re.compile(rf"--(gcs-)?address=\S+:{gcs_port}(\s|$)")
+    gcs = re.compile(rf"--(gcs-)?address=\S+:{gcs_port}(\s|$)") if gcs_port else None
     ours = []
     for p in psutil.process_iter(["cmdline"]):
         try:
             line = " ".join(p.info["cmdline"] or [])
         except (psutil.Error, TypeError):
             continue
-        if any(str(t) in line for t in temps) or gcs.search(line):
+        if any(str(t) in line for t in temps) or (gcs and gcs.search(line)):
             ours.append(p)
     procs = {p.pid: p for p in ours}
     for p in ours:

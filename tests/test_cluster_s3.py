@@ -27,7 +27,7 @@ from pathlib import Path
 
 import pytest
 from factories import make_kitti
-from ray_nodes import cluster_env, free_port, node_ports, stop_nodes
+from ray_nodes import cluster_env, free_port, node_ports, start_node, stop_nodes
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,30 +60,46 @@ def cluster(tmp_path_factory):
     caches = [tmp_path_factory.mktemp("cache-a"), tmp_path_factory.mktemp("cache-b")]
     head_only = tmp_path_factory.mktemp("head-only")  # the ingest source: the head's disk only
     hides = _can_hide()
-    if hides:  # each node's processes see an empty folder where the other's files are
-        head = _hiding([caches[1]], head)
-        worker = _hiding([caches[0], head_only], worker)
-    else:
+    if not hides:
         warnings.warn(
             "unshare --mount is not permitted here: the nodes see each other's files", stacklevel=1
         )
+    env = {**base, "RAY_ADDRESS": f"127.0.0.1:{gcs}"}
     try:
-        # each node's processes get its own shard cache (POSECONVGRU_CACHE of `ray start`)
-        _run(head, {**base, "POSECONVGRU_CACHE": str(caches[0])}, timeout=120)
-        _run(worker, {**base, "POSECONVGRU_CACHE": str(caches[1])}, timeout=120)
-        env = {**base, "RAY_ADDRESS": f"127.0.0.1:{gcs}"}
-        deadline = time.monotonic() + 60
-        while True:
-            probe = _run([sys.executable, "-c", "import ray; ray.init(); "
-                          "print(sum(n['Alive'] for n in ray.nodes()))"], env, check=False)  # fmt: skip
-            if probe.stdout.strip().endswith("2") or time.monotonic() > deadline:
-                break
-            time.sleep(1)
-        assert probe.stdout.strip().endswith("2"), probe.stdout + probe.stderr
+        # each node's processes get its own shard cache (POSECONVGRU_CACHE of `ray start`) and
+        # see an empty folder where the other's files are; the second node starts once the
+        # head is up, not while the head's agents still compete for the two cores with its
+        # raylet's 30 s to register (ray_nodes.start_node)
+        for cmd, cache, temp, hide, alive in ((head, caches[0], temps[0], [caches[1]], 1),
+                                              (worker, caches[1], temps[1], [caches[0], head_only], 2)):  # fmt: skip
+            node_env = {**base, "POSECONVGRU_CACHE": str(cache)}
+            try:
+                start_node(_hiding(hide, cmd) if hides else cmd, node_env, temp, 2 if hides else 3)
+            except AssertionError as e:
+                if not hides:
+                    raise
+                # a node that comes up only where it sees it all: the rest still runs on two
+                warnings.warn(f"a node did not start in a mount namespace of its own, so the "
+                              f"nodes see each other's files:\n{e}", stacklevel=1)  # fmt: skip
+                hides = False
+                start_node(cmd, node_env, temp)
+            _wait_for_nodes(env, alive)
         yield {"gcs": f"127.0.0.1:{gcs}", "dashboard": f"http://127.0.0.1:{dash}", "env": base,
                "caches": caches, "head_only": head_only, "hides": hides}  # fmt: skip
     finally:
         stop_nodes(temps, gcs)
+
+
+def _wait_for_nodes(env: dict[str, str], count: int, within_s: float = 60) -> None:
+    """Wait until the cluster at ``env``'s RAY_ADDRESS has ``count`` nodes alive."""
+    deadline = time.monotonic() + within_s
+    while True:
+        probe = _run([sys.executable, "-c", "import ray; ray.init(); "
+                      "print(sum(n['Alive'] for n in ray.nodes()))"], env, check=False)  # fmt: skip
+        if probe.stdout.strip().endswith(str(count)) or time.monotonic() > deadline:
+            break
+        time.sleep(1)
+    assert probe.stdout.strip().endswith(str(count)), probe.stdout + probe.stderr
 
 
 def _can_hide() -> bool:

@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
-from ray_nodes import cluster_env, free_port, node_ports, stop_nodes
+from ray_nodes import cluster_env, free_port, node_ports, start_node, stop_nodes
 from trainer_setup import tiny_config, tiny_store
 
 from trainer import checkpoint as ckpt
@@ -37,7 +37,7 @@ def test_ray_job_submit_against_a_started_cluster(tmp_path):
              f"--dashboard-port={dash}", f"--temp-dir={temp}", "--disable-usage-stats",
              *node_ports()]  # fmt: skip
     try:
-        subprocess.run(start, check=True, env=env, capture_output=True, timeout=120)
+        start_node(start, env, temp)
         deadline = time.monotonic() + 90
         while True:  # the job agent comes up a little after `ray start` returns
             job = subprocess.run(
