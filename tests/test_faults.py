@@ -120,7 +120,18 @@ def _reference(args: list[str], cwd: Path) -> tuple[float, float]:
 
 
 def _files(d: Path) -> dict[str, int]:
-    return {str(p.relative_to(d)): p.stat().st_size for p in d.rglob("*") if p.is_file()}
+    """Size of each file under ``d``, read while a command may be writing there: a file or
+    folder renamed or removed between the listing and its stat (``log.json.tmp`` ->
+    ``log.json``) is left out (os.walk skips a folder that is gone; pathlib's rglob raises)."""
+    sizes = {}
+    for top, _, names in os.walk(d):
+        for name in names:
+            path = Path(top, name)
+            try:
+                sizes[str(path.relative_to(d))] = path.stat().st_size
+            except FileNotFoundError:
+                continue
+    return sizes
 
 
 @pytest.fixture(scope="module", autouse=True)
