@@ -14,11 +14,20 @@ import time
 import warnings
 from pathlib import Path
 
+_GIVEN: set[int] = set()  # every port free_port has handed out in this process
+
 
 def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A port free on 127.0.0.1 now and not handed out before by this process: the kernel may
+    give a port just released by one bind to the next, and `ray start` refuses two of its
+    components on one port (seen: the GCS and the dashboard agent's gRPC both on 42221)."""
+    while True:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        if port not in _GIVEN:
+            _GIVEN.add(port)
+            return port
 
 
 def node_ports() -> list[str]:

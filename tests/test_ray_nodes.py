@@ -4,7 +4,7 @@ with its node's logs in the warning, and one that keeps failing fails with them.
 import sys
 
 import pytest
-from ray_nodes import start_node
+from ray_nodes import free_port, start_node
 
 # A stand-in for `ray start`: it leaves a raylet log in the node's temp dir, as a raylet that
 # did not register would, and fails while the count in ``tries`` is below ``ok_at``.
@@ -40,3 +40,8 @@ def test_a_node_that_keeps_failing_fails_with_the_last_tries_logs(tmp_path):
         start_node(cmd, {}, temp, attempts=2, pause_s=0)
     assert tries.read_text() == "2" and "raylet try 2: could not register" in str(e.value)
     assert not temp.exists()  # the failed node's files are gone, as after stop_nodes
+
+
+def test_free_ports_are_never_handed_out_twice():
+    ports = [free_port() for _ in range(200)]
+    assert len(set(ports)) == len(ports)
