@@ -53,20 +53,28 @@ def cluster_env(base: dict[str, str] | None = None) -> dict[str, str]:
 
 
 def start_node(
-    cmd: list[str], env: dict[str, str], temp: Path, attempts: int = 3, pause_s: float = 5
+    cmd: list[str],
+    env: dict[str, str],
+    temp: Path,
+    attempts: int = 3,
+    pause_s: float = 5,
+    gcs_port: int | None = None,
 ) -> None:
     """Run `ray start` (``cmd``, whose node keeps its files in ``temp``) until the node comes up.
 
     `ray start` gives a node's raylet a fixed 30 s to register with the GCS (ray/_private/node.py)
-    and fails otherwise; on a loaded 2-core machine a second node started right after the head
-    has missed that (CI of stop 22). A failed try's processes are stopped and it is tried again,
-    with a warning that carries the node's own logs; the last failure fails with them."""
+    and reports any raylet that does not as "timed out during startup": one that cannot bind its
+    port (stop 22's CI, most likely; see free_port) or one slow to start on a loaded machine. A
+    failed try's processes are stopped and it is tried again, with a warning that carries the
+    node's own logs; the last failure fails with them. For a head, ``gcs_port`` (its own) also
+    stops the Ray client server a failed try may have left on its port; a worker node's is left
+    out, as matching the GCS address would stop the head."""
     for attempt in range(1, attempts + 1):
         done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
         if done.returncode == 0:
             return
         said = f"{done.stdout[-1500:]}\n{done.stderr[-1500:]}\n{node_logs(temp)}"
-        stop_nodes([temp])  # this node's processes only: the head of a cluster stays up
+        stop_nodes([temp], gcs_port)  # this node's processes only: a cluster's head stays up
         if attempt == attempts:
             raise AssertionError(f"{cmd[:3]}... failed {attempts} times; the last:\n{said}")
         warnings.warn(f"`ray start` try {attempt} failed, trying again:\n{said}", stacklevel=2)

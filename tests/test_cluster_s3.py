@@ -70,11 +70,13 @@ def cluster(tmp_path_factory):
         # see an empty folder where the other's files are; the second node starts once the
         # head is up, not while the head's agents still compete for the two cores with its
         # raylet's 30 s to register (ray_nodes.start_node)
-        for cmd, cache, temp, hide, alive in ((head, caches[0], temps[0], [caches[1]], 1),
-                                              (worker, caches[1], temps[1], [caches[0], head_only], 2)):  # fmt: skip
+        nodes = ((head, caches[0], temps[0], [caches[1]], 1, gcs),
+                 (worker, caches[1], temps[1], [caches[0], head_only], 2, None))  # fmt: skip
+        for cmd, cache, temp, hide, alive, own_gcs in nodes:
             node_env = {**base, "POSECONVGRU_CACHE": str(cache)}
             try:
-                start_node(_hiding(hide, cmd) if hides else cmd, node_env, temp, 2 if hides else 3)
+                start_node(_hiding(hide, cmd) if hides else cmd, node_env, temp,
+                           2 if hides else 3, gcs_port=own_gcs)  # fmt: skip
             except AssertionError as e:
                 if not hides:
                     raise
@@ -82,7 +84,7 @@ def cluster(tmp_path_factory):
                 warnings.warn(f"a node did not start in a mount namespace of its own, so the "
                               f"nodes see each other's files:\n{e}", stacklevel=1)  # fmt: skip
                 hides = False
-                start_node(cmd, node_env, temp)
+                start_node(cmd, node_env, temp, gcs_port=own_gcs)
             _wait_for_nodes(env, alive)
         yield {"gcs": f"127.0.0.1:{gcs}", "dashboard": f"http://127.0.0.1:{dash}", "env": base,
                "caches": caches, "head_only": head_only, "hides": hides}  # fmt: skip

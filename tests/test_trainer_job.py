@@ -37,7 +37,7 @@ def test_ray_job_submit_against_a_started_cluster(tmp_path):
              f"--dashboard-port={dash}", f"--temp-dir={temp}", "--disable-usage-stats",
              *node_ports()]  # fmt: skip
     try:
-        start_node(start, env, temp)
+        start_node(start, env, temp, gcs_port=gcs)
         deadline = time.monotonic() + 90
         while True:  # the job agent comes up a little after `ray start` returns
             job = subprocess.run(
