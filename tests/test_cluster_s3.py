@@ -67,12 +67,11 @@ def cluster(tmp_path_factory):
     env = {**base, "RAY_ADDRESS": f"127.0.0.1:{gcs}"}
     try:
         # each node's processes get its own shard cache (POSECONVGRU_CACHE of `ray start`) and
-        # see an empty folder where the other's files are; the second node starts once the
-        # head is up, not while the head's agents still compete for the two cores with its
-        # raylet's 30 s to register (ray_nodes.start_node)
-        nodes = ((head, caches[0], temps[0], [caches[1]], 1, gcs),
-                 (worker, caches[1], temps[1], [caches[0], head_only], 2, None))  # fmt: skip
-        for cmd, cache, temp, hide, alive, own_gcs in nodes:
+        # see an empty folder where the other's files are; `ray start` returns once its raylet
+        # has registered, so the head is up before the second node starts
+        nodes = ((head, caches[0], temps[0], [caches[1]], gcs),
+                 (worker, caches[1], temps[1], [caches[0], head_only], None))  # fmt: skip
+        for cmd, cache, temp, hide, own_gcs in nodes:
             node_env = {**base, "POSECONVGRU_CACHE": str(cache)}
             try:
                 start_node(_hiding(hide, cmd) if hides else cmd, node_env, temp,
@@ -85,7 +84,7 @@ def cluster(tmp_path_factory):
                               f"nodes see each other's files:\n{e}", stacklevel=1)  # fmt: skip
                 hides = False
                 start_node(cmd, node_env, temp, gcs_port=own_gcs)
-            _wait_for_nodes(env, alive)
+        _wait_for_nodes(env, 2)
         yield {"gcs": f"127.0.0.1:{gcs}", "dashboard": f"http://127.0.0.1:{dash}", "env": base,
                "caches": caches, "head_only": head_only, "hides": hides}  # fmt: skip
     finally:
