@@ -24,6 +24,8 @@ examples:
   deploy infer models/gru-ts shards/ --sequence 05 --out vo/ --state carry
   deploy infer runs/gru/epoch_0089 drive.mcap --out vo/               # a checkpoint runs eagerly
   deploy infer models/gru-onnx phone.mcap --out vo/ --fov 66          # a log without calibration
+  deploy infer models/gru-onnx BAG_DIR --camera-topic /camera/image_raw/compressed --out vo/
+  deploy infer models/gru-onnx drive.bag --camera-topic /camera/image_raw/compressed --out vo/
 
 exit codes: 0 ok, 1 bad input (message names the file), 2 usage error, 130 interrupted
 """
@@ -87,7 +89,11 @@ def _add_infer(sub) -> None:
     p.add_argument(
         "model", help="package from `deploy export`, or RUN_DIR/epoch_NNNN (a path or a URI)"
     )
-    p.add_argument("source", help="KITTI sequence folder, *.mcap log, or clip store (path or URI)")
+    p.add_argument(
+        "source",
+        help="KITTI sequence folder, *.mcap log, rosbag2 folder, ROS 1 *.bag, or clip store "
+        "(path or URI)",
+    )
     p.add_argument("--out", required=True, help="folder for the outputs (or a URI: uploaded)")
     p.add_argument("--sequence", help="store or KITTI root: the sequence to run on")
     p.add_argument(
@@ -96,8 +102,18 @@ def _add_infer(sub) -> None:
         "image_0 / image_1 are grayscale: each frame's channel is repeated into R, G and B, as "
         "the model takes RGB",
     )
-    p.add_argument("--camera-topic", help="MCAP: the image topic (default: the only one)")
-    p.add_argument("--pose-topic", help="MCAP: ground-truth pose topic (default: the only one)")
+    p.add_argument("--camera-topic", help="MCAP / bag: the image topic (default: the only one)")
+    p.add_argument(
+        "--pose-topic",
+        help="MCAP / bag: ground-truth pose topic (default: the camera's pose from the TF tree "
+        "when there is one, else the only pose topic)",
+    )
+    for flag, what in (
+        ("--world-frame", "TF frame of the ground truth (default: the TF tree's root)"),
+        ("--camera-frame", "TF frame of the camera (default: the images' header frame_id)"),
+        ("--pose-frame", "frame whose pose --pose-topic gives (default: Odometry child_frame_id)"),
+    ):
+        p.add_argument(flag, help=what)
     p.add_argument(
         "--state",
         choices=["reset", "carry"],
@@ -157,6 +173,11 @@ def _infer(infer, args, out: Path, reset):
         path_every=args.path_every,
         threads=args.threads,
         fov_deg=args.fov,
+        frames={
+            "world_frame": args.world_frame,
+            "camera_frame": args.camera_frame,
+            "pose_frame": args.pose_frame,
+        },
         progress=not args.quiet,
     )
 

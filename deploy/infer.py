@@ -1,6 +1,7 @@
 """``deploy infer``: run a model over a camera log, frame by frame, and write its trajectory.
 
-The source (``deploy.sources``: KITTI sequence folder, MCAP log, store sequence) streams one
+The source (``deploy.sources``: KITTI sequence folder, MCAP log, rosbag2 folder, ROS 1 bag,
+store sequence) streams one
 decoded frame at a time; each frame is resampled from the source's calibration into the
 model's canonical camera (``core.camera.canonical_frame``, the rule training used; a source
 without calibration needs ``fov_deg``, ``--fov``) and stepped against the previous one
@@ -135,17 +136,24 @@ def infer(
     path_every: int = 10,
     threads: int | None = None,
     fov_deg: float | None = None,
+    frames: dict | None = None,
     progress: bool = True,
     log=print,
 ) -> InferResult:
     """Run ``model`` (package or checkpoint directory) over ``source``; see the module docstring.
-    ``fov_deg``: the horizontal field of view (degrees) of a source without calibration."""
+    ``fov_deg``: the horizontal field of view (degrees) of a source without calibration.
+    ``frames``: ``world_frame`` / ``camera_frame`` / ``pose_frame`` of a recording's TF tree."""
     from tqdm import tqdm
 
     opened = open_model(model, threads=threads)
     runner = opened.runner
     src = open_source(
-        source, sequence=sequence, camera_topic=camera_topic, pose_topic=pose_topic, camera=camera
+        source,
+        sequence=sequence,
+        camera_topic=camera_topic,
+        pose_topic=pose_topic,
+        camera=camera,
+        frames=frames,
     )
     every = opened.reset_every if reset_every is None else int(reset_every)
     to_model = _to_model(src, opened.camera, fov_deg)

@@ -82,15 +82,18 @@ def open_source(
     camera_topic: str | None = None,
     pose_topic: str | None = None,
     camera: str | None = None,
+    frames: dict | None = None,
 ) -> Source:
-    """Open ``path`` by what it is: ``*.mcap`` -> MCAP log; a directory with ``manifest.json`` ->
+    """Open ``path`` by what it is: ``*.mcap`` -> MCAP log; a rosbag2 folder (MCAP or sqlite3
+    storage) or a ROS 1 ``*.bag`` -> that recording (``frames``: ``world_frame``,
+    ``camera_frame``, ``pose_frame`` for the TF tree, as ``ingest mcap`` takes them); a directory with ``manifest.json`` ->
     store (``sequence`` names the sequence, required when it holds several); a directory with
     a camera folder (``camera``, default image_2 or the only one there) -> KITTI sequence
     folder; a KITTI camera folder itself (``.../sequences/NN/image_0``); a KITTI root -> its
     ``sequence``."""
     p = Path(path)
-    if p.suffix == ".mcap":
-        return _mcap(p, camera_topic, pose_topic)
+    if p.suffix in (".mcap", ".bag") or _is_bag_folder(p):
+        return _recording(p, camera_topic, pose_topic, frames or {})
     if "://" in str(path) or (p / "manifest.json").is_file():
         return _store(str(path), sequence)
     if p.name.startswith("image_") and (p.parent / "times.txt").is_file():
@@ -184,46 +187,50 @@ def _kitti_camera(seq) -> Pinhole:
     raise SourceError(f"{seq.image_paths[0].parent}: no frame decodes")
 
 
-def _mcap(path: Path, camera_topic: str | None, pose_topic: str | None) -> Source:
+def _is_bag_folder(p: Path) -> bool:
+    from ingest.rosbag.metadata import is_bag_folder
+
+    return is_bag_folder(p) and not (p / "manifest.json").is_file()
+
+
+def _recording(p: Path, camera_topic, pose_topic, frames: dict) -> Source:
+    """An MCAP log, rosbag2 folder or ROS 1 bag, read by the same layer as ``ingest``."""
     from ingest.errors import IngestError
     from ingest.from_mcap import McapOptions, sequence_name_for
-    from ingest.mcap.poses import associate_poses
-    from ingest.mcap.reader import read_frames, scan_camera_log
+    from ingest.mcap.reader import read_frames
+    from ingest.recording import KINDS, PoseOptions, camera_poses, find_recording, scan_recording
 
-    if not path.is_file():
-        raise SourceError(f"{path}: no such file")
     try:
-        log = scan_camera_log(path, camera_topic=camera_topic, pose_topic=pose_topic, salvage=True)
+        rec = find_recording(p, KINDS, "deploy infer")
+        log = scan_recording(rec, camera_topic, pose_topic, salvage=True)
+        n = len(log)
+        if n == 0:
+            raise SourceError(f"{p}: camera topic {log.camera_topic} has no messages")
+        gap_ns = int(McapOptions.max_pose_gap_s * 1e9)  # as `ingest mcap` interpolates them
+        opts = PoseOptions(pose_topic_given=pose_topic is not None, max_gap_ns=gap_ns, **frames)
+        gt, _, notes = camera_poses(log, opts)
     except IngestError as exc:
         raise SourceError(str(exc)) from None
-    n = len(log)
-    if n == 0:
-        raise SourceError(f"{path}: camera topic {log.camera_topic} has no messages")
-    if log.pose_topic is not None and len(log.pose_times_ns):
-        gap_ns = int(McapOptions.max_pose_gap_s * 1e9)  # as `ingest mcap` interpolates them
-        gt, _ = associate_poses(log.stamps_ns, log.pose_times_ns, log.poses, gap_ns)
-    else:
-        gt = np.full((n, 4, 4), np.nan)
     # (Schema, message encoding) of the camera channel, to copy it into --mcap-out unchanged
     camera_schema = next(iter(log.camera_channels.values()), None)
     intrinsics = _mcap_camera(log) if log.intrinsics is not None else None
 
-    def frames() -> Iterator[Frame]:
+    def frames_() -> Iterator[Frame]:
         for fp in read_frames(log, 0, n - 1, salvage=True):
             k = fp.index
             yield Frame(k, int(log.frame_ids[k]), fp.stamp_ns, fp.rgb, fp.error, fp.message)
 
     return Source(
-        "mcap",
-        str(path),
-        sequence_name_for(path),
+        "mcap" if rec.backend == "mcap" else "rosbag",
+        str(p),
+        sequence_name_for(Path(rec.stem)),
         n,
         gt,
         camera_topic=log.camera_topic,
         camera_schema=camera_schema,
         intrinsics=intrinsics,
-        notes=list(log.damage),
-        _frames=frames,
+        notes=list(log.damage) + notes,
+        _frames=frames_,
     )
 
 
@@ -243,8 +250,9 @@ def _mcap_camera(log) -> Pinhole:
         )
         if size is None:
             raise SourceError(f"{log.path}: no image of {log.camera_topic} decodes")
+    lens = log.calibration
     try:
-        return Pinhole(*log.intrinsics, *size)
+        return Pinhole(*log.intrinsics, *size, lens.distortion, tuple(lens.coeffs))
     except CameraError as exc:
         raise SourceError(f"{log.path}: calibration of {log.camera_topic}: {exc}") from None
 

@@ -28,6 +28,10 @@ examples:
   ingest mcap drive.mcap --out shards/ --camera-topic /camera/image --pose-topic /odom
   ingest mcap a.mcap b.mcap --out shards/ --poses gt.tum --salvage
   ingest mcap phone.mcap --out shards/ --fov 66     # a log without a calibration topic
+  ingest mcap BAG_DIR --list-topics                  # a rosbag2 folder: topics and TF tree
+  ingest mcap BAG_DIR --out shards/ --camera-topic /camera/image_raw/compressed   # poses from TF
+  ingest rosbag drive.bag --out shards/ --camera-topic /camera/image_raw/compressed
+  ingest rosbag BAG_DIR_DB3 --out shards/ --world-frame map --pose-topic /odom
   ingest inspect shards/
   ingest verify shards/
 
@@ -123,20 +127,61 @@ def _run_kitti(args) -> None:
 def _add_mcap(sub) -> None:
     p = sub.add_parser(
         "mcap",
-        help="MCAP camera logs -> store",
+        help="MCAP camera logs and rosbag2 folders of MCAP files -> store",
         description="Ingest MCAP logs (foxglove protobuf or ROS 2 CDR images; poses from a pose "
-        "topic or a --poses file, interpolated to each frame) into a clip store, one sequence "
-        "per log. Frame timestamps are header stamps when present, else log times.",
+        "topic, the TF tree or a --poses file, interpolated to each frame) into a clip store, one "
+        "sequence per log. A rosbag2 folder (metadata.yaml + split .mcap files) is one log. "
+        "Frame timestamps are header stamps when present, else log times.",
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("logs", nargs="+", type=Path, help="MCAP file(s)")
+    p.add_argument("logs", nargs="+", type=Path, help="MCAP file(s) or rosbag2 folder(s)")
+    _add_recording_options(p)
+    p.set_defaults(run=_run_mcap, kinds=("mcap", "rosbag2-mcap"), command="ingest mcap")
+
+
+def _add_rosbag(sub) -> None:
+    p = sub.add_parser(
+        "rosbag",
+        help="ROS 1 .bag files and rosbag2 folders (sqlite3 or MCAP) -> store",
+        description="Ingest ROS recordings: ROS 1 .bag files and rosbag2 folders of either "
+        "storage (sqlite3 .db3 or MCAP), one sequence per recording; the same options and "
+        "output as `ingest mcap`.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("logs", nargs="+", type=Path, help=".bag file(s) or rosbag2 folder(s)")
+    _add_recording_options(p)
+    from ingest.recording import KINDS
+
+    p.set_defaults(run=_run_mcap, kinds=KINDS, command="ingest rosbag")
+
+
+def _add_recording_options(p) -> None:
+    """The options of `ingest mcap` and `ingest rosbag` (one reading layer under both)."""
     p.add_argument(
         "--out", type=_store_out, help="store to write or extend: a folder or a URI (s3://...)"
     )
-    p.add_argument("--list-topics", action="store_true", help="list each log's topics and exit")
+    p.add_argument(
+        "--list-topics", action="store_true", help="list each log's topics and TF tree, and exit"
+    )
     p.add_argument("--camera-topic", help="image topic (default: the only one)")
-    p.add_argument("--pose-topic", help="pose topic (PoseInFrame, PoseStamped, Odometry)")
+    p.add_argument(
+        "--pose-topic",
+        help="pose topic (PoseInFrame, PoseStamped, Odometry); default: the camera's pose from "
+        "the TF tree when there is one, else the only pose topic",
+    )
+    p.add_argument(
+        "--world-frame", help="TF frame the camera poses are in (default: the TF tree's root)"
+    )
+    p.add_argument(
+        "--camera-frame", help="TF frame of the camera (default: the images' header frame_id)"
+    )
+    p.add_argument(
+        "--pose-frame",
+        help="frame whose pose --pose-topic gives (default: an Odometry's child_frame_id); "
+        "joined to the camera by the static TF chain",
+    )
     p.add_argument(
         "--poses", type=Path, help="external ground truth: TUM (timestamps) or KITTI file"
     )
@@ -148,7 +193,7 @@ def _add_mcap(sub) -> None:
         metavar="SECONDS",
         help="interpolate only between pose samples at most this far apart (default 0.25)",
     )
-    p.add_argument("--sequence", help="sequence name (default: the log's file name)")
+    p.add_argument("--sequence", help="sequence name (default: the log's file or folder name)")
     p.add_argument(
         "--encoding",
         choices=["auto", "png", "jpeg", "raw"],
@@ -163,27 +208,17 @@ def _add_mcap(sub) -> None:
     )
     _add_fov(p, "logs without a calibration topic (CameraCalibration / CameraInfo)")
     _add_engine_options(p)
-    p.set_defaults(run=_run_mcap)
 
 
 def _run_mcap(args) -> None:
     from ingest.from_kitti import parse_size
 
     if args.list_topics:
-        from ingest.mcap.reader import list_topics
-
-        for log in args.logs:
-            topics = list_topics(log)
-            print(f"{log}:")
-            for t in topics:
-                count = "?" if t.message_count is None else str(t.message_count)
-                print(
-                    f"  {t.topic:<32} {t.schema_name:<42} {t.message_encoding:<9} {count:>7} msgs  {t.role or ''}"
-                )
+        _list_topics(args)
         return
     if args.out is None:
-        raise _usage("ingest mcap: --out is required (or --list-topics)")
-    from ingest.from_mcap import McapOptions, ingest_mcap
+        raise _usage(f"{args.command}: --out is required (or --list-topics)")
+    from ingest.from_mcap import McapOptions, ingest_mcap, ingest_rosbag
 
     options = McapOptions(
         camera_topic=args.camera_topic,
@@ -195,15 +230,43 @@ def _run_mcap(args) -> None:
         resize=parse_size(args.resize) if args.resize else None,
         salvage=args.salvage,
         fov_deg=args.fov,
+        world_frame=args.world_frame,
+        camera_frame=args.camera_frame,
+        pose_frame=args.pose_frame,
     )
-    report = ingest_mcap(
-        args.logs,
-        args.out,
-        options,
-        sequence=args.sequence,
-        **_engine_kwargs(args),
-    )
+    ingest = ingest_rosbag if args.command == "ingest rosbag" else ingest_mcap
+    report = ingest(args.logs, args.out, options, sequence=args.sequence, **_engine_kwargs(args))
     print(report.summary())
+
+
+def _list_topics(args) -> None:
+    """Each recording's topics (schema, encoding, count, role) and its TF tree."""
+    from ingest.recording import find_recording, list_recording_topics, scan_recording, tf_tree
+
+    for path in args.logs:
+        rec = find_recording(path, args.kinds, args.command)
+        topics = list_recording_topics(rec)
+        files = f" ({rec.kind}, {len(rec.files)} files)" if rec.kind != "mcap" else ""
+        print(f"{path}:{files}")
+        for t in topics:
+            count = "?" if t.message_count is None else str(t.message_count)
+            print(
+                f"  {t.topic:<32} {t.schema_name:<42} {t.message_encoding:<9} {count:>7} msgs  {t.role or ''}"
+            )
+        if any(t.role == "tf" for t in topics):
+            images = [t for t in topics if t.role == "image"]
+            try:  # the tree needs a scan; a recording without a camera still shows its tree
+                log = scan_recording(
+                    rec, args.camera_topic or (images[0].topic if images else None), salvage=True
+                )
+            except PoseConvGRUError as exc:
+                print(f"  TF tree: not read ({exc})")
+                continue
+            tree = tf_tree(log)
+            if tree is not None:
+                print("  TF tree:")
+                for line in tree.describe().splitlines():
+                    print(f"    {line}")
 
 
 class _usage(Exception):  # noqa: N801 - reads as a verb at the raise
@@ -389,6 +452,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     _add_kitti(sub)
     _add_mcap(sub)
+    _add_rosbag(sub)
     _add_synth(sub)
     _add_inspect(sub)
     _add_verify(sub)

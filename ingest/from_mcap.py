@@ -39,11 +39,17 @@ from ingest.engine import IngestReport, SequencePlan, run_ingest
 from ingest.errors import IngestError
 from ingest.mcap.reader import (
     CameraLog,
-    associate_poses,
     poses_from_file,
     read_frames,
     read_metadata,
-    scan_camera_log,
+)
+from ingest.recording import (
+    KINDS,
+    PoseOptions,
+    Recording,
+    camera_poses,
+    find_recording,
+    scan_recording,
 )
 
 
@@ -65,6 +71,12 @@ class McapOptions:
     salvage: bool = False
     fov_deg: float | None = None
     """Horizontal field of view (degrees) of a camera the log has no calibration for."""
+    world_frame: str | None = None
+    """TF frame the camera poses are expressed in (default: the TF tree's root)."""
+    camera_frame: str | None = None
+    """TF frame of the camera (default: the images' header frame_id)."""
+    pose_frame: str | None = None
+    """Frame whose pose the pose topic gives (default: an Odometry's child_frame_id)."""
 
     def __post_init__(self) -> None:
         if self.fov_deg is not None:
@@ -83,28 +95,30 @@ class McapSource:
     sequence: str | None = None
     logs: dict[str, CameraLog] = field(default_factory=dict)
     poses: dict[str, np.ndarray] = field(default_factory=dict)
+    kinds: tuple[str, ...] = ("mcap", "rosbag2-mcap")
+    """Recording kinds the command reads (``ingest rosbag``: all of :data:`KINDS`)."""
+    command: str = "ingest mcap"
 
     def plan(self) -> list[SequencePlan]:
         if self.sequence and len(self.paths) > 1:
             raise IngestError("--sequence names one sequence; give one log, or drop --sequence")
-        names = [self.sequence or sequence_name_for(Path(p)) for p in self.paths]
+        recs = [find_recording(p, self.kinds, self.command) for p in self.paths]
+        names = [self.sequence or sequence_name_for(Path(r.stem)) for r in recs]
         dupes = sorted({n for n in names if names.count(n) > 1})
         if dupes:
             raise IngestError(f"several logs would become sequence(s) {dupes}; rename the files")
-        return [self._plan(Path(p), n) for p, n in zip(self.paths, names, strict=True)]
+        return [self._plan(r, n) for r, n in zip(recs, names, strict=True)]
 
-    def _plan(self, path: Path, name: str) -> SequencePlan:
+    def _plan(self, rec: Recording, name: str) -> SequencePlan:
         o = self.options
-        if not path.is_file():
-            raise IngestError(f"{path}: no such file")
-        log = scan_camera_log(
-            path, camera_topic=o.camera_topic, pose_topic=o.pose_topic, salvage=o.salvage
-        )
+        path = rec.path
+        log = scan_recording(rec, o.camera_topic, o.pose_topic, o.salvage)
         n = len(log.log_times_ns)
         if n == 0:
             raise IngestError(f"{path}: camera topic {log.camera_topic} has no messages")
         notes = [f"{name}: {d}" for d in log.damage]
         gap = int(o.max_pose_gap_s * 1e9)
+        pose_source = None
         if o.poses_file is not None:
             poses, stats = poses_from_file(
                 o.poses_file,
@@ -113,11 +127,16 @@ class McapSource:
                 max_gap_ns=gap,
                 frame_ids=log.frame_ids,
             )
-        elif log.pose_topic is not None and len(log.pose_times_ns):
-            poses, stats = associate_poses(log.stamps_ns, log.pose_times_ns, log.poses, gap)
+            pose_source = f"--poses {Path(o.poses_file).name}"
         else:
-            poses, stats = np.full((n, 4, 4), np.nan), None
-            notes.append(f"{name}: no pose topic and no --poses file: stored without poses")
+            poses, stats, pose_notes = camera_poses(log, self.pose_options())
+            notes += [f"{name}: {t}" for t in pose_notes]
+            if stats is None:
+                notes.append(
+                    f"{name}: no pose topic, no TF and no --poses file: stored without poses"
+                )
+            else:
+                pose_source = stats.pop("source", None)
         with_pose = int(np.isfinite(poses).all(axis=(1, 2)).sum())
         if stats is not None and with_pose < n:
             notes.append(
@@ -131,12 +150,29 @@ class McapSource:
         cam = self._camera(log, width, height)
         if cam is not None:
             fx, fy, cx, cy = cam.scaled(out_w, out_h).intrinsics
+            lens = (cam.distortion, list(cam.coeffs)) if cam.distortion else (None, None)
         else:
             notes.append(
                 f"{name}: no camera calibration topic: stored without intrinsics, which "
                 "training and inference refuse; re-ingest with --fov DEG to give the camera's "
                 "horizontal field of view"
             )
+        extra = {
+            # The log's "sequence" metadata (e.g. the synthetic world's draw) rides along.
+            **(read_metadata(rec.files[0]) if rec.backend == "mcap" else {}),
+            "format": "mcap",
+            "schema": log.schema_name,
+            "pose_topic": log.pose_topic,
+            "intrinsics_from": (
+                "calibration topic"
+                if log.intrinsics is not None
+                else (f"--fov {o.fov_deg}" if o.fov_deg is not None else None)
+            ),
+        }
+        if rec.kind != "mcap":  # only then: a single log's meta stays as it was
+            extra.update(recording=rec.kind, files=[f.name for f in rec.files])
+        if pose_source and pose_source != f"pose topic {log.pose_topic}":
+            extra["poses_from"] = pose_source  # TF, or a body pose joined to the camera
         meta = SequenceMeta(
             source=str(path.resolve()),
             camera=log.camera_topic,
@@ -146,20 +182,22 @@ class McapSource:
             fy=fy,
             cx=cx,
             cy=cy,
-            # The log's "sequence" metadata (e.g. the synthetic world's draw) rides along.
-            extra={
-                **read_metadata(path),
-                "format": "mcap",
-                "schema": log.schema_name,
-                "pose_topic": log.pose_topic,
-                "intrinsics_from": (
-                    "calibration topic"
-                    if log.intrinsics is not None
-                    else (f"--fov {o.fov_deg}" if o.fov_deg is not None else None)
-                ),
-            },
+            extra=extra,
         )
-        return SequencePlan(name, meta, n, self._fingerprint(path, name), with_pose, tuple(notes))
+        if cam is not None and lens[0] is not None:
+            meta.distortion, meta.distortion_coeffs = lens
+        fingerprint = self._fingerprint(rec, name)
+        return SequencePlan(name, meta, n, fingerprint, with_pose, tuple(notes))
+
+    def pose_options(self) -> PoseOptions:
+        o = self.options
+        return PoseOptions(
+            pose_topic_given=o.pose_topic is not None,
+            world_frame=o.world_frame,
+            camera_frame=o.camera_frame,
+            pose_frame=o.pose_frame,
+            max_gap_ns=int(o.max_pose_gap_s * 1e9),
+        )
 
     def _camera(self, log: CameraLog, width: int, height: int) -> Pinhole | None:
         """The log's camera at its frames' size: the calibration's, the --fov one, or None."""
@@ -171,8 +209,11 @@ class McapSource:
                     f"{log.intrinsics[0]:g} px); --fov is for logs without one: drop it"
                 )
             cw, ch = log.calibration_size or (width, height)
+            lens = log.calibration
             try:
-                return Pinhole(*log.intrinsics, cw, ch).scaled(width, height)
+                return Pinhole(*log.intrinsics, cw, ch, lens.distortion, tuple(lens.coeffs)).scaled(
+                    width, height
+                )
             except CameraError as exc:
                 raise IngestError(f"{log.path}: calibration of {log.camera_topic}: {exc}") from None
         return Pinhole.from_fov(fov, width, height) if fov is not None else None
@@ -183,13 +224,17 @@ class McapSource:
                 return payload.rgb.shape[1], payload.rgb.shape[0]
         raise IngestError(f"{log.path}: no image of {log.camera_topic} decodes")
 
-    def _fingerprint(self, path: Path, name: str) -> str:
-        st = path.stat()
+    def _fingerprint(self, rec: Recording, name: str) -> str:
         h = hashlib.sha256()
-        with open(path, "rb") as f:
-            h.update(f.read(1 << 20))
-            f.seek(max(0, st.st_size - (1 << 20)))
-            h.update(f.read())
+        for k, path in enumerate(rec.files):
+            st = path.stat()
+            with open(path, "rb") as f:
+                h.update(f.read(1 << 20))
+                f.seek(max(0, st.st_size - (1 << 20)))
+                h.update(f.read())
+            if k:  # every split's size and time; the first file's go in below, as before
+                h.update(repr((path.name, st.st_size, st.st_mtime_ns)).encode())
+        st = rec.files[0].stat()
         o = self.options
         h.update(
             repr(
@@ -212,6 +257,11 @@ class McapSource:
             h.update(Path(o.poses_file).read_bytes())
         if o.fov_deg is not None:  # only then: older fingerprints stay valid
             h.update(f"fov={o.fov_deg!r}".encode())
+        frames = (o.world_frame, o.camera_frame, o.pose_frame)
+        if any(frames):
+            h.update(f"frames={frames!r}".encode())
+        if rec.kind != "mcap":
+            h.update(f"recording={rec.kind}".encode())
         return h.hexdigest()
 
     def job(self, sequence: str, first: int, last: int, carry: bool = False) -> McapSource:
@@ -223,6 +273,8 @@ class McapSource:
         return McapSource(
             [],
             self.options,
+            kinds=self.kinds,
+            command=self.command,
             logs={sequence: window.carry() if carry else window},
             poses={sequence: self.poses[sequence][first - log.base : last - log.base + 1]},
         )
@@ -280,7 +332,8 @@ def ingest_mcap(
     workers: int | None = 1,
     ray_address: str | None = None,
 ) -> IngestReport:
-    """Ingest MCAP camera logs into the store at ``out`` (one sequence per log)."""
+    """Ingest MCAP camera logs (``.mcap`` files, rosbag2 folders of MCAP splits) into the store
+    at ``out`` (one sequence per log)."""
     source = McapSource([Path(p) for p in logs], options or McapOptions(), sequence)
     return run_ingest(
         source,
@@ -291,4 +344,37 @@ def ingest_mcap(
         overwrite=overwrite,
         progress=progress,
         desc="ingest mcap",
+    )
+
+
+def ingest_rosbag(
+    bags: list[str | Path],
+    out: str | Path,
+    options: McapOptions | None = None,
+    sequence: str | None = None,
+    frames_per_shard: int = DEFAULT_FRAMES_PER_SHARD,
+    overwrite: bool = False,
+    progress: bool = True,
+    workers: int | None = 1,
+    ray_address: str | None = None,
+) -> IngestReport:
+    """Ingest ROS recordings (ROS 1 ``.bag`` files, rosbag2 folders of sqlite3 or MCAP storage,
+    ``.mcap`` files) into the store at ``out``: the same reading, options and output as
+    :func:`ingest_mcap`, one sequence per recording."""
+    source = McapSource(
+        [Path(p) for p in bags],
+        options or McapOptions(),
+        sequence,
+        kinds=KINDS,
+        command="ingest rosbag",
+    )
+    return run_ingest(
+        source,
+        out,
+        workers=workers,
+        ray_address=ray_address,
+        frames_per_shard=frames_per_shard,
+        overwrite=overwrite,
+        progress=progress,
+        desc="ingest rosbag",
     )

@@ -318,6 +318,8 @@ def test_sample_files_list_topics_and_have_no_camera():
             assert t.message_count is not None
             if t.schema_name == "nav_msgs/msg/Odometry":
                 assert t.role == "pose"
+            elif t.schema_name == "tf2_msgs/msg/TFMessage":
+                assert t.role == "tf"
             elif t.schema_name != "geometry_msgs/msg/PoseWithCovarianceStamped":
                 assert t.role is None
         with pytest.raises(IngestError, match="no camera topic") as exc:
@@ -331,7 +333,7 @@ def test_nav2_odom_is_a_pose_topic():
         pytest.skip(f"{path} is missing")
     topics = {t.topic: t for t in list_topics(path)}
     assert topics["/odom"].role == "pose" and topics["/odom"].message_count == 2639
-    assert topics["/tf"].role is None
+    assert topics["/tf"].role == "tf" and topics["/tf_static"].role == "tf"
 
 
 def test_list_topics_without_summary(tmp_path):

@@ -23,9 +23,9 @@ __all__ = [
     "CALIBRATION_SCHEMAS",
     "IMAGE_SCHEMAS",
     "POSE_SCHEMAS",
+    "TF_SCHEMAS",
     "MessageParser",
     "PixelDecodeError",
-    "calibration_of",
     "decode_image",
     "normalise_schema_name",
     "pose_of",
@@ -50,6 +50,8 @@ CALIBRATION_SCHEMAS = {
     "foxglove.CameraCalibration": "protobuf",
     "sensor_msgs/msg/CameraInfo": "cdr",
 }
+#: The TF tree's messages (``/tf``, ``/tf_static``): camera poses by chaining frames.
+TF_SCHEMAS = {"tf2_msgs/msg/TFMessage": "cdr"}
 _COMPRESSED = {"foxglove.CompressedImage", "sensor_msgs/msg/CompressedImage"}
 
 # OpenCV names Bayer patterns after the second row's 2nd/3rd pixels, so ROS "rggb" is
@@ -79,7 +81,8 @@ def _known(table: dict[str, str], schema_name: str, message_encoding: str) -> bo
 
 
 def role_of(schema_name: str | None, message_encoding: str) -> str | None:
-    """``"image"``, ``"pose"``, ``"calibration"`` or None for a channel's schema + encoding."""
+    """``"image"``, ``"pose"``, ``"calibration"``, ``"tf"`` or None for a channel's schema +
+    encoding."""
     if not schema_name:
         return None
     if _known(IMAGE_SCHEMAS, schema_name, message_encoding):
@@ -88,6 +91,8 @@ def role_of(schema_name: str | None, message_encoding: str) -> str | None:
         return "pose"
     if _known(CALIBRATION_SCHEMAS, schema_name, message_encoding):
         return "calibration"
+    if _known(TF_SCHEMAS, schema_name, message_encoding):
+        return "tf"
     return None
 
 
@@ -99,10 +104,13 @@ class MessageParser:
         from mcap_ros2.decoder import DecoderFactory as Ros2Factory
 
         self._factories = [ProtobufFactory(), Ros2Factory()]
-        self._decoders: dict[int, Any] = {}
+        self._decoders: dict[tuple, Any] = {}
 
     def parse(self, schema, message_encoding: str, data: bytes) -> Any:
-        decoder = self._decoders.get(schema.id)
+        # Keyed by the schema's content, not its id alone: the files of a split recording
+        # number their schemas each on their own (bytes cache their hash, so this is cheap).
+        key = (schema.id, schema.name, schema.data)
+        decoder = self._decoders.get(key)
         if decoder is None:
             for factory in self._factories:
                 decoder = factory.decoder_for(message_encoding, schema)
@@ -110,7 +118,7 @@ class MessageParser:
                     break
             if decoder is None:
                 raise ValueError(f"no decoder for schema {schema.name!r} ({message_encoding})")
-            self._decoders[schema.id] = decoder
+            self._decoders[key] = decoder
         return decoder(data)
 
 
@@ -155,17 +163,6 @@ def pose_of(schema_name: str, msg: Any) -> np.ndarray:
             [0.0, 0.0, 0.0, 1.0],
         ]
     )
-
-
-def calibration_of(
-    msg: Any,
-) -> tuple[tuple[float, float, float, float] | None, tuple[int, int] | None]:
-    """((fx, fy, cx, cy) in pixels or None when K is all zero, (width, height) or None)."""
-    K = list(getattr(msg, "K", None) or getattr(msg, "k", None) or [])
-    size = (int(msg.width), int(msg.height)) if int(msg.width) and int(msg.height) else None
-    if len(K) != 9 or not any(K) or K[0] <= 0 or K[4] <= 0:
-        return None, size
-    return (float(K[0]), float(K[4]), float(K[2]), float(K[5])), size
 
 
 def compressed_format(fmt: str, data: bytes) -> str | None:

@@ -47,7 +47,6 @@ from ingest.mcap.decode import (
     IMAGE_SCHEMAS,
     MessageParser,
     PixelDecodeError,
-    calibration_of,
     decode_image,
     pose_of,
     role_of,
@@ -125,10 +124,31 @@ class CameraLog:
     frame_ids: np.ndarray | None = None
     base: int = 0
     carried: dict[int, bytes] | None = None
+    files: tuple[str, ...] = ()
+    file_sizes: tuple[int, ...] = ()
+    camera_frame: str | None = None
+    pose_frame: str | None = None
+    tf: list = field(default_factory=list)
+    calibration: object | None = None
+    backend: str = "mcap"
+    """"mcap" (this module reads the files) or "rosbags" (:mod:`ingest.rosbag.reader`)."""
+    bag_types: tuple | None = None
+    """rosbags backend: (the bag's message types, rosbag2 or not), to parse carried frames."""
 
     def __post_init__(self) -> None:
         if self.frame_ids is None:
             self.frame_ids = np.arange(len(self.log_times_ns), dtype=np.int64)
+        if not self.files:
+            self.files, self.file_sizes = (self.path,), (self.file_size,)
+
+    def locate(self, offset: int) -> tuple[str, int, int]:
+        """(file, offset in that file, k) of a global byte offset."""
+        start = 0
+        for k, size in enumerate(self.file_sizes):
+            if offset < start + size or k == len(self.file_sizes) - 1:
+                return self.files[k], offset - start, k
+            start += size
+        raise AssertionError("unreachable")
 
     def __len__(self) -> int:
         return int(self.log_times_ns.shape[0])
@@ -149,6 +169,7 @@ class CameraLog:
             frame_slots=self.frame_slots[a:b],
             frame_ids=self.frame_ids[a:b],
             base=first,
+            tf=[],
         )
 
     def carry(self) -> CameraLog:
@@ -156,14 +177,14 @@ class CameraLog:
         from the file now: what a Ray task on another node needs to read the frames without the
         file. A record that runs past the end of the file is carried as far as the file goes,
         so that reading it fails there as it would here."""
+        if self.backend == "rosbags":
+            from ingest.rosbag.reader import carry_bag
+
+            return carry_bag(self)
         carried = {}
-        with _Opened(self.path) as o:
-            if o.size != self.file_size:
-                raise IngestError(
-                    f"{self.path}: the file is {o.size} bytes but was {self.file_size} when scanned; it changed since the scan, scan it again"
-                )
+        with _Parts(self) as o:
             for off in np.unique(self.frame_offsets).tolist():
-                carried[off] = record_bytes(o.f, off, o.size)
+                carried[off] = record_bytes(o, off, o.end_of(off))
         return replace(self, carried=carried)
 
 
@@ -195,6 +216,12 @@ class _Carried:
     def __init__(self, log: CameraLog):
         self.path, self.size, self.records = log.path, log.file_size, log.carried
         self.f, self._data, self._pos = self, b"", 0
+        self._log = log
+
+    def end_of(self, offset: int) -> int:
+        """Global offset where the file holding ``offset`` ends."""
+        _, local, k = self._log.locate(offset)
+        return offset - local + self._log.file_sizes[k]
 
     def seek(self, offset: int) -> None:
         if offset not in self.records:
@@ -236,6 +263,49 @@ class _Opened:
         self.f.close()
 
 
+class _Parts:
+    """The files of a (possibly split) log read as one: ``seek`` to a global offset, ``read``
+    on, never past the end of the file that offset is in. Refuses a file whose size changed
+    since the scan (its offsets would no longer be the scan's)."""
+
+    def __init__(self, log: CameraLog):
+        self._log, self._open, self._k, self._local = log, {}, 0, 0
+
+    def _file(self, k: int):
+        if k not in self._open:
+            path, size = self._log.files[k], self._log.file_sizes[k]
+            o = _Opened(path)
+            if o.size != size:
+                o.f.close()
+                raise IngestError(
+                    f"{path}: the file is {o.size} bytes but was {size} when scanned; it changed since the scan, scan it again"
+                )
+            self._open[k] = o
+        return self._open[k].f
+
+    def end_of(self, offset: int) -> int:
+        _, local, k = self._log.locate(offset)
+        return offset - local + self._log.file_sizes[k]
+
+    def seek(self, offset: int) -> None:
+        _, self._local, self._k = self._log.locate(offset)
+        self._file(self._k).seek(self._local)
+
+    def read(self, n: int) -> bytes:
+        f = self._file(self._k)
+        n = max(0, min(n, self._log.file_sizes[self._k] - self._local))
+        out = f.read(n)
+        self._local += len(out)
+        return out
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        for o in self._open.values():
+            o.f.close()
+
+
 def _schema_of(schemas: dict[int, Schema], channel) -> Schema | None:
     return schemas.get(channel.schema_id) if channel.schema_id else None
 
@@ -249,10 +319,24 @@ def _topic_line(topics: list[TopicInfo]) -> str:
     )
 
 
-def list_topics(path: str | os.PathLike) -> list[TopicInfo]:
-    """Topics of an MCAP file, from its summary when present, else by streaming the file (a
-    damaged file is read up to the damage and its counts are reported as None)."""
-    path = os.fspath(path)
+def list_topics(path: str | os.PathLike, files=None) -> list[TopicInfo]:
+    """Topics of an MCAP file (or of the ``files`` of a split recording, counts added up),
+    from each file's summary when present, else by streaming the file (a damaged file is read
+    up to the damage and its counts are reported as None)."""
+    merged: dict[str, TopicInfo] = {}
+    for part in [os.fspath(f) for f in files] if files else [os.fspath(path)]:
+        for t in _list_file_topics(part):
+            have = merged.get(t.topic)
+            if have is None:
+                merged[t.topic] = t
+            elif have.message_count is not None:
+                have.message_count = (
+                    None if t.message_count is None else have.message_count + t.message_count
+                )
+    return list(merged.values())
+
+
+def _list_file_topics(path: str) -> list[TopicInfo]:
     with _Opened(path) as o:
         summary, _ = read_summary(o.f, o.size)
         if summary is not None and summary.channels:
@@ -335,7 +419,8 @@ def _describe(d: Damage, camera_ids: set[int], camera_topic: str | None) -> str:
 
 
 class _Collector:
-    """Per-topic results of the pass (the camera topic may only be known at the end)."""
+    """Per-topic results of the pass over every file (the camera topic may only be known at the
+    end). Containers are global offsets; channels are keyed ``k << 16 | channel id``."""
 
     def __init__(self, camera_topic: str | None, pose_topic: str | None):
         self.camera_topic, self.pose_topic = camera_topic, pose_topic
@@ -344,26 +429,29 @@ class _Collector:
             list
         )  # log, container, slot, stamp
         self.frame_channels: dict[str, dict[int, tuple[Schema, str]]] = defaultdict(dict)
+        self.frame_ids: dict[str, str] = {}  # camera topic -> header frame_id of its first frame
         self.poses: dict[str, list[tuple[int, np.ndarray]]] = defaultdict(list)
-        self.calib: dict[str, tuple] = {}
+        self.pose_frames: dict[str, str] = {}  # pose topic -> child_frame_id (Odometry)
+        self.calib: dict[str, object] = {}  # calibration topic -> its first message
+        self.tf: list = []
         self.errors: dict[str, list[tuple[int, int, str]]] = defaultdict(
             list
         )  # log time, container, why
         self.unknown_channel = 0
         self._roles: dict[int, tuple[str | None, str, Schema | None, str]] = {}
 
-    def add(self, item: Item, channels, schemas) -> None:
+    def add(self, item: Item, channels, schemas, k: int = 0, base: int = 0) -> None:
         msg: Message = item.message
-        cid = msg.channel_id
-        if cid not in self._roles:
-            ch = channels.get(cid)
+        key = k << 16 | msg.channel_id
+        if key not in self._roles:
+            ch = channels.get(msg.channel_id)
             if ch is None:
                 self.unknown_channel += 1
                 return
             schema = _schema_of(schemas, ch)
             role = role_of(schema.name if schema else None, ch.message_encoding)
-            self._roles[cid] = (role, ch.topic, schema, ch.message_encoding)
-        role, topic, schema, enc = self._roles[cid]
+            self._roles[key] = (role, ch.topic, schema, ch.message_encoding)
+        role, topic, schema, enc = self._roles[key]
         if role is None:
             return
         if role == "image" and self.camera_topic not in (None, topic):
@@ -372,21 +460,50 @@ class _Collector:
             return
         if role == "calibration" and topic in self.calib:
             return
+        container = base + item.container
         try:
             obj = self.parser.parse(schema, enc, msg.data)
             if role == "image":
                 self.frames[topic].append(
-                    (msg.log_time, item.container, item.slot, stamp_of(obj, msg.log_time))
+                    (msg.log_time, container, item.slot, stamp_of(obj, msg.log_time))
                 )
-                self.frame_channels[topic][cid] = (schema, enc)
+                self.frame_channels[topic][key] = (schema, enc)
+                if topic not in self.frame_ids:
+                    self.frame_ids[topic] = _frame_id_of(obj)
             elif role == "pose":
                 self.poses[topic].append((stamp_of(obj, msg.log_time), pose_of(schema.name, obj)))
+                if topic not in self.pose_frames:
+                    self.pose_frames[topic] = str(getattr(obj, "child_frame_id", "") or "")
+            elif role == "tf":
+                from ingest.tf import transforms_of
+
+                self.tf.extend(transforms_of(obj, static=topic.endswith("tf_static")))
             else:
-                self.calib[topic] = calibration_of(obj)
+                self.calib[topic] = obj
         except Exception as exc:  # protobuf DecodeError, CDR reader errors, a bad quaternion
-            self.errors[topic].append(
-                (msg.log_time, item.container, f"{type(exc).__name__}: {exc}")
-            )
+            self.errors[topic].append((msg.log_time, container, f"{type(exc).__name__}: {exc}"))
+
+
+def _frame_id_of(msg) -> str | None:
+    """The header frame_id of an image message (protobuf ``frame_id``, ROS ``header.frame_id``),
+    without ROS 1's leading slash; None when empty."""
+    name = getattr(msg, "frame_id", None)
+    if name is None:
+        name = getattr(getattr(msg, "header", None), "frame_id", None)
+    name = str(name or "").lstrip("/")
+    return name or None
+
+
+@dataclass
+class _Part:
+    """What the pass over one file of a recording found besides the collected messages."""
+
+    path: str
+    size: int
+    indexed: bool
+    channels: dict
+    schemas: dict
+    damages: list[Damage]
 
 
 def scan_camera_log(
@@ -396,73 +513,84 @@ def scan_camera_log(
     salvage: bool = False,
     *,
     body_to_optical: bool = False,
+    files=None,
 ) -> CameraLog:
     """One pass over an MCAP camera log (message headers only, no pixel decoding).
 
+    ``files``: the MCAP files of a split recording (a rosbag2 folder, ``path``), in order; they
+    are read as one log, messages merged by log time; damage is named by the file it is in.
     ``camera_topic`` None picks the only image topic (several or none: :class:`McapTopicError`
     listing the topics). ``pose_topic`` None uses the only pose topic if there is exactly one,
     else no poses. Pose messages are taken as camera-optical-to-world poses (KITTI axes); pass
     ``body_to_optical=True`` when they are ROS body / camera_link poses (x forward, y left,
-    z up): they are then right-multiplied by :data:`ingest.mcap.poses.R_BODY_OPTICAL`.
+    z up): they are then right-multiplied by :data:`ingest.mcap.poses.R_BODY_OPTICAL`. Every
+    /tf and /tf_static transform is collected into ``CameraLog.tf`` (see :mod:`ingest.tf`).
     See the module docstring for ``salvage``.
     """
     path = os.fspath(path)
-    damages: list[Damage] = []
+    paths = [os.fspath(f) for f in files] if files else [path]
     damage_text: list[str] = []
 
-    def hit(text: str) -> None:
+    def hit(where: str, text: str) -> None:
         if not salvage:
-            raise McapDamageError(f"{path}: {text}. {_SALVAGE_HINT}.")
-        damage_text.append(text)
+            raise McapDamageError(f"{where}: {text}. {_SALVAGE_HINT}.")
+        damage_text.append(text if where == path else f"{where}: {text}")
 
-    with _Opened(path) as o:
-        summary, problem = read_summary(o.f, o.size)
-        if problem and problem != "no footer":
-            hit(f"{problem}; the file was read front to back instead")
-        indexed = summary is not None and bool(summary.chunk_indexes)
-        chosen = None
-        if summary is not None and summary.channels:
-            chosen = _choose_camera(
-                path, _topic_infos(summary.channels, summary.schemas, None), camera_topic
-            )
-        coll = _Collector(chosen or camera_topic, pose_topic)
-        state = StreamState()
-        if indexed:
-            walk, channels, schemas = (
-                walk_indexed(o.f, summary, o.size),
-                summary.channels,
-                summary.schemas,
-            )
-        else:
-            walk, channels, schemas = walk_stream(o.f, o.size, state), state.channels, state.schemas
-        for ev in walk:
-            if isinstance(ev, Damage):
-                if not salvage:
-                    ids = {cid for cid, ch in channels.items() if ch.topic == chosen}
-                    hit(_describe(ev, ids, chosen))
-                damages.append(ev)
-            else:
-                coll.add(ev, channels, schemas)
-        if not indexed and not state.reached_footer and not damages:
-            hit(f"file ends at byte {o.size} without an MCAP footer: the file is truncated")
-        elif problem == "no footer" and state.reached_footer:
-            hit(
-                f"file ends at byte {o.size} without the closing magic after the footer: the file is truncated (no messages lost)"
-            )
-        if chosen is None:
-            chosen = _choose_camera(path, _topic_infos(channels, schemas, None), camera_topic)
-        all_topics = _topic_infos(channels, schemas, None)
+    # The camera topic, chosen up front from the summaries when every file has one.
+    infos, complete = [], True
+    for part in paths:
+        with _Opened(part) as o:
+            summary, _ = read_summary(o.f, o.size)
+        if summary is None or not summary.channels:
+            complete = False
+            break
+        infos += _topic_infos(summary.channels, summary.schemas, None)
+    chosen = _choose_camera(path, _merge_infos(infos), camera_topic) if complete else None
+    coll = _Collector(chosen or camera_topic, pose_topic)
+    parts: list[_Part] = []
+    base = 0
+    for k, part in enumerate(paths):
+        parts.append(_scan_part(part, k, base, coll, salvage, hit, chosen))
+        base += parts[-1].size
+    all_topics = _merge_infos([i for p in parts for i in _topic_infos(p.channels, p.schemas, None)])
+    if chosen is None:
+        chosen = _choose_camera(path, all_topics, camera_topic)
 
-    camera_ids = {cid for cid, ch in channels.items() if ch.topic == chosen}
-    for d in damages:
-        damage_text.append(_describe(d, camera_ids, chosen))
+    camera_keys = {
+        k << 16 | cid
+        for k, p in enumerate(parts)
+        for cid, ch in p.channels.items()
+        if ch.topic == chosen
+    }
+    for p in parts:
+        ids = {cid for cid, ch in p.channels.items() if ch.topic == chosen}
+        for d in p.damages:
+            text = _describe(d, ids, chosen)
+            damage_text.append(text if p.path == path else f"{p.path}: {text}")
     if coll.unknown_channel:
         hit(
-            f"{coll.unknown_channel} messages refer to channels whose Channel record was lost (in a damaged part of the file)"
+            path,
+            f"{coll.unknown_channel} messages refer to channels whose Channel record was lost (in a damaged part of the file)",
         )
+    log_stub = CameraLog(
+        path,
+        chosen,
+        "",
+        np.zeros(0, np.int64),
+        np.zeros(0, np.int64),
+        None,
+        None,
+        None,
+        np.zeros(0, np.int64),
+        np.zeros((0, 4, 4)),
+        files=tuple(paths),
+        file_sizes=tuple(p.size for p in parts),
+    )
     for t, container, why in coll.errors.get(chosen, []):
+        where, local, _ = log_stub.locate(container)
         hit(
-            f"message on {chosen} at log time {t} ns (record at byte {container}) does not parse ({why}); the frame is skipped"
+            where,
+            f"message on {chosen} at log time {t} ns (record at byte {local}) does not parse ({why}); the frame is skipped",
         )
 
     # Pose topic: the given one, or the only one.
@@ -475,10 +603,14 @@ def scan_camera_log(
         chosen_pose = pose_topic
     else:
         chosen_pose = pose_topics[0] if len(pose_topics) == 1 else None
-    if chosen_pose is not None:
-        for t, container, why in coll.errors.get(chosen_pose, []):
+    bad_topics = [chosen_pose] if chosen_pose else []
+    bad_topics += [t.topic for t in all_topics if t.role == "tf"]
+    for topic in bad_topics:
+        for t, container, why in coll.errors.get(topic, []):
+            where, local, _ = log_stub.locate(container)
             hit(
-                f"pose message on {chosen_pose} at log time {t} ns (record at byte {container}) does not parse or is not a pose ({why}); the pose is skipped"
+                where,
+                f"{'pose' if topic == chosen_pose else 'TF'} message on {topic} at log time {t} ns (record at byte {local}) does not parse or is not a pose ({why}); it is skipped",
             )
     pose_list = sorted(coll.poses.get(chosen_pose, []), key=lambda p: p[0]) if chosen_pose else []
     pose_times = np.array([p[0] for p in pose_list], dtype=np.int64)
@@ -486,19 +618,25 @@ def scan_camera_log(
     if body_to_optical and len(pose_mats):
         pose_mats = _poses.body_to_optical(pose_mats)
 
-    intrinsics, size = _pick_calibration(chosen, coll.calib)
+    calibration = _pick_calibration(chosen, coll.calib)
+    intrinsics = calibration.intrinsics if calibration is not None else None
+    size = calibration.size if calibration is not None else None
 
     entries = coll.frames.get(chosen, [])
     # Frames a salvage skipped, where the chunk's message index says how many (they keep their
     # place, so the frames after a lost chunk keep the numbers an intact log gives them).
-    lost = [
-        (d.start_time, d.offset, -1, 0)
-        for d in damages
-        if d.lost and d.start_time is not None
-        for cid, k in d.lost.items()
-        if cid in camera_ids
-        for _ in range(k)
-    ]
+    lost = []
+    part_base = 0
+    for k, p in enumerate(parts):
+        lost += [
+            (d.start_time, part_base + d.offset, -1, 0)
+            for d in p.damages
+            if d.lost and d.start_time is not None
+            for cid, n in d.lost.items()
+            if (k << 16 | cid) in camera_keys
+            for _ in range(n)
+        ]
+        part_base += p.size
     arr = np.array(entries + lost, dtype=np.int64).reshape(-1, 4)
     order = np.lexsort((arr[:, 2], arr[:, 1], arr[:, 0])) if len(arr) else np.zeros(0, np.int64)
     arr = arr[order]
@@ -518,24 +656,84 @@ def scan_camera_log(
         pose_times_ns=pose_times,
         poses=pose_mats,
         damage=damage_text,
-        indexed=indexed,
+        indexed=all(p.indexed for p in parts),
         frame_offsets=arr[:, 1].copy(),
         frame_slots=arr[:, 2].astype(np.int32),
         frame_ids=ids,
         camera_channels=dict(coll.frame_channels.get(chosen, {})),
-        file_size=o.size,
+        file_size=sum(p.size for p in parts),
+        files=tuple(paths),
+        file_sizes=tuple(p.size for p in parts),
+        camera_frame=coll.frame_ids.get(chosen),
+        pose_frame=coll.pose_frames.get(chosen_pose) or None if chosen_pose else None,
+        tf=coll.tf,
+        calibration=calibration,
     )
 
 
-def _pick_calibration(camera_topic: str, calib: dict[str, tuple]):
-    """The only calibration topic, else the one in the camera topic's namespace."""
+def _merge_infos(infos: list[TopicInfo]) -> list[TopicInfo]:
+    """One TopicInfo per topic (the first seen) from the topics of several files."""
+    out: dict[str, TopicInfo] = {}
+    for t in infos:
+        out.setdefault(t.topic, t)
+    return list(out.values())
+
+
+def _scan_part(path: str, k: int, base: int, coll: _Collector, salvage: bool, hit, chosen):
+    """The pass over file ``k`` of a recording (global offsets start at ``base``)."""
+    damages: list[Damage] = []
+    with _Opened(path) as o:
+        summary, problem = read_summary(o.f, o.size)
+        if problem and problem != "no footer":
+            hit(path, f"{problem}; the file was read front to back instead")
+        indexed = summary is not None and bool(summary.chunk_indexes)
+        state = StreamState()
+        if indexed:
+            walk, channels, schemas = (
+                walk_indexed(o.f, summary, o.size),
+                summary.channels,
+                summary.schemas,
+            )
+        else:
+            walk, channels, schemas = walk_stream(o.f, o.size, state), state.channels, state.schemas
+        for ev in walk:
+            if isinstance(ev, Damage):
+                if not salvage:
+                    ids = {cid for cid, ch in channels.items() if ch.topic == chosen}
+                    hit(path, _describe(ev, ids, chosen))
+                damages.append(ev)
+            else:
+                coll.add(ev, channels, schemas, k, base)
+        if not indexed and not state.reached_footer and not damages:
+            hit(path, f"file ends at byte {o.size} without an MCAP footer: the file is truncated")
+        elif problem == "no footer" and state.reached_footer:
+            hit(
+                path,
+                f"file ends at byte {o.size} without the closing magic after the footer: the file is truncated (no messages lost)",
+            )
+        return _Part(path, o.size, indexed, dict(channels), dict(schemas), damages)
+
+
+def _pick_calibration(camera_topic: str, calib: dict[str, object]):
+    """The camera's calibration (:class:`ingest.calibration.CalibrationResult`): the only
+    calibration topic, else the one in the camera topic's namespace; None when neither."""
+    from ingest.calibration import camera_from_calibration
+
+    topic = None
     if len(calib) == 1:
-        return next(iter(calib.values()))
-    ns = camera_topic.rsplit("/", 1)[0] + "/"
-    near = [t for t in calib if t.startswith(ns)]
-    if len(near) == 1:
-        return calib[near[0]]
-    return None, None
+        topic = next(iter(calib))
+    else:
+        ns = camera_topic.rsplit("/", 1)[0] + "/"
+        # A compressed transport's topic (/camera/image_raw/compressed) lives one level deeper
+        # than its camera_info (/camera/camera_info): look in the parent namespace too.
+        for prefix in (ns, ns.rsplit("/", 2)[0] + "/"):
+            near = [t for t in calib if t.startswith(prefix)]
+            if len(near) == 1:
+                topic = near[0]
+                break
+    if topic is None:
+        return None
+    return camera_from_calibration(calib[topic], camera_topic)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -555,6 +753,11 @@ def read_frames(
     that is now unreadable raises :class:`McapDamageError`, or with ``salvage=True`` yields its
     frames with ``error`` set. A file whose size changed since the scan raises IngestError.
     """
+    if log.backend == "rosbags":
+        from ingest.rosbag.reader import read_bag_frames
+
+        yield from read_bag_frames(log, first, last, salvage, rgb)
+        return
     n, base = len(log), log.base
     if not (base <= first <= last < base + n):
         raise IngestError(
@@ -562,8 +765,8 @@ def read_frames(
         )
     parser = MessageParser()
     cache: dict[int, dict[int, Message] | ChunkDamage] = {}
-    with _Carried(log) if log.carried is not None else _Opened(log.path) as o:
-        if o.size != log.file_size:
+    with _Carried(log) if log.carried is not None else _Parts(log) as o:
+        if log.carried is not None and o.size != log.file_size:
             raise IngestError(
                 f"{log.path}: the file is {o.size} bytes but was {log.file_size} when scanned; it changed since the scan, scan it again"
             )
@@ -576,12 +779,13 @@ def read_frames(
             )
             stamp = int(log.stamps_ns[k])
             where = f"{log.camera_topic} at log time {t} ns"
+            file, local, part = log.locate(off)
             recs = cache.get(off)
             if recs is None:
                 try:
                     recs = {
                         s: r
-                        for s, r in enumerate(read_container(o.f, off, o.size))
+                        for s, r in enumerate(read_container(o, off, o.end_of(off)))
                         if isinstance(r, Message)
                     }
                 except ChunkDamage as d:
@@ -592,19 +796,18 @@ def read_frames(
                     cache.pop(next(iter(cache)))
                 cache[off] = recs
             if isinstance(recs, ChunkDamage):
-                text = f"chunk at byte {off}: {recs.what}"
+                text = f"chunk at byte {local}: {recs.what}"
                 if not salvage:
-                    raise McapDamageError(
-                        f"{log.path}: {text} (frame {i}, {where}). {_SALVAGE_HINT}."
-                    )
+                    raise McapDamageError(f"{file}: {text} (frame {i}, {where}). {_SALVAGE_HINT}.")
                 yield FramePayload(i, stamp, None, None, None, f"{where}: {text}")
                 continue
             msg = recs.get(slot)
-            if msg is None or msg.log_time != t or msg.channel_id not in log.camera_channels:
+            key = part << 16 | msg.channel_id if msg is not None else None
+            if msg is None or msg.log_time != t or key not in log.camera_channels:
                 raise IngestError(
-                    f"{log.path}: record {slot} of the chunk at byte {off} is not frame {i} ({where}) found by the scan; the file changed since the scan, scan it again"
+                    f"{file}: record {slot} of the chunk at byte {local} is not frame {i} ({where}) found by the scan; the file changed since the scan, scan it again"
                 )
-            schema, enc = log.camera_channels[msg.channel_id]
+            schema, enc = log.camera_channels[key]
             try:
                 obj = parser.parse(schema, enc, msg.data)
             except Exception as exc:  # protobuf DecodeError, CDR reader errors
