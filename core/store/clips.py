@@ -248,8 +248,10 @@ class ClipDataset(Dataset):
 
 
 def sequence_camera(store: ClipStore, sequence: str) -> Pinhole:
-    """The calibration of a store sequence (a slice: its parent's) at the stored resolution, or
-    :class:`CameraError` naming the sequence when ingest recorded none."""
+    """The calibration of a store sequence (a slice: its parent's) at the stored resolution,
+    with its lens distortion (``SequenceMeta.distortion``; none in stores written before), or
+    :class:`CameraError` naming the store and sequence when ingest recorded none or the lens
+    model is one :class:`Pinhole` cannot undo."""
     meta = store.meta(sequence)
     if None in (meta.fx, meta.fy, meta.cx, meta.cy):
         raise CameraError(
@@ -262,7 +264,16 @@ def sequence_camera(store: ClipStore, sequence: str) -> Pinhole:
         img = store.image(sequence, 0)
         width, height = img.shape[1], img.shape[0]
     try:
-        return Pinhole(meta.fx, meta.fy, meta.cx, meta.cy, width, height)
+        return Pinhole(
+            meta.fx,
+            meta.fy,
+            meta.cx,
+            meta.cy,
+            width,
+            height,
+            meta.distortion,
+            tuple(meta.distortion_coeffs or ()),
+        )
     except CameraError as exc:
         raise CameraError(f"{store.uri}: sequence {sequence}: {exc}") from None
 

@@ -48,7 +48,14 @@ class IndexInfo:
 
 @dataclass
 class SequenceMeta:
-    """Per-sequence metadata. Intrinsics are pixels at the stored resolution (None if unknown)."""
+    """Per-sequence metadata. Intrinsics are pixels at the stored resolution (None if unknown).
+
+    ``distortion`` / ``distortion_coeffs``: the lens model of the stored frames and its
+    coefficients (``core.camera.DISTORTION_MODELS``; normalised coordinates, so the same at
+    every resolution); None for rectified / pinhole frames. The manifest leaves both keys out
+    when None, so a store without distortion is written byte for byte as before and a store
+    from before reads as pinhole.
+    """
 
     source: str = ""  # where it came from: a folder, a log file, 'synthetic'
     camera: str = ""  # camera name or topic
@@ -59,6 +66,21 @@ class SequenceMeta:
     cx: float | None = None
     cy: float | None = None
     extra: dict = field(default_factory=dict)  # free-form source details (JSON values)
+    distortion: str | None = None  # ROS distortion_model, e.g. "plumb_bob"; None: no lens
+    distortion_coeffs: list[float] | None = None  # ROS D, in the model's order
+
+    def to_dict(self) -> dict:
+        """The manifest's JSON object: every field, less the lens keys when they are None."""
+        out = asdict(self)
+        for key in _OPTIONAL_META:
+            if out[key] is None:
+                del out[key]
+        return out
+
+
+_OPTIONAL_META = ("distortion", "distortion_coeffs")
+"""SequenceMeta fields added after stores were first written: omitted from the JSON when None,
+so the manifests (and checksums) of stores that do not use them are unchanged."""
 
 
 @dataclass
@@ -85,7 +107,7 @@ class Manifest:
             "format": self.format,
             "format_version": self.format_version,
             "created_unix_s": self.created_unix_s,
-            "sequences": {k: asdict(v) for k, v in sorted(self.sequences.items())},
+            "sequences": {k: v.to_dict() for k, v in sorted(self.sequences.items())},
             "shards": [asdict(s) for s in sorted(self.shards, key=_shard_key)],
         }
         if self.format_version >= 2:

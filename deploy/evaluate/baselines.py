@@ -10,7 +10,9 @@ y down, z forward), composed and scored like a model's trajectory:
   (forward-backward checked), the essential matrix by RANSAC (``cv2.findEssentialMat``) and
   ``cv2.recoverPose`` for R and the unit-length t, with the translation scaled to the ground
   truth's step length per pair, as monocular evaluations do (scale is unobservable from one
-  camera). Where tracking fails (too few inliers) it repeats the previous step.
+  camera). Where tracking fails (too few inliers) it repeats the previous step. Frames of a
+  distorted lens are first undistorted into the same camera without its lens, through
+  ``core.camera.canonical_frame``, the one resampling step training and inference use.
 
 For a sequence with nothing to train on (``deploy infer`` on a short log), :func:`pair_baselines`
 gives zero motion and ``constant_step``: constant velocity straight along the camera's forward
@@ -23,6 +25,7 @@ import cv2
 import numpy as np
 
 from core import geometry, metrics
+from core.camera import CameraError, Pinhole, canonical_frame
 from core.store import ClipStore
 
 BASELINES = ("zero_motion", "constant_velocity", "classical_vo")
@@ -73,30 +76,44 @@ def pair_baselines(gt: np.ndarray) -> dict[str, np.ndarray]:
     }
 
 
-def _intrinsics(store: ClipStore, name: str, width: int, height: int) -> np.ndarray:
-    m = store.meta(name)
-    if m.fx and m.fy and m.cx is not None and m.cy is not None:
-        sx, sy = width / m.width, height / m.height
-        return np.array([[m.fx * sx, 0, m.cx * sx], [0, m.fy * sy, m.cy * sy], [0, 0, 1.0]])
-    f = 0.8 * width  # no calibration stored: a plausible focal length (~64 deg field of view)
-    return np.array([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1.0]])
+def _cameras(store: ClipStore, name: str, width: int, height: int):
+    """(the sequence's camera or None, the pinhole the tracker sees at width x height): the
+    stored calibration without its lens, or, without a calibration, a plausible focal length
+    (~64 deg field of view)."""
+    from core.store.clips import sequence_camera
+
+    try:
+        cam = sequence_camera(store, name)
+    except CameraError:
+        f = 0.8 * width
+        return None, Pinhole(f, f, width / 2, height / 2, width, height)
+    pin = Pinhole(cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height).scaled(width, height)
+    return cam, pin
 
 
-def _gray(store: ClipStore, name: str, pos: int) -> np.ndarray:
-    return cv2.cvtColor(store.image(name, pos), cv2.COLOR_RGB2GRAY)
+def _K(pin: Pinhole) -> np.ndarray:
+    return np.array([[pin.fx, 0, pin.cx], [0, pin.fy, pin.cy], [0, 0, 1.0]])
+
+
+def _gray(store: ClipStore, name: str, pos: int, cam=None, pin=None) -> np.ndarray:
+    img = store.image(name, pos)
+    if cam is not None and cam.distorted:
+        img = canonical_frame(img, cam, pin, f"{store.uri} {name} {pos}")
+    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
 
 
 def classical_vo(store: ClipStore, name: str, min_inliers: int = 12) -> np.ndarray:
     """KLT + essential matrix + recoverPose, scaled per pair by the ground truth's step."""
     n = store.num_frames(name)
     gt = store.poses(name)
-    prev = _gray(store, name, 0)
-    h, w = prev.shape
-    K = _intrinsics(store, name, w, h)
+    h, w = store.image(name, 0).shape[:2]
+    cam, pin = _cameras(store, name, w, h)
+    K = _K(pin)
+    prev = _gray(store, name, 0, cam, pin)
     out = np.tile(np.eye(4), (max(n - 1, 0), 1, 1))
     last = np.eye(4)
     for i in range(1, n):
-        cur = _gray(store, name, i)
+        cur = _gray(store, name, i, cam, pin)
         rel = _pair(prev, cur, K, min_inliers)
         if rel is None:
             rel = last.copy()
