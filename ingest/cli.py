@@ -254,15 +254,11 @@ def _list_topics(args) -> None:
                 f"  {t.topic:<32} {t.schema_name:<42} {t.message_encoding:<9} {count:>7} msgs  {t.role or ''}"
             )
         if any(t.role == "tf" for t in topics):
-            images = [t for t in topics if t.role == "image"]
-            try:  # the tree needs a scan; a recording without a camera still shows its tree
-                log = scan_recording(
-                    rec, args.camera_topic or (images[0].topic if images else None), salvage=True
-                )
-            except PoseConvGRUError as exc:
-                print(f"  TF tree: not read ({exc})")
+            try:
+                tree = tf_tree(scan_recording(rec, salvage=True, tf_only=True))
+            except PoseConvGRUError as exc:  # a broken tree: say why, the topics stand
+                print(f"  TF tree: {exc}")
                 continue
-            tree = tf_tree(log)
             if tree is not None:
                 print("  TF tree:")
                 for line in tree.describe().splitlines():

@@ -348,7 +348,6 @@ def run_ingest(
     if frames_per_shard < 1:
         raise IngestError(f"--frames-per-shard must be >= 1, got {frames_per_shard}")
     root = Location.of(out)
-    root.ensure_root()
     report = IngestReport(store=str(root))
     t0 = time.perf_counter()
     workers = workers or os.cpu_count() or 1
@@ -356,6 +355,7 @@ def run_ingest(
     pool = _RayPool(ray_address, workers, root) if ray_address else _LocalPool(workers)
     try:
         plans = source.plan()  # validates the whole input before anything is written
+        root.ensure_root()  # only now: input refused by the plan leaves no folder behind
         existing = load_existing(root)
         todo = []
         for plan in plans:

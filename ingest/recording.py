@@ -124,8 +124,10 @@ def scan_recording(
     camera_topic: str | None = None,
     pose_topic: str | None = None,
     salvage: bool = False,
+    tf_only: bool = False,
 ) -> CameraLog:
-    """The one-pass scan of a recording (see :func:`ingest.mcap.reader.scan_camera_log`)."""
+    """The one-pass scan of a recording (see :func:`ingest.mcap.reader.scan_camera_log`);
+    ``tf_only``: just its TF tree (a recording without a camera, for ``--list-topics``)."""
     if rec.backend == "mcap":
         return scan_camera_log(
             rec.path,
@@ -133,10 +135,13 @@ def scan_recording(
             pose_topic=pose_topic,
             salvage=salvage,
             files=list(rec.files) if rec.kind != "mcap" else None,
+            tf_only=tf_only,
         )
     from ingest.rosbag.reader import scan_bag
 
-    return scan_bag(rec.path, camera_topic, pose_topic, salvage, files=list(rec.files))
+    return scan_bag(
+        rec.path, camera_topic, pose_topic, salvage, files=list(rec.files), tf_only=tf_only
+    )
 
 
 def list_recording_topics(rec: Recording) -> list[TopicInfo]:

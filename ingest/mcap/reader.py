@@ -514,8 +514,12 @@ def scan_camera_log(
     *,
     body_to_optical: bool = False,
     files=None,
+    tf_only: bool = False,
 ) -> CameraLog:
     """One pass over an MCAP camera log (message headers only, no pixel decoding).
+
+    ``tf_only``: read the TF tree (and topics) of a recording that may have no camera (for
+    ``--list-topics``): the log returned has no frames and ``camera_topic`` "".
 
     ``files``: the MCAP files of a split recording (a rosbag2 folder, ``path``), in order; they
     are read as one log, messages merged by log time; damage is named by the file it is in.
@@ -545,6 +549,8 @@ def scan_camera_log(
             complete = False
             break
         infos += _topic_infos(summary.channels, summary.schemas, None)
+    if tf_only:
+        complete, camera_topic = False, "\0no camera"  # a topic name no channel has
     chosen = _choose_camera(path, _merge_infos(infos), camera_topic) if complete else None
     coll = _Collector(chosen or camera_topic, pose_topic)
     parts: list[_Part] = []
@@ -553,6 +559,22 @@ def scan_camera_log(
         parts.append(_scan_part(part, k, base, coll, salvage, hit, chosen))
         base += parts[-1].size
     all_topics = _merge_infos([i for p in parts for i in _topic_infos(p.channels, p.schemas, None)])
+    if tf_only:
+        return CameraLog(
+            path,
+            "",
+            "",
+            *(np.zeros(0, np.int64),) * 2,
+            None,
+            None,
+            None,
+            np.zeros(0, np.int64),
+            np.zeros((0, 4, 4)),
+            damage=damage_text,
+            files=tuple(paths),
+            file_sizes=tuple(p.size for p in parts),
+            tf=coll.tf,
+        )
     if chosen is None:
         chosen = _choose_camera(path, all_topics, camera_topic)
 

@@ -94,6 +94,7 @@ def scan_bag(
     salvage: bool = False,
     *,
     files=None,
+    tf_only: bool = False,
 ) -> CameraLog:
     """One pass over a ROS 1 bag or a sqlite3 rosbag2 folder (the rosbags library reads the
     messages; pixels are not decoded). The same rules as :func:`ingest.mcap.reader.scan_camera_log`
@@ -103,7 +104,7 @@ def scan_bag(
 
     path = Path(path)
     topics = list_bag_topics(path)
-    chosen = _choose_camera(str(path), topics, camera_topic)
+    chosen = "" if tf_only else _choose_camera(str(path), topics, camera_topic)
     pose_topics = [t.topic for t in topics if t.role == "pose"]
     if pose_topic is not None and pose_topic not in pose_topics:
         from ingest.mcap.errors import McapTopicError
@@ -123,7 +124,8 @@ def scan_bag(
         wanted = [
             c
             for c in reader.connections
-            if c.topic in (chosen, chosen_pose) or _role(c.msgtype) in ("calibration", "tf")
+            if (not tf_only and c.topic in (chosen, chosen_pose))
+            or _role(c.msgtype) in ("calibration", "tf")
         ]
         it = reader.messages(connections=wanted)
         while True:
@@ -178,7 +180,7 @@ def scan_bag(
     log = CameraLog(
         path=str(path),
         camera_topic=chosen,
-        schema_name=next(t.schema_name for t in topics if t.topic == chosen),
+        schema_name=next((t.schema_name for t in topics if t.topic == chosen), ""),
         log_times_ns=arr[:, 0].copy(),
         stamps_ns=arr[:, 1].copy(),
         intrinsics=calibration.intrinsics if calibration is not None else None,
