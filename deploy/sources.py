@@ -197,8 +197,14 @@ def _recording(p: Path, camera_topic, pose_topic, frames: dict) -> Source:
     """An MCAP log, rosbag2 folder or ROS 1 bag, read by the same layer as ``ingest``."""
     from ingest.errors import IngestError
     from ingest.from_mcap import McapOptions, sequence_name_for
-    from ingest.mcap.reader import read_frames
-    from ingest.recording import KINDS, PoseOptions, camera_poses, find_recording, scan_recording
+    from ingest.recording import (
+        KINDS,
+        PoseOptions,
+        camera_poses,
+        find_recording,
+        read_log_frames,
+        scan_recording,
+    )
 
     try:
         rec = find_recording(p, KINDS, "deploy infer")
@@ -216,7 +222,7 @@ def _recording(p: Path, camera_topic, pose_topic, frames: dict) -> Source:
     intrinsics = _mcap_camera(log) if log.intrinsics is not None else None
 
     def frames_() -> Iterator[Frame]:
-        for fp in read_frames(log, 0, n - 1, salvage=True):
+        for fp in read_log_frames(log, 0, n - 1, salvage=True):
             k = fp.index
             yield Frame(k, int(log.frame_ids[k]), fp.stamp_ns, fp.rgb, fp.error, fp.message)
 
@@ -235,8 +241,8 @@ def _recording(p: Path, camera_topic, pose_topic, frames: dict) -> Source:
 
 
 def _mcap_camera(log) -> Pinhole:
-    """The calibration of an MCAP log at its stated size (else the first decodable frame's)."""
-    from ingest.mcap.reader import read_frames
+    """The calibration of a recording at its stated size (else the first decodable frame's)."""
+    from ingest.recording import read_log_frames as read_frames
 
     size = log.calibration_size
     if size is None:

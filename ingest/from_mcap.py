@@ -37,18 +37,15 @@ from core.store.codec import encode_image
 from core.store.writer import DEFAULT_FRAMES_PER_SHARD, empty_rows
 from ingest.engine import IngestReport, SequencePlan, run_ingest
 from ingest.errors import IngestError
-from ingest.mcap.reader import (
-    CameraLog,
-    poses_from_file,
-    read_frames,
-    read_metadata,
-)
+from ingest.mcap.reader import CameraLog, poses_from_file, read_metadata
 from ingest.recording import (
     KINDS,
     PoseOptions,
     Recording,
     camera_poses,
+    carry_log,
     find_recording,
+    read_log_frames,
     scan_recording,
 )
 
@@ -219,7 +216,7 @@ class McapSource:
         return Pinhole.from_fov(fov, width, height) if fov is not None else None
 
     def _size(self, log: CameraLog) -> tuple[int, int]:
-        for payload in read_frames(log, 0, len(log.log_times_ns) - 1, salvage=True):
+        for payload in read_log_frames(log, 0, len(log.log_times_ns) - 1, salvage=True):
             if payload.rgb is not None:
                 return payload.rgb.shape[1], payload.rgb.shape[0]
         raise IngestError(f"{log.path}: no image of {log.camera_topic} decodes")
@@ -275,7 +272,7 @@ class McapSource:
             self.options,
             kinds=self.kinds,
             command=self.command,
-            logs={sequence: window.carry() if carry else window},
+            logs={sequence: carry_log(window) if carry else window},
             poses={sequence: self.poses[sequence][first - log.base : last - log.base + 1]},
         )
 
@@ -286,7 +283,7 @@ class McapSource:
         seen = set()
         # Compressed frames kept byte for byte are decoded only to prove them readable.
         passthrough = o.encoding == "auto" and o.resize is None
-        for p in read_frames(log, first, last, salvage=o.salvage, rgb=not passthrough):
+        for p in read_log_frames(log, first, last, salvage=o.salvage, rgb=not passthrough):
             seen.add(p.index)
             if p.rgb is None:
                 if not o.salvage:

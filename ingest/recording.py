@@ -32,12 +32,13 @@ Camera poses (camera-optical-to-world 4x4, KITTI camera axes, metres), in this o
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ingest.mcap.reader import CameraLog, TopicInfo, list_topics, scan_camera_log
+from ingest.mcap.reader import CameraLog, FramePayload, TopicInfo, list_topics, scan_camera_log
 from ingest.rosbag.metadata import RecordingError, is_bag_folder, read_bag_folder
 
 __all__ = [
@@ -45,6 +46,8 @@ __all__ = [
     "PoseOptions",
     "Recording",
     "camera_poses",
+    "carry_log",
+    "read_log_frames",
     "find_recording",
     "list_recording_topics",
     "scan_recording",
@@ -142,6 +145,28 @@ def scan_recording(
     return scan_bag(
         rec.path, camera_topic, pose_topic, salvage, files=list(rec.files), tf_only=tf_only
     )
+
+
+def read_log_frames(
+    log: CameraLog, first: int, last: int, salvage: bool = False, rgb: bool = True
+) -> Iterator[FramePayload]:
+    """Decoded frames ``first..last`` of any scan (see :func:`ingest.mcap.reader.read_frames`)."""
+    if log.backend == "rosbags":
+        from ingest.rosbag.reader import read_bag_frames
+
+        return read_bag_frames(log, first, last, salvage, rgb)
+    from ingest.mcap.reader import read_frames
+
+    return read_frames(log, first, last, salvage, rgb)
+
+
+def carry_log(log: CameraLog) -> CameraLog:
+    """The scan with the bytes its frames need, for a worker that cannot see the recording."""
+    if log.backend == "rosbags":
+        from ingest.rosbag.reader import carry_bag
+
+        return carry_bag(log)
+    return log.carry()
 
 
 def list_recording_topics(rec: Recording) -> list[TopicInfo]:

@@ -12,10 +12,10 @@ pytest.importorskip("rosbags", reason="rosbags (PyPI) reads and converts the tes
 
 import cv2  # noqa: E402
 import robot_bags as rb  # noqa: E402
+import yaml  # noqa: E402
 from mcap.reader import make_reader  # noqa: E402
 from rosbags.highlevel import AnyReader  # noqa: E402
 from rosbags.rosbag2 import Reader, ReaderError  # noqa: E402
-from ruamel.yaml import YAML  # noqa: E402
 from scipy.spatial.transform import Rotation, Slerp  # noqa: E402
 
 SIZE = (64, 40)
@@ -76,7 +76,7 @@ def test_folder_and_metadata_are_rosbag2(bag):
         "drive_1.mcap",
         "metadata.yaml",
     ]
-    meta = YAML(typ="safe").load((bag.path / "metadata.yaml").read_text())
+    meta = yaml.safe_load((bag.path / "metadata.yaml").read_text())
     info = meta["rosbag2_bagfile_information"]
     assert info["version"] == 5 and info["storage_identifier"] == "mcap"
     assert info["relative_file_paths"] == ["drive_0.mcap", "drive_1.mcap"]

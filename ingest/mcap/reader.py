@@ -131,7 +131,8 @@ class CameraLog:
     tf: list = field(default_factory=list)
     calibration: object | None = None
     backend: str = "mcap"
-    """"mcap" (this module reads the files) or "rosbags" (:mod:`ingest.rosbag.reader`)."""
+    """"mcap" (this module reads the files) or "rosbags" (:mod:`ingest.rosbag.reader`); read
+    and carry any log through :func:`ingest.recording.read_log_frames` / ``carry_log``."""
     bag_types: tuple | None = None
     """rosbags backend: (the bag's message types, rosbag2 or not), to parse carried frames."""
 
@@ -177,10 +178,6 @@ class CameraLog:
         from the file now: what a Ray task on another node needs to read the frames without the
         file. A record that runs past the end of the file is carried as far as the file goes,
         so that reading it fails there as it would here."""
-        if self.backend == "rosbags":
-            from ingest.rosbag.reader import carry_bag
-
-            return carry_bag(self)
         carried = {}
         with _Parts(self) as o:
             for off in np.unique(self.frame_offsets).tolist():
@@ -775,11 +772,6 @@ def read_frames(
     that is now unreadable raises :class:`McapDamageError`, or with ``salvage=True`` yields its
     frames with ``error`` set. A file whose size changed since the scan raises IngestError.
     """
-    if log.backend == "rosbags":
-        from ingest.rosbag.reader import read_bag_frames
-
-        yield from read_bag_frames(log, first, last, salvage, rgb)
-        return
     n, base = len(log), log.base
     if not (base <= first <= last < base + n):
         raise IngestError(
