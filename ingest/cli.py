@@ -137,7 +137,7 @@ def _add_mcap(sub) -> None:
     )
     p.add_argument("logs", nargs="+", type=Path, help="MCAP file(s) or rosbag2 folder(s)")
     _add_recording_options(p)
-    p.set_defaults(run=_run_mcap, kinds=("mcap", "rosbag2-mcap"), command="ingest mcap")
+    p.set_defaults(run=_run_mcap, kinds=("mcap", "rosbag2-mcap"), reader="ingest mcap")
 
 
 def _add_rosbag(sub) -> None:
@@ -154,7 +154,7 @@ def _add_rosbag(sub) -> None:
     _add_recording_options(p)
     from ingest.recording import KINDS
 
-    p.set_defaults(run=_run_mcap, kinds=KINDS, command="ingest rosbag")
+    p.set_defaults(run=_run_mcap, kinds=KINDS, reader="ingest rosbag")
 
 
 def _add_recording_options(p) -> None:
@@ -217,7 +217,7 @@ def _run_mcap(args) -> None:
         _list_topics(args)
         return
     if args.out is None:
-        raise _usage(f"{args.command}: --out is required (or --list-topics)")
+        raise _usage(f"{args.reader}: --out is required (or --list-topics)")
     from ingest.from_mcap import McapOptions, ingest_mcap, ingest_rosbag
 
     options = McapOptions(
@@ -234,7 +234,7 @@ def _run_mcap(args) -> None:
         camera_frame=args.camera_frame,
         pose_frame=args.pose_frame,
     )
-    ingest = ingest_rosbag if args.command == "ingest rosbag" else ingest_mcap
+    ingest = ingest_rosbag if args.reader == "ingest rosbag" else ingest_mcap
     report = ingest(args.logs, args.out, options, sequence=args.sequence, **_engine_kwargs(args))
     print(report.summary())
 
@@ -244,7 +244,7 @@ def _list_topics(args) -> None:
     from ingest.recording import find_recording, list_recording_topics, scan_recording, tf_tree
 
     for path in args.logs:
-        rec = find_recording(path, args.kinds, args.command)
+        rec = find_recording(path, args.kinds, args.reader)
         topics = list_recording_topics(rec)
         files = f" ({rec.kind}, {len(rec.files)} files)" if rec.kind != "mcap" else ""
         print(f"{path}:{files}")

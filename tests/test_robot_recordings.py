@@ -362,3 +362,14 @@ def test_an_unknown_distortion_model(tmp_path, capsys):
         capsys, bag.path, "kannala_brandt", "plumb_bob",
     )  # fmt: skip
     assert not (tmp_path / "s").exists()
+
+
+def test_a_truncated_ros1_bag_names_the_file(bags, tmp_path, capsys):
+    bag = tmp_path / "cut.bag"
+    data = bags["ros1"].read_bytes()
+    bag.write_bytes(data[: len(data) // 2])  # the index at the end of a ROS 1 bag is gone
+    line = _one_line_error(
+        ["rosbag", str(bag), "--out", str(tmp_path / "s"), "--camera-topic", CAM], capsys, bag
+    )
+    assert line.startswith("ingest rosbag: error: ")
+    assert not (tmp_path / "s").exists()
