@@ -126,14 +126,23 @@ def test_inspect_and_verify(tmp_path, capsys):
 
 @pytest.mark.slow
 def test_ray_tasks_write_what_local_workers_write(tmp_path):
-    """KITTI and MCAP through Ray tasks (which get their chunk's source bytes with the task)
-    and through one local worker (which reads the files): the same shards."""
+    """KITTI, MCAP, a rosbag2 folder of split MCAP files and a ROS 1 bag through Ray tasks
+    (which get their chunk's source bytes with the task) and through one local worker (which
+    reads the files): the same shards."""
     ray = pytest.importorskip("ray")
+    import robot_bags
     from factories import make_poses
     from test_ingest_mcap import smooth_frames, stamps
 
-    from ingest.from_mcap import ingest_mcap
+    from ingest.from_mcap import McapOptions, ingest_mcap, ingest_rosbag
     from ingest.mcap.writer import write_camera_log
+
+    bag = robot_bags.write_robot_bag(tmp_path / "bag", frames=12, supersample=1)
+    ros1 = robot_bags.to_ros1_bag(bag.path, tmp_path / "ros1" / "drive.bag")
+    cam = McapOptions(camera_topic=robot_bags.CAMERA_TOPIC)
+    recordings = {"bag2": (ingest_mcap, bag.path), "bag1": (ingest_rosbag, ros1)}
+    for name, (run, path) in recordings.items():
+        run([path], tmp_path / f"local-{name}", cam, progress=False, frames_per_shard=5, workers=1)
 
     src = make_kitti(tmp_path / "kitti", {"00": 10})
     log = tmp_path / "drive.mcap"
@@ -146,7 +155,12 @@ def test_ray_tasks_write_what_local_workers_write(tmp_path):
         ingest_kitti(src, tmp_path / "ray", progress=False, frames_per_shard=3, ray_address="auto")
         ingest_mcap([log], tmp_path / "ray-mcap", progress=False, frames_per_shard=6,
                     ray_address="auto")  # fmt: skip
+        for name, (run, path) in recordings.items():
+            run([path], tmp_path / f"ray-{name}", cam, progress=False, frames_per_shard=5,
+                ray_address="auto")  # fmt: skip
     finally:
         ray.shutdown()
+    for name in recordings:
+        assert shard_digests(tmp_path / f"ray-{name}") == shard_digests(tmp_path / f"local-{name}")
     assert shard_digests(tmp_path / "ray") == shard_digests(tmp_path / "local")
     assert shard_digests(tmp_path / "ray-mcap") == shard_digests(tmp_path / "local-mcap")
