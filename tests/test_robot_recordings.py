@@ -373,3 +373,51 @@ def test_a_truncated_ros1_bag_names_the_file(bags, tmp_path, capsys):
     )
     assert line.startswith("ingest rosbag: error: ")
     assert not (tmp_path / "s").exists()
+
+
+def test_training_clips_and_the_classical_vo_baseline_see_the_frames_undistorted(
+    bags, tmp_path, capsys
+):
+    """The store of the distorted recording keeps its lens; training clips (ClipDataset) and
+    the classical-VO baseline read its frames through the one resampling step that removes it:
+    in the model's camera they are close to the pinhole render of the same drive (and far from
+    the frames taken as if pinhole)."""
+    import cv2
+
+    from core.camera import Pinhole, canonical_frame
+    from core.store import ClipDataset, ClipSpec
+    from core.store.clips import sequence_camera
+    from deploy.evaluate import baselines
+
+    rc, text = _ingest(
+        ["mcap", str(bags["mcap"]), "--out", str(tmp_path / "s"), "--camera-topic", CAM, "-q"],
+        capsys,
+    )
+    assert rc == 0, text
+    store = ClipStore.open(tmp_path / "s")
+    cam = sequence_camera(store, "drive")
+    assert cam.distorted and cam.distortion == "plumb_bob"
+    model_camera = Pinhole(90.0, 90.0, 63.5, 39.5, 128, 80)  # centred, inside the lens's view
+    ds = ClipDataset(store, spec=ClipSpec(clip_length=3, clip_stride=2, camera=model_camera))
+    item = ds[0]
+    pos, frames = np.asarray(item["positions"]), np.asarray(item["frames"])
+    want = [canonical_frame(store.image("drive", int(p)), cam, model_camera, "t") for p in pos]
+    np.testing.assert_array_equal(frames, np.stack(want))
+    bare = Pinhole(*cam.intrinsics, cam.width, cam.height)  # the same frames as if pinhole
+    pinhole = [
+        canonical_frame(bags["pinhole"].frames[int(p)], bare, model_camera, "p") for p in pos
+    ]
+    as_if = [canonical_frame(store.image("drive", int(p)), bare, model_camera, "d") for p in pos]
+    err = np.abs(frames.astype(float) - np.stack(pinhole)).mean()
+    err0 = np.abs(np.stack(as_if).astype(float) - np.stack(pinhole)).mean()
+    assert err < 0.5 * err0, (err, err0)
+    # The VO baseline tracks the frames undistorted into the lens's own pinhole, with its K.
+    _, pin = baselines._cameras(store, "drive", cam.width, cam.height)
+    assert not pin.distorted and pin.intrinsics == cam.intrinsics
+    got = baselines._gray(store, "drive", 3, cam, pin)
+    img = canonical_frame(store.image("drive", 3), cam, pin, "vo")
+    np.testing.assert_array_equal(got, cv2.cvtColor(img, cv2.COLOR_RGB2GRAY))
+    assert (
+        np.abs(got.astype(int) - cv2.cvtColor(store.image("drive", 3), cv2.COLOR_RGB2GRAY)).mean()
+        > 1
+    )
