@@ -26,6 +26,9 @@ def pose_loss(
         raise ValueError(
             f"pose_loss needs matching [..., 6] tensors, got {pred.shape} and {target.shape}"
         )
+    # In fp32 whatever the network ran in (a bf16 autocast's prediction is bf16): the loss and
+    # its gradient are where bf16's 8-bit mantissa would cost accuracy, and they are cheap.
+    pred = pred.float()
     diff = pred - target.to(pred.dtype)
     if scale is not None:
         diff = diff / scale.to(diff)

@@ -405,6 +405,26 @@ class ConvGRUCell(nn.Module):
         h_hat = torch.tanh(self.conv_hh(r * h) + self.conv_xh(x))
         return (1 - z) * h + z * h_hat
 
+    def input_gates(self, xs: Tensor) -> Tensor:
+        """``W_xz * x + b_z``, ``W_xr * x + b_r`` and ``W_x * x + b`` of many inputs at once:
+        ``xs`` ``[N, in_ch, h, w]`` -> ``[N, 3 * hidden_ch, h, w]``. One convolution with the
+        three weights stacked: on the ConvGRU's tiny maps (3 x 10 at the paper's size) a call's
+        fixed cost outweighs its arithmetic, so fewer, larger calls are what runs fast."""
+        w = torch.cat([self.conv_xz.weight, self.conv_xr.weight, self.conv_xh.weight])
+        b = torch.cat([self.conv_xz.bias, self.conv_xr.bias, self.conv_xh.bias])
+        return F.conv2d(xs, w, b, padding=self.conv_xz.padding)
+
+    def step(self, gx: Tensor, h: Tensor) -> Tensor:
+        """:meth:`forward` with the input gates precomputed (``gx``, one row of
+        :meth:`input_gates`): the same equations, the two gates on h in one convolution."""
+        n = self.hidden_ch
+        wh = torch.cat([self.conv_hz.weight, self.conv_hr.weight])
+        gh = F.conv2d(h, wh, None, padding=self.conv_hz.padding)
+        z = torch.sigmoid(gh[:, :n] + gx[:, :n])
+        r = torch.sigmoid(gh[:, n:] + gx[:, n : 2 * n])
+        h_hat = torch.tanh(self.conv_hh(r * h) + gx[:, 2 * n :])
+        return (1 - z) * h + z * h_hat
+
 
 class StackedConvGRU(nn.Module):
     """``layers`` ConvGRU cells; cell k's input is cell k-1's new hidden state."""
@@ -440,14 +460,21 @@ class StackedConvGRU(nn.Module):
                         f"state[{i}] has shape {tuple(s.shape)}, expected {expected}"
                     )
         state = list(state)
-        outputs = []
-        for t in range(xs.shape[1]):
-            x = xs[:, t]
-            for i, cell in enumerate(self.cells):
-                state[i] = cell(x, state[i])
-                x = state[i]
-            outputs.append(x)
-        return torch.stack(outputs, dim=1), state
+        # Cell by cell rather than step by step (the same recurrence: cell i at step t needs
+        # cell i-1 at t and itself at t-1), so each cell's input gates for every step are one
+        # convolution over B x S maps, and only the gates on h stay inside the time loop.
+        seq = xs
+        for i, cell in enumerate(self.cells):
+            steps = seq.shape[1]
+            gx = cell.input_gates(seq.reshape(b * steps, *seq.shape[2:]))
+            gx = gx.reshape(b, steps, *gx.shape[1:])
+            h, outputs = state[i], []
+            for t in range(steps):
+                h = cell.step(gx[:, t], h)
+                outputs.append(h)
+            state[i] = h
+            seq = torch.stack(outputs, dim=1)
+        return seq, state
 
 
 class PoseHead(nn.Module):

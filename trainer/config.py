@@ -20,6 +20,7 @@ import tomli_w
 from core.errors import PoseConvGRUError, StoreError, unknown_keys
 from core.model import ModelConfig
 from core.store.slices import overlapping
+from trainer.precision import PRECISIONS
 
 PAPER_TRAIN = ["00", "01", "02", "08", "09"]
 PAPER_TEST = ["03", "04", "05", "06", "07", "10"]
@@ -67,6 +68,10 @@ class DataConfig:
     """Probability of a temporal flip per clip."""
     num_workers: int = 2
     """DataLoader worker processes decoding images."""
+    cache_mb: float = 0.0
+    """Keep each process's decoded, resampled training frames in memory up to this many MiB
+    (``core.store.clips.FrameCache``): a store that fits is decoded once, not once per epoch.
+    0: decode every time (the default; the demo and CPU recipes set it)."""
 
 
 @dataclass
@@ -151,12 +156,19 @@ class EvalConfig:
 
 @dataclass
 class RuntimeConfig:
-    """Speed options for GPUs; off by default (on CPU they cost more than they give)."""
+    """Speed options. ``precision`` picks bf16 where the CPU has bf16 matrix units
+    (``trainer.precision``); the others are off by default."""
 
+    precision: str = "auto"
+    """"auto" (bf16 on a CPU that reports amx_bf16 or avx512_bf16, else fp32; fp32 on a GPU),
+    "fp32" or "bf16": the network's forward pass under ``torch.autocast(bfloat16)``, with
+    channels-last on a CPU. Weights, optimizer, loss and metrics stay fp32. The run writes the
+    precision it trained in into its config (``config.toml``, every checkpoint)."""
     bf16: bool = False
-    """Autocast the forward pass to bfloat16."""
+    """Old name of ``precision = "bf16"`` (kept so configs and checkpoints that set it load)."""
     channels_last: bool = False
-    """Keep conv weights and activations in channels-last memory layout."""
+    """Keep conv weights and activations in channels-last memory layout (implied by bf16 on a
+    CPU)."""
     compile: bool = False
     """``torch.compile`` the model."""
     log_every: int = 10
@@ -285,6 +297,10 @@ def config_from_dict(values: dict) -> TrainConfig:
         )
     if not 0.0 <= o.ema_decay < 1.0:
         raise ConfigError(f"config field optim.ema_decay must be in [0, 1), got {o.ema_decay}")
+    if cfg.runtime.precision not in PRECISIONS:
+        raise ConfigError(
+            f"config field runtime.precision is {cfg.runtime.precision!r}; expected one of {PRECISIONS}"
+        )
     d = cfg.data
     try:
         for a, b, what in (

@@ -47,6 +47,7 @@ from core.model import build_model
 from core.store import ClipDataset, ClipSampler, ClipSpec, ClipStore
 from core.store.clips import collate_clips, target_stats
 from trainer import checkpoint as ckpt
+from trainer import precision
 from trainer.config import TrainConfig, config_from_dict, config_to_dict
 
 FAULT_ENV = "POSECONVGRU_FAULT"
@@ -141,7 +142,8 @@ def make_datasets(cfg: TrainConfig, store: ClipStore) -> tuple[ClipDataset, Clip
         d.clip_length, d.clip_stride, d.max_skip, d.hflip_prob, d.tflip_prob, camera
     )
     val_spec = ClipSpec(d.clip_length, d.clip_stride, 1, 0.0, 0.0, camera)
-    train = ClipDataset(store, d.train_sequences, train_spec, seed=cfg.seed)
+    cache = int(d.cache_mb * 2**20)
+    train = ClipDataset(store, d.train_sequences, train_spec, seed=cfg.seed, cache_bytes=cache)
     val = ClipDataset(store, d.val_sequences, val_spec, seed=cfg.seed) if d.val_sequences else None
     return train, val
 
@@ -180,6 +182,19 @@ def _loss(model, frames, poses, cfg: TrainConfig):
         return consistency_loss(model, frames, poses, cfg.optim.beta, cfg.optim.beta_reverse, scale)
     pred, _ = model(frames)
     return pose_loss(pred, poses, cfg.optim.beta, scale)
+
+
+def make_optimizer(model: torch.nn.Module, cfg: TrainConfig) -> torch.optim.Optimizer:
+    """Adam / AMSGrad (the paper's) over the model's parameters as one fused kernel per step
+    (``fused=True``: the whole update in one pass over all tensors, where the per-tensor loop
+    was ~15 % of a step at the demo's width); the update rule is torch's own either way."""
+    return torch.optim.Adam(
+        model.parameters(),
+        lr=cfg.optim.lr,
+        amsgrad=cfg.optim.amsgrad,
+        weight_decay=cfg.optim.weight_decay,
+        fused=True,
+    )
 
 
 def lr_factor(cfg: TrainConfig, epoch: int, i: int, steps_per_epoch: int) -> float:
@@ -262,8 +277,10 @@ def evaluate_loss(model, ds: ClipDataset, cfg: TrainConfig, rank=0, world=1, dev
 
 
 def _autocast(cfg: TrainConfig, device):
+    """bf16 autocast when the run trains in bf16 (``cfg.runtime.precision``, resolved by
+    :func:`run` before anything computes), else nothing."""
     dev = torch.device(device).type
-    return torch.autocast(dev, dtype=torch.bfloat16, enabled=cfg.runtime.bf16)
+    return torch.autocast(dev, dtype=torch.bfloat16, enabled=cfg.runtime.precision == "bf16")
 
 
 # ------------------------------------------------------------------------------------------
@@ -406,15 +423,15 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
             + ", std "
             + " ".join(f"{v:.4g}" for v in cfg.model.pose_std)
         )
+    # "auto" becomes what this machine trains in, written into the config (config.toml and
+    # every checkpoint say it); validation and the eval service read the same.
+    cfg.runtime.precision, why = precision.resolve(cfg.runtime.precision, device, cfg.runtime.bf16)
+    cfg.runtime.bf16 = False
+    say(f"trainer: precision {cfg.runtime.precision} ({why})")
     model = build_model(cfg.model).to(device)
-    if cfg.runtime.channels_last:
+    if cfg.runtime.channels_last or (cfg.runtime.precision == "bf16" and device.type == "cpu"):
         model = model.to(memory_format=torch.channels_last)
-    opt = torch.optim.Adam(
-        model.parameters(),
-        lr=cfg.optim.lr,
-        amsgrad=cfg.optim.amsgrad,
-        weight_decay=cfg.optim.weight_decay,
-    )
+    opt = make_optimizer(model, cfg)
     ema = WeightAverage(model, cfg.optim.ema_decay) if cfg.optim.ema_decay > 0 else None
 
     start_epoch, step = 0, 0
@@ -514,7 +531,9 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
                 opt.zero_grad(set_to_none=True)
                 total.backward()
                 if cfg.optim.grad_clip > 0:
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip)
+                    torch.nn.utils.clip_grad_norm_(
+                        model.parameters(), cfg.optim.grad_clip, foreach=True
+                    )
                 opt.step()
                 if ema is not None:
                     ema.update(model)

@@ -78,8 +78,10 @@ class ClipDataset(Dataset):
         sequences: list[str] | None = None,
         spec: ClipSpec | None = None,
         seed: int = 0,
+        cache_bytes: int = 0,
     ):
         self.store = store
+        self.cache = FrameCache(cache_bytes)
         self.spec = spec or ClipSpec()
         self.seed = seed
         self.epoch = 0
@@ -222,7 +224,10 @@ class ClipDataset(Dataset):
 
     def _frames(self, name: str, positions) -> np.ndarray:
         """The clip's (T, H, W, 3) uint8 frames in the model's camera, C-contiguous. Frames
-        already in it (or kept as stored) are decoded straight into the clip's array."""
+        already in it (or kept as stored) are decoded straight into the clip's array; with a
+        cache, each frame is decoded and resampled once per process and copied after that."""
+        if self.cache.capacity > 0:
+            return np.stack([self.cache.get((name, int(p)), self._image) for p in positions])
         camera = self.spec.camera
         if camera is None:
             return self.store.images(name, positions)
@@ -245,6 +250,38 @@ class ClipDataset(Dataset):
         return canonical_frame(
             img, src, self.spec.camera, f"{self.store.uri} sequence {name} position {pos}"
         )
+
+
+class FrameCache:
+    """Frames as the model sees them (decoded, resampled into its camera, before any flip),
+    kept in this process's memory up to ``capacity`` bytes; past that, frames are decoded as
+    before (nothing is evicted: a clip order is random, so any resident set is as good, and
+    keeping the first ones costs no bookkeeping). A store that fits is decoded once per
+    process instead of once per epoch: what decoding and resampling cost then leaves the
+    training threads' cores after the first epoch. A DataLoader worker has a cache of its own
+    (persistent workers keep theirs across epochs)."""
+
+    def __init__(self, capacity: int = 0):
+        self.capacity = int(capacity)
+        self.used = 0
+        self._frames: dict[tuple[str, int], np.ndarray] = {}
+        self.hits = self.misses = 0
+
+    def get(self, key: tuple[str, int], load) -> np.ndarray:
+        """The frame of ``key`` = (sequence, position), from ``load(sequence, position)`` the
+        first time; a read-only array (the clip copies it before flipping)."""
+        img = self._frames.get(key)
+        if img is not None:
+            self.hits += 1
+            return img
+        self.misses += 1
+        img = load(*key)
+        if self.used + img.nbytes <= self.capacity:
+            img = np.ascontiguousarray(img)
+            img.setflags(write=False)
+            self._frames[key] = img
+            self.used += img.nbytes
+        return img
 
 
 def sequence_camera(store: ClipStore, sequence: str) -> Pinhole:
