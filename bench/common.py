@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import statistics
 import sys
+import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
@@ -88,3 +89,81 @@ def synthetic_mcap(kitti_root: Path, repeats: int = 1) -> Path:
         )
         tmp.rename(log)
     return log
+
+
+# ------------------------------------------------------------------------------------------
+# FLOPs (bench/train.py and bench/train_gpu.py count alike)
+
+
+def forward_flops(model, frames) -> tuple[float, list]:
+    """Forward FLOPs of one call (2 per multiply-add of every convolution and matrix product,
+    counted on the aten ops by ``torch.utils.flop_counter``, so convolutions called through
+    ``F.conv2d`` count too, as the ConvGRU's stacked gates are), and each Conv2d / Linear
+    module's (module, input shape) as it ran, for the ceiling."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    shapes = []
+
+    def hook(m, inp, out):
+        shapes.append((m, tuple(inp[0].shape)))
+
+    hs = [
+        m.register_forward_hook(hook)
+        for m in model.modules()
+        if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear))
+    ]
+    counter = FlopCounterMode(display=False)
+    with torch.no_grad(), counter:
+        model(frames)
+    for h in hs:
+        h.remove()
+    return float(counter.get_total_flops()), shapes
+
+
+def ceiling_flops(shapes: list, rounds: int = 5, bf16: bool = False) -> float:
+    """FLOP/s of the model's own conv/linear layers alone, forward + backward, at the shapes of
+    one training step (same ops, no data, no Python loop around them); ``bf16``: under bf16
+    autocast with channels-last, as ``runtime.precision = "bf16"`` trains."""
+    import copy
+
+    import torch
+
+    work = []
+    for m, shape in shapes:
+        layer = copy.deepcopy(m).train()
+        x = torch.randn(shape, requires_grad=True)
+        if bf16 and x.dim() == 4:
+            layer = layer.to(memory_format=torch.channels_last)
+            x = x.detach().to(memory_format=torch.channels_last).requires_grad_()
+        work.append((layer, x))
+    flops_fwd = 0.0
+    for layer, x in work:
+        out = layer(x)
+        if isinstance(layer, torch.nn.Conv2d):
+            k = layer.kernel_size[0] * layer.kernel_size[1] * layer.in_channels // layer.groups
+            flops_fwd += 2.0 * k * out.numel()
+        else:
+            flops_fwd += 2.0 * layer.in_features * out.numel()
+    times = []
+    for _ in range(rounds + 1):
+        t = time.perf_counter()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            for layer, x in work:
+                layer(x).float().sum().backward()
+        times.append(time.perf_counter() - t)
+    return 3 * flops_fwd / median(times[1:])
+
+
+def gemm_flops(dtype, n: int = 2048, rounds: int = 5) -> float:
+    """FLOP/s of an n x n matrix product in ``dtype`` (torch.float32, torch.bfloat16): what
+    the machine's matrix units give when nothing else is in the way."""
+    import torch
+
+    a, b = torch.randn(n, n).to(dtype), torch.randn(n, n).to(dtype)
+    times = []
+    for _ in range(rounds + 1):
+        t = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - t)
+    return 2.0 * n**3 / median(times[1:])

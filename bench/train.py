@@ -1,4 +1,19 @@
-"""Training throughput: a plain PyTorch loop against the trainer, alone and under Ray Train.
+"""Training throughput: the machine's ceiling, the network's bare steps and the trainer.
+
+The default run (issue 25) measures, side by side in one process: the machine's fp32 and bf16
+matrix throughput (a 2048 x 2048 GEMM, and the network's own conv / linear layers at one
+step's shapes), the network's bare training step (synthetic in-memory batch, no data path) in
+fp32 and in bf16 + channels-last, and the trainer's ``--local`` on the demo recipe (frames
+rendered at 620x188, resampled into the model's 320x96 camera, the frame cache and the
+precision of configs/cpu-demo.toml) for ``--epochs`` epochs (the first fills the cache; the
+later ones are the steady state), plus the bare steps at an encoder-bound width (0.5 at
+640x192). Summary lines: ``train_vs_bare_fp32`` (trainer, epochs 2+, against the bare fp32
+step; target 1.5), ``train_bf16_vs_fp32`` (bare steps at width 0.5; target 2.0) and
+``train_data_wait`` (epochs 2+; target 0.05). ``--profile`` prints torch.profiler's top ops
+of the bare step in both precisions.
+
+The older rows (``--plain``): a plain PyTorch loop against the trainer, alone and under Ray
+Train.
 
 Every row trains the same model (the demo's: eighth width, 320x96, T = 5, AMSGrad, grad clip)
 on the same store (synthetic worlds, cached under bench-out/) with the same clips per rank and
@@ -20,7 +35,9 @@ run alone, forward and backward, at the same batch (the practical ceiling).
 Targets: the trainer's per-step time at world size 1 within 10 % of the plain loop's, and data
 wait under 5 %.
 
-    python bench/train.py [--sequences 8] [--frames 160] [--rounds 3] [--no-ray]
+    python bench/train.py [--sequences 8] [--frames 160] [--rounds 3] [--epochs 3]
+    python bench/train.py --profile        # top ops of the bare step, fp32 and bf16
+    python bench/train.py --plain [--no-ray]   # plain loop vs --local vs Ray Train
     python bench/train.py --options      # --local under each CPU speed option, one epoch each
     python bench/train.py --layouts      # the demo's 4 clips a step: 2 DDP workers or 1 worker
     python bench/train.py --gpu [...]    # the GPU bench, bench/train_gpu.py (its --help)
@@ -36,7 +53,15 @@ from pathlib import Path
 
 import common  # noqa: F401  (puts the project on sys.path)
 import torch
-from common import OUT, median, synthetic_kitti, table
+from common import (
+    OUT,
+    ceiling_flops,
+    forward_flops,
+    gemm_flops,
+    median,
+    synthetic_kitti,
+    table,
+)
 
 DEMO = [
     "model.width=0.125",
@@ -89,63 +114,6 @@ def config(store_dir: Path, run_dir: Path, batch: int, extra=()):
 
 
 # ------------------------------------------------------------------------------------------
-# FLOPs
-
-
-def forward_flops(model: torch.nn.Module, frames: torch.Tensor) -> tuple[float, list]:
-    """Forward FLOPs of one call (2 per multiply-add of every Conv2d and Linear), and each
-    layer's (module, input shape) as it ran, for the ceiling."""
-    flops, shapes = [0.0], []
-
-    def hook(m, inp, out):
-        x = inp[0]
-        if isinstance(m, torch.nn.Conv2d):
-            k = m.kernel_size[0] * m.kernel_size[1] * m.in_channels // m.groups
-            flops[0] += 2.0 * k * out.numel()
-        else:
-            flops[0] += 2.0 * m.in_features * out.numel()
-        shapes.append((m, tuple(x.shape)))
-
-    hs = [
-        m.register_forward_hook(hook)
-        for m in model.modules()
-        if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear))
-    ]
-    with torch.no_grad():
-        model(frames)
-    for h in hs:
-        h.remove()
-    return flops[0], shapes
-
-
-def ceiling_flops(shapes: list, rounds: int = 5) -> float:
-    """FLOP/s of the model's own conv/linear layers alone, forward + backward, at the shapes of
-    one training step (same ops, no data, no Python loop around them)."""
-    import copy
-
-    work = []
-    for m, shape in shapes:
-        layer = copy.deepcopy(m).train()
-        x = torch.randn(shape, requires_grad=True)
-        work.append((layer, x))
-    flops_fwd = 0.0
-    for layer, x in work:
-        out = layer(x)
-        if isinstance(layer, torch.nn.Conv2d):
-            k = layer.kernel_size[0] * layer.kernel_size[1] * layer.in_channels // layer.groups
-            flops_fwd += 2.0 * k * out.numel()
-        else:
-            flops_fwd += 2.0 * layer.in_features * out.numel()
-    times = []
-    for _ in range(rounds):
-        t = time.perf_counter()
-        for layer, x in work:
-            layer(x).sum().backward()
-        times.append(time.perf_counter() - t)
-    return 3 * flops_fwd / median(times)
-
-
-# ------------------------------------------------------------------------------------------
 # The rows
 
 
@@ -169,8 +137,10 @@ def plain(cfg) -> dict:
         num_workers=d.num_workers,
         collate_fn=collate_clips,
     )
+    from trainer.loop import make_optimizer
+
     model = build_model(cfg.model).train()
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, amsgrad=True)
+    opt = make_optimizer(model, cfg)
     t0, wait, steps, clips = time.perf_counter(), 0.0, 0, 0
     it = iter(loader)
     while True:
@@ -274,7 +244,8 @@ OPTIONS = {
     "channels-last": ["runtime.channels_last=true"],
     "no loader worker": ["data.num_workers=0"],
     "2 loader workers": ["data.num_workers=2"],
-    "bf16 autocast": ["runtime.bf16=true"],
+    "fp32 (runtime.precision)": ['runtime.precision="fp32"'],
+    "bf16 (runtime.precision)": ['runtime.precision="bf16"'],
     "torch.compile": ["runtime.compile=true"],
 }
 
@@ -303,6 +274,148 @@ def options(st: Path, batch: int) -> None:
     print("(one epoch each; torch.compile's row includes its compile time)")
 
 
+# ------------------------------------------------------------------------------------------
+# The machine's ceiling, the network's bare steps and the trainer, side by side
+
+
+def bare_step(cfg, precision: str, steps: int = 12, batch=None) -> dict:
+    """The network's own training step with a synthetic in-memory batch (no data path, no
+    metrics, no EMA): forward, fp32 loss, backward, foreach clip, the trainer's optimizer. In
+    ``precision`` as the trainer runs it ("bf16": autocast + channels-last)."""
+    from core.loss import pose_loss
+    from core.model import build_model
+    from trainer.loop import make_optimizer
+
+    torch.manual_seed(0)
+    m = cfg.model
+    b, t = batch or (cfg.optim.batch_size, cfg.data.clip_length)
+    model = build_model(m).train()
+    if precision == "bf16":
+        model = model.to(memory_format=torch.channels_last)
+    opt = make_optimizer(model, cfg)
+    x = torch.rand(b, t, 3, m.image_height, m.image_width) - 0.5
+    y = torch.randn(b, t - 1, 6) * 0.1
+    times = []
+    for _ in range(steps + 2):
+        s0 = time.perf_counter()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+            pred, _ = model(x)
+        loss = pose_loss(pred, y, cfg.optim.beta)[0]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.optim.grad_clip, foreach=True)
+        opt.step()
+        times.append(time.perf_counter() - s0)
+    step = median(times[2:])
+    return {"pairs_s": b * (t - 1) / step, "step_s": step}
+
+
+def trainer_epochs(cfg) -> list[dict]:
+    """``--local`` for ``cfg.epochs``: every epoch's record (pairs/s of its training loop,
+    data wait), the first one filling the frame cache."""
+    from trainer.loop import LocalContext, run
+
+    shutil.rmtree(cfg.run_dir, ignore_errors=True)
+    run(cfg, LocalContext(cfg.run_dir), log=lambda s: None)
+    recs = [json.loads(x) for x in (Path(cfg.run_dir) / "metrics.jsonl").read_text().splitlines()]
+    return [r for r in recs if r["kind"] == "epoch"]
+
+
+DEMO_RECIPE = ["data.num_workers=0", "data.cache_mb=2048", 'runtime.precision="auto"']
+"""configs/cpu-demo.toml's data path and precision, on top of DEMO."""
+
+
+def ceiling(a) -> None:
+    """Machine ceilings, the bare fp32 and bf16 steps and the trainer on the demo recipe in
+    one run; the three summary lines of issue 25."""
+    from core.model import build_model
+    from ingest.from_kitti import ingest_kitti
+    from trainer import precision as prec
+
+    w, h = a.source_size
+    src = synthetic_kitti(a.frames, a.sequences, w, h)
+    st = OUT / f"train_store_{a.sequences}x{a.frames}_{w}x{h}"
+    if not (st / "manifest.json").is_file():
+        ingest_kitti(src, st, progress=False)
+    units = prec.cpu_bf16_units()
+    print(f"store {st} ({a.sequences} x {a.frames} frames at {w}x{h}, resampled to 320x96); "
+          f"{torch.get_num_threads()} torch threads; bf16 units: {units or 'none'}")  # fmt: skip
+    cfg = config(st, OUT / "train_run", a.batch, [*DEMO_RECIPE, f"epochs={a.epochs}"])
+    bare: dict[str, list[dict]] = {"fp32": [], "bf16": []}
+    for r in range(a.rounds):
+        for p in ("fp32", "bf16") if r % 2 == 0 else ("bf16", "fp32"):
+            bare[p].append(bare_step(cfg, p))
+        print(f"  round {r + 1}/{a.rounds}: bare fp32 {bare['fp32'][-1]['pairs_s']:.1f}, bf16 "
+              f"{bare['bf16'][-1]['pairs_s']:.1f} pairs/s", flush=True)  # fmt: skip
+    epochs = trainer_epochs(cfg)
+    steady = epochs[1:] or epochs
+    train_ps = median([e["pairs_per_s"] for e in steady])
+    wait = median([e["data_wait_fraction"] for e in steady])
+    trained_in = prec.resolve("auto", torch.device("cpu"))[0]
+    # an encoder-bound width (the paper's channels at half width, 640x192), bare steps only
+    wide = config(st, OUT / "train_run", 2, ["model.width=0.5", "model.image_width=640",
+                                             "model.image_height=192", "data.clip_length=3"])  # fmt: skip
+    wide_res = {p: [] for p in ("fp32", "bf16")}
+    for r in range(max(1, a.rounds - 1)):
+        for p in ("fp32", "bf16") if r % 2 == 0 else ("bf16", "fp32"):
+            wide_res[p].append(bare_step(wide, p, steps=4))
+
+    model = build_model(cfg.model)
+    T, b = cfg.data.clip_length, a.batch
+    x = torch.rand(b, T, 3, cfg.model.image_height, cfg.model.image_width) - 0.5
+    fwd, shapes = forward_flops(model, x)
+    per_pair = fwd / (b * (T - 1))
+    peaks = {
+        "GEMM 2048 fp32": gemm_flops(torch.float32),
+        "GEMM 2048 bf16": gemm_flops(torch.bfloat16),
+        "own layers fp32": ceiling_flops(shapes),
+        "own layers bf16": ceiling_flops(shapes, bf16=True),
+    }
+    b32, b16 = (median([x["pairs_s"] for x in bare[p]]) for p in ("fp32", "bf16"))
+    w32, w16 = (median([x["pairs_s"] for x in wide_res[p]]) for p in ("fp32", "bf16"))
+    rows = [["row", "pairs/s", "vs bare fp32", "GFLOP/s", *[f"of {k}" for k in peaks]]]
+
+    def row(name, ps):
+        gf = 3 * per_pair * ps
+        rows.append([name, f"{ps:.1f}", f"{ps / b32:.2f}", f"{gf / 1e9:.1f}",
+                     *[f"{gf / v:.0%}" for v in peaks.values()]])  # fmt: skip
+
+    row("bare step fp32 (no data)", b32)
+    row("bare step bf16 + channels-last", b16)
+    row(f"trainer --local, epoch 1 (fills the cache; {trained_in})", epochs[0]["pairs_per_s"])
+    row(f"trainer --local, epochs 2+ ({trained_in})", train_ps)
+    print()
+    print(table(rows))
+    print("\n" + "  ".join(f"{k}: {v / 1e9:.0f} GFLOP/s" for k, v in peaks.items()))
+    print(f"model: {per_pair / 1e6:.1f} MFLOP per pair forward (x3 with backward); data wait "
+          f"epoch 1 {epochs[0]['data_wait_fraction']:.1%}, epochs 2+ {wait:.1%}; width 0.5 at "
+          f"640x192 (2 clips x 3 frames): fp32 {w32:.1f}, bf16 {w16:.1f} pairs/s; medians of "
+          f"{a.rounds} alternating rounds (bare), {len(steady)} epoch(s) (trainer)")  # fmt: skip
+    ratio = train_ps / b32
+    print(f"bench: train_vs_bare_fp32 ratio={ratio:.2f} target=1.5 "
+          f"{'pass' if ratio >= 1.5 else 'FAIL'}")  # fmt: skip
+    r16 = w16 / w32
+    print(
+        f"bench: train_bf16_vs_fp32 ratio={r16:.2f} target=2.0 {'pass' if r16 >= 2.0 else 'FAIL'}"
+    )
+    print(
+        f"bench: train_data_wait ratio={wait:.3f} target=0.05 {'pass' if wait < 0.05 else 'FAIL'}"
+    )
+
+
+def profile_steps(a) -> None:
+    """torch.profiler's top ops (self CPU time) of the bare demo-width step in each precision."""
+    from torch.profiler import ProfilerActivity, profile
+
+    cfg = config(store(a.sequences, a.frames), OUT / "train_run", a.batch, DEMO_RECIPE)
+    for p in ("fp32", "bf16"):
+        bare_step(cfg, p, steps=3)  # warm up
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            bare_step(cfg, p, steps=5)
+        print(f"\n{p}:")
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12))
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--sequences", type=int, default=8)
@@ -314,7 +427,24 @@ def main() -> None:
     p.add_argument(
         "--layouts", action="store_true", help="Ray Train: 2 DDP workers vs 1 with 2 threads"
     )
+    p.add_argument(
+        "--plain", action="store_true", help="the older rows: a plain loop, --local and Ray"
+    )
+    p.add_argument(
+        "--epochs", type=int, default=3, help="trainer epochs (the first fills the cache)"
+    )
+    p.add_argument(
+        "--source-size", type=lambda v: tuple(map(int, v.split("x"))), default=(620, 188),
+        help="WIDTHxHEIGHT of the rendered source frames (default 620x188)",
+    )  # fmt: skip
+    p.add_argument("--profile", action="store_true", help="top ops of the bare step")
     a = p.parse_args()
+    if a.profile:
+        profile_steps(a)
+        return
+    if not (a.options or a.layouts or a.plain):
+        ceiling(a)
+        return
     st = store(a.sequences, a.frames)
     if a.options:
         options(st, a.batch)
@@ -346,7 +476,7 @@ def main() -> None:
     x = torch.rand(b, T, 3, cfg.model.image_height, cfg.model.image_width) - 0.5
     fwd, shapes = forward_flops(model, x)
     per_pair = fwd / (b * (T - 1))
-    ceiling = ceiling_flops(shapes)
+    peak = ceiling_flops(shapes)
 
     def med(name, key):
         vals = [r[key] for r in res[name] if key in r]
@@ -360,12 +490,12 @@ def main() -> None:
         gf = 3 * per_pair * ps / 1e9
         rows.append([
             name, f"{ps:.1f}", f"{step:.3f}", f"{step / base_step:.2f}", f"{wait:.1%}",
-            "-" if start is None else f"{start:.1f}", f"{gf:.2f}", f"{gf * 1e9 / ceiling:.0%}",
+            "-" if start is None else f"{start:.1f}", f"{gf:.2f}", f"{gf * 1e9 / peak:.0%}",
         ])  # fmt: skip
     print()
     print(table(rows))
     print(f"\nmodel: {per_pair / 1e6:.1f} MFLOP per pair forward (x3 with backward); ceiling "
-          f"(its own layers alone, fwd+bwd, batch {b}x{T - 1} pairs): {ceiling / 1e9:.2f} GFLOP/s; "
+          f"(its own layers alone, fwd+bwd, batch {b}x{T - 1} pairs): {peak / 1e9:.2f} GFLOP/s; "
           f"medians of {a.rounds} round(s) for plain/local, 1 for Ray")  # fmt: skip
     overhead = med("local", "step_s") / base_step
     wait = max(med(n, "wait") for n in res)

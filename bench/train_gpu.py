@@ -470,7 +470,7 @@ def main(argv=None) -> int:
         print(f"peak TFLOP/s ({source}): " + ", ".join(f"{k} {v:g}" for k, v in peaks.items()))
     else:
         print(f"{source}: MFU not reported (give --peak-tflops)")
-    from train import forward_flops  # bench/train.py's count, so both benches count alike
+    from common import forward_flops  # bench/train.py's count, so both benches count alike
 
     from core.model import build_model
 
