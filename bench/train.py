@@ -5,8 +5,8 @@ matrix throughput (a 2048 x 2048 GEMM, and the network's own conv / linear layer
 step's shapes), the network's bare training step (synthetic in-memory batch, no data path) in
 fp32 and in bf16 + channels-last, and the trainer's ``--local`` on the demo recipe (frames
 rendered at 620x188, resampled into the model's 320x96 camera, the frame cache and the
-precision of configs/cpu-demo.toml) for ``--epochs`` epochs (the first fills the cache; the
-later ones are the steady state), plus the bare steps at an encoder-bound width (0.5 at
+precision of configs/cpu-demo.toml) for ``--epochs`` epochs (the cache is filled before the
+first; epochs 2+ are the steady state), plus the bare steps at an encoder-bound width (0.5 at
 640x192). Summary lines: ``train_vs_bare_fp32`` (trainer, epochs 2+, against the bare fp32
 step; target 1.5), ``train_bf16_vs_fp32`` (bare steps at width 0.5; target 2.0) and
 ``train_data_wait`` (epochs 2+; target 0.05). ``--profile`` prints torch.profiler's top ops
@@ -312,13 +312,37 @@ def bare_step(cfg, precision: str, steps: int = 12, batch=None) -> dict:
 
 def trainer_epochs(cfg) -> list[dict]:
     """``--local`` for ``cfg.epochs``: every epoch's record (pairs/s of its training loop,
-    data wait), the first one filling the frame cache."""
+    data wait); the trainer's line on filling the frame cache (before epoch 0) is printed."""
     from trainer.loop import LocalContext, run
 
     shutil.rmtree(cfg.run_dir, ignore_errors=True)
-    run(cfg, LocalContext(cfg.run_dir), log=lambda s: None)
+    lines: list[str] = []
+    t = time.perf_counter()
+    run(cfg, LocalContext(cfg.run_dir), log=lines.append)
+    print(f"  trainer: {time.perf_counter() - t:.1f} s for {cfg.epochs} epochs (validation and "
+          f"checkpoints included); " + "; ".join(x for x in lines if "cached" in x))  # fmt: skip
     recs = [json.loads(x) for x in (Path(cfg.run_dir) / "metrics.jsonl").read_text().splitlines()]
     return [r for r in recs if r["kind"] == "epoch"]
+
+
+def frame_costs(st: Path, cfg, n: int = 60) -> tuple[float, float]:
+    """Median milliseconds a frame to decode (PNG) and to resample into the model's camera."""
+    from core.camera import canonical_frame
+    from core.store import ClipStore
+    from core.store.clips import sequence_camera
+
+    store = ClipStore.open(st)
+    name = store.sequences[0]
+    src, dst = sequence_camera(store, name), cfg.model.camera
+    dec, res = [], []
+    for i in range(min(n, store.num_frames(name))):
+        t = time.perf_counter()
+        img = store.image(name, i)
+        t1 = time.perf_counter()
+        canonical_frame(img, src, dst, "bench")
+        dec.append(t1 - t)
+        res.append(time.perf_counter() - t1)
+    return 1e3 * median(dec), 1e3 * median(res)
 
 
 DEMO_RECIPE = ["data.num_workers=0", "data.cache_mb=2048", 'runtime.precision="auto"']
@@ -347,6 +371,7 @@ def ceiling(a) -> None:
             bare[p].append(bare_step(cfg, p))
         print(f"  round {r + 1}/{a.rounds}: bare fp32 {bare['fp32'][-1]['pairs_s']:.1f}, bf16 "
               f"{bare['bf16'][-1]['pairs_s']:.1f} pairs/s", flush=True)  # fmt: skip
+    decode_ms, resample_ms = frame_costs(st, cfg)
     epochs = trainer_epochs(cfg)
     steady = epochs[1:] or epochs
     train_ps = median([e["pairs_per_s"] for e in steady])
@@ -382,13 +407,18 @@ def ceiling(a) -> None:
 
     row("bare step fp32 (no data)", b32)
     row("bare step bf16 + channels-last", b16)
-    row(f"trainer --local, epoch 1 (fills the cache; {trained_in})", epochs[0]["pairs_per_s"])
+    row(f"trainer --local, first epoch ({trained_in})", epochs[0]["pairs_per_s"])
     row(f"trainer --local, epochs 2+ ({trained_in})", train_ps)
     print()
     print(table(rows))
     print("\n" + "  ".join(f"{k}: {v / 1e9:.0f} GFLOP/s" for k, v in peaks.items()))
+    frames_step = a.batch * cfg.data.clip_length
+    print(f"data path: decode {decode_ms:.2f} ms + resample {resample_ms:.2f} ms a frame "
+          f"({w}x{h} -> {cfg.model.image_width}x{cfg.model.image_height}): "
+          f"{frames_step * (decode_ms + resample_ms):.0f} ms of work a step without the cache, "
+          f"against a bare fp32 step of {1e3 * median([x['step_s'] for x in bare['fp32']]):.0f} ms")  # fmt: skip
     print(f"model: {per_pair / 1e6:.1f} MFLOP per pair forward (x3 with backward); data wait "
-          f"epoch 1 {epochs[0]['data_wait_fraction']:.1%}, epochs 2+ {wait:.1%}; width 0.5 at "
+          f"first epoch {epochs[0]['data_wait_fraction']:.1%}, epochs 2+ {wait:.1%}; width 0.5 at "
           f"640x192 (2 clips x 3 frames): fp32 {w32:.1f}, bf16 {w16:.1f} pairs/s; medians of "
           f"{a.rounds} alternating rounds (bare), {len(steady)} epoch(s) (trainer)")  # fmt: skip
     ratio = train_ps / b32

@@ -467,6 +467,13 @@ def run(cfg: TrainConfig, ctx, log=print) -> torch.nn.Module:
     if cfg.runtime.compile:
         net = torch.compile(net)
 
+    if train_ds.cache.capacity > 0:
+        t = time.perf_counter()
+        n = train_ds.warm_cache()
+        say(
+            f"trainer: {n} training frames decoded into the model's camera and cached "
+            f"({train_ds.cache.used / 2**20:.0f} MiB) in {time.perf_counter() - t:.1f} s"
+        )
     sampler = ClipSampler(len(train_ds), rank, world, seed=cfg.seed, with_epoch=True)
     loader = _loader(
         train_ds,

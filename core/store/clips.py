@@ -222,6 +222,26 @@ class ClipDataset(Dataset):
             table = self._targets[key] = table
         return table
 
+    def warm_cache(self) -> int:
+        """Decode every frame a clip of this dataset can read into the cache, once, up to its
+        capacity (random frame skipping reaches a new frame in every epoch otherwise, so a
+        cache filled on demand kept missing for several epochs); returns the frames added.
+        Called before training starts: DataLoader workers forked after it share the frames."""
+        if self.cache.capacity <= 0:
+            return 0
+        added = 0
+        reach = self.spec.max_skip * (self.spec.clip_length - 1)
+        for name in sorted({n for n, _ in self._starts}):
+            starts = [s for n, s in self._starts if n == name]
+            last = min(self.store.num_frames(name) - 1, max(starts) + reach)
+            for pos in range(min(starts), last + 1):
+                if self.cache.used >= self.cache.capacity:
+                    return added
+                before = self.cache.misses
+                self.cache.get((name, pos), self._image)
+                added += self.cache.misses - before
+        return added
+
     def _frames(self, name: str, positions) -> np.ndarray:
         """The clip's (T, H, W, 3) uint8 frames in the model's camera, C-contiguous. Frames
         already in it (or kept as stored) are decoded straight into the clip's array; with a
