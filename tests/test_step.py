@@ -39,7 +39,7 @@ def test_a_run_says_what_it_trained_in(tmp_path, monkeypatch, units):
     bf16 run's weights and optimizer state stay fp32 and its loss is finite."""
     monkeypatch.setattr(precision, "cpu_bf16_units", lambda: units)
     store = tiny_store(tmp_path / "store")
-    cfg = tiny_config(store, tmp_path / "run", "epochs=1")
+    cfg = tiny_config(store, tmp_path / "run", "epochs=1", 'runtime.precision="auto"')
     lines = []
     model = run(cfg, LocalContext(cfg.run_dir), log=lines.append)
     want = "bf16" if units else "fp32"

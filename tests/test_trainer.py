@@ -143,13 +143,17 @@ def test_init_from_onlycnn_loads_the_encoder_only(tmp_path):
     assert any(f"initialised {len(enc)} encoder tensors" in s for s in said)
 
 
-def test_gpu_options_run_on_cpu_too(tmp_path):
-    """bf16 autocast and channels-last (GPU options) take the same code path on CPU."""
+def test_bf16_and_channels_last_run_on_any_cpu(tmp_path):
+    """runtime.precision = "bf16" (autocast, channels-last on a CPU) trains on any CPU, bf16
+    matrix units or not (without them torch emulates bf16: slower, the same code path)."""
+    import math
+
     store = tiny_store(tmp_path / "store")
-    cfg = tiny_config(store, tmp_path / "run", "epochs=1", "runtime.bf16=true", "runtime.channels_last=true")  # fmt: skip
+    cfg = tiny_config(store, tmp_path / "run", "epochs=1", 'runtime.precision="bf16"', "runtime.channels_last=true")  # fmt: skip
     local(cfg)
     (epoch,) = records(tmp_path / "run", "epoch")
-    assert epoch["train_loss"] == epoch["train_loss"] and epoch["val_loss"] > 0  # finite
+    assert math.isfinite(epoch["train_loss"]) and math.isfinite(epoch["val_loss"])
+    assert epoch["val_loss"] > 0
 
 
 def test_cli_bad_store(tmp_path, capsys):

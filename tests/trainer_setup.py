@@ -35,6 +35,10 @@ def tiny_config(store: Path, run_dir: Path, *extra: str) -> TrainConfig:
         "optim.batch_size=4",
         "epochs=2",
         "runtime.log_every=1",
+        # fp32 whatever the CPU: the equivalence tests (DDP against one process, resume against
+        # an uninterrupted run) compare floats, and bf16's rounding depends on how the batch is
+        # split. tests/test_step.py trains under "auto" on purpose.
+        'runtime.precision="fp32"',
         *extra,
     ]
     return load_config(None, overrides)
