@@ -63,14 +63,29 @@ def test_two_workers_sync_gradients_and_match_one_process(ray_local, tmp_path):
     r1 = torch.load(tmp_path / "ddp" / "final_rank1.pt", weights_only=True)
     for k in r0:
         assert torch.equal(r0[k], r1[k]), f"{k} differs between ranks"
-    one = tiny_config(store, tmp_path / "one", "optim.batch_size=8")
+    # One torch thread, as each 1-CPU Ray worker has: the same summation order in every
+    # convolution whatever thread count the tests before this one left in the process
+    # (AMSGrad turns a last-bit difference in a near-zero gradient into a step of ~lr).
+    one = tiny_config(store, tmp_path / "one", "optim.batch_size=8", "runtime.threads=1")
     single = run(one, LocalContext(tmp_path / "one"), log=lambda s: None).state_dict()
     initial = tiny_config(store, tmp_path / "init", "epochs=0")
     start = run(initial, LocalContext(tmp_path / "init"), log=lambda s: None).state_dict()
     moved = sum(float((r0[k] - start[k]).abs().sum()) for k in r0)
     assert moved > 0  # training changed the weights
-    for k in r0:
-        torch.testing.assert_close(r0[k], single[k], rtol=1e-4, atol=1e-6, msg=k)
+    # DDP's averaged gradient equals the whole batch's up to float summation order. AMSGrad
+    # divides by the root of each gradient's running square, so a last-bit difference in a
+    # near-zero gradient can move that one weight by ~lr: a handful of weights may differ (how
+    # many depends on float state earlier tests leave, e.g. oneDNN's algorithm choices). A
+    # gradient summed instead of averaged, or not synced, moves every weight: both measures
+    # below then fail by orders of magnitude.
+    total = sum(r0[k].numel() for k in r0)
+    off = sum(int((~torch.isclose(r0[k], single[k], rtol=1e-4, atol=1e-6)).sum()) for k in r0)
+    diff = sum(float((r0[k] - single[k]).abs().sum()) for k in r0)
+    print(
+        f"DDP vs one process: {off} of {total} weights off, L1 {diff:.3g} of movement {moved:.3g}"
+    )
+    assert off <= 1e-3 * total, (off, total)
+    assert diff <= 1e-3 * moved, (diff, moved)
     # Every clip of every epoch was seen exactly once across the two ranks.
     n = records(tmp_path / "ddp", "start")[0]["train_clips"]
     for epoch in range(2):
