@@ -285,6 +285,11 @@ def _invert(T: np.ndarray) -> np.ndarray:
     return out
 
 
+invert_rigid = _invert
+"""Closed-form inverse of (..., 4, 4) transforms already known to be rigid, unchecked (NaN
+rows stay NaN): :func:`invert` without its rigidity check, for callers that validated once."""
+
+
 def scale_intrinsics(
     fx: float, fy: float, cx: float, cy: float, sx: float, sy: float
 ) -> tuple[float, float, float, float]:

@@ -332,39 +332,19 @@ def ingest_mcap(
     """Ingest MCAP camera logs (``.mcap`` files, rosbag2 folders of MCAP splits) into the store
     at ``out`` (one sequence per log)."""
     source = McapSource([Path(p) for p in logs], options or McapOptions(), sequence)
-    return run_ingest(
-        source,
-        out,
-        workers=workers,
-        ray_address=ray_address,
-        frames_per_shard=frames_per_shard,
-        overwrite=overwrite,
-        progress=progress,
-        desc="ingest mcap",
-    )
+    return _run(source, out, frames_per_shard, overwrite, progress, workers, ray_address)
 
 
-def ingest_rosbag(
-    bags: list[str | Path],
+def _run(
+    source: McapSource,
     out: str | Path,
-    options: McapOptions | None = None,
-    sequence: str | None = None,
     frames_per_shard: int = DEFAULT_FRAMES_PER_SHARD,
     overwrite: bool = False,
     progress: bool = True,
     workers: int | None = 1,
     ray_address: str | None = None,
 ) -> IngestReport:
-    """Ingest ROS recordings (ROS 1 ``.bag`` files, rosbag2 folders of sqlite3 or MCAP storage,
-    ``.mcap`` files) into the store at ``out``: the same reading, options and output as
-    :func:`ingest_mcap`, one sequence per recording."""
-    source = McapSource(
-        [Path(p) for p in bags],
-        options or McapOptions(),
-        sequence,
-        kinds=KINDS,
-        command="ingest rosbag",
-    )
+    """The engine over ``source``, its progress bar named after the command."""
     return run_ingest(
         source,
         out,
@@ -373,5 +353,17 @@ def ingest_rosbag(
         frames_per_shard=frames_per_shard,
         overwrite=overwrite,
         progress=progress,
-        desc="ingest rosbag",
+        desc=source.command,
     )
+
+
+def ingest_rosbag(bags: list[str | Path], out: str | Path, options: McapOptions | None = None,
+                  sequence: str | None = None, **engine) -> IngestReport:  # fmt: skip
+    """Ingest ROS recordings (ROS 1 ``.bag`` files, rosbag2 folders of sqlite3 or MCAP storage,
+    ``.mcap`` files) into the store at ``out``: :func:`ingest_mcap`'s reading, options, engine
+    keywords and output, one sequence per recording."""
+    source = McapSource(
+        [Path(p) for p in bags], options or McapOptions(), sequence, kinds=KINDS,
+        command="ingest rosbag",
+    )  # fmt: skip
+    return _run(source, out, **engine)

@@ -34,6 +34,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from core.geometry import invert_rigid
 from ingest.errors import IngestError
 from ingest.mcap.poses import associate_poses
 
@@ -251,16 +252,6 @@ class TfCollector:
 
 # --------------------------------------------------------------------------------------------------
 # The tree
-
-
-def _invert(T: np.ndarray) -> np.ndarray:
-    """Closed-form inverse of rigid (..., 4, 4) transforms (NaN rows stay NaN)."""
-    Rt = np.swapaxes(T[..., :3, :3], -1, -2)
-    out = np.zeros_like(T)
-    out[..., :3, :3] = Rt
-    out[..., :3, 3] = -(Rt @ T[..., :3, 3:4])[..., 0]
-    out[..., 3, 3] = 1.0
-    return out
 
 
 class TfTree:
@@ -520,7 +511,7 @@ class TfTree:
             if not step.edge.static:
                 return None
             T = step.edge.T[0]
-            M = M @ (_invert(T) if step.inverse else T)
+            M = M @ (invert_rigid(T) if step.inverse else T)
         return M
 
     def poses_at(
@@ -552,7 +543,7 @@ class TfTree:
         for step in steps:
             e = step.edge
             if e.static:
-                fixed = fixed @ (_invert(e.T[0]) if step.inverse else e.T[0])
+                fixed = fixed @ (invert_rigid(e.T[0]) if step.inverse else e.T[0])
                 continue
             live = np.flatnonzero(~dropped)
             P, _ = associate_poses(stamps[live], e.stamps_ns, e.T, max_gap_ns)
@@ -566,7 +557,7 @@ class TfTree:
                 dropped_by[f"{e.parent} -> {e.child}"] = int(lost.sum())
             keep = live[~lost]
             Pk = P[~lost]
-            out[keep] = (out[keep] @ fixed) @ (_invert(Pk) if step.inverse else Pk)
+            out[keep] = (out[keep] @ fixed) @ (invert_rigid(Pk) if step.inverse else Pk)
             fixed = np.eye(4)
         out = out @ fixed
         out[:, 3, :] = (0.0, 0.0, 0.0, 1.0)  # exact bottom rows after the products
