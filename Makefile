@@ -36,7 +36,7 @@ format: venv
 
 bench: venv  ## benchmarks (by hand; they print ratios against a baseline run alongside)
 	$(BIN)/python bench/store.py
-	$(BIN)/python bench/ingest.py
+	$(BIN)/python bench/ingest_speed.py
 	$(BIN)/python bench/infer.py
 	$(BIN)/python bench/train.py
 	$(BIN)/python bench/metrics.py

@@ -11,15 +11,12 @@ Reported: median ms per frame over all frames, and its ratio to classic (target 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
+import common  # noqa: F401  (puts the project on sys.path)
 import numpy as np
 
-# bench/ingest.py would shadow the ingest package: this script's folder leaves the path.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
-from ingest.synth.generate import _setup  # noqa: E402
+from ingest.synth.generate import _setup
 
 WORLDS = ("classic", "train", "heldout")
 

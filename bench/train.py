@@ -137,10 +137,10 @@ def plain(cfg) -> dict:
         num_workers=d.num_workers,
         collate_fn=collate_clips,
     )
-    from trainer.loop import make_optimizer
+    from trainer.schedule import make_optimizer
 
     model = build_model(cfg.model).train()
-    opt = make_optimizer(model, cfg)
+    opt = make_optimizer(model, cfg.optim)
     t0, wait, steps, clips = time.perf_counter(), 0.0, 0, 0
     it = iter(loader)
     while True:
@@ -284,7 +284,7 @@ def bare_step(cfg, precision: str, steps: int = 12, batch=None) -> dict:
     ``precision`` as the trainer runs it ("bf16": autocast + channels-last)."""
     from core.loss import pose_loss
     from core.model import build_model
-    from trainer.loop import make_optimizer
+    from trainer.schedule import make_optimizer
 
     torch.manual_seed(0)
     m = cfg.model
@@ -292,7 +292,7 @@ def bare_step(cfg, precision: str, steps: int = 12, batch=None) -> dict:
     model = build_model(m).train()
     if precision == "bf16":
         model = model.to(memory_format=torch.channels_last)
-    opt = make_optimizer(model, cfg)
+    opt = make_optimizer(model, cfg.optim)
     x = torch.rand(b, t, 3, m.image_height, m.image_width) - 0.5
     y = torch.randn(b, t - 1, 6) * 0.1
     times = []

@@ -62,6 +62,7 @@ import socket
 import sys
 import tempfile
 import time
+import types
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -156,16 +157,17 @@ def _tf32(mode: Mode):
 
 
 def _optim():
-    """lr, amsgrad, weight decay, beta and grad clip as the trainer's defaults have them (the
-    paper's); its config needs pyarrow and tomli_w, so a bare GPU python falls back to the same
-    values written out."""
+    """The trainer's ``[optim]`` defaults (the paper's: lr, amsgrad, weight decay, beta, grad
+    clip); its config needs pyarrow and tomli_w, so a bare GPU python falls back to the same
+    values written out (tests/test_bench_gpu.py checks the two agree)."""
     try:
         from trainer.config import OptimConfig
 
-        o = OptimConfig()
-        return o.lr, o.amsgrad, o.weight_decay, o.beta, o.grad_clip
+        return OptimConfig()
     except ImportError:
-        return 1e-4, True, 0.0, 0.9, 0.0
+        return types.SimpleNamespace(
+            lr=1e-4, amsgrad=True, weight_decay=0.0, beta=0.9, grad_clip=0.0
+        )
 
 
 def _model_config(a):
@@ -188,13 +190,14 @@ class Trainer:
         torch.manual_seed(0)
         self.pose_loss = pose_loss
         self.mode, self.device = mode, device
-        lr, amsgrad, weight_decay, self.beta, self.grad_clip = _optim()
+        from trainer.schedule import make_optimizer  # the trainer's own (torch only)
+
+        optim = _optim()
+        self.beta, self.grad_clip = optim.beta, optim.grad_clip
         self.model = build_model(_model_config(a)).to(device).train()
         if mode.channels_last:
             self.model = self.model.to(memory_format=torch.channels_last)
-        self.opt = torch.optim.Adam(
-            self.model.parameters(), lr=lr, amsgrad=amsgrad, weight_decay=weight_decay
-        )
+        self.opt = make_optimizer(self.model, optim)
         self.net = self.model
         if ddp:
             self.net = torch.nn.parallel.DistributedDataParallel(

@@ -61,6 +61,10 @@ KITTI_FOCAL_PX = 718.856
 KITTI_SIZE = (1241, 376)
 """(width, height) in pixels of KITTI odometry's colour frames (sequences 00-02)."""
 
+KITTI_K = (KITTI_FOCAL_PX, KITTI_FOCAL_PX, 607.1928, 185.2157)
+"""(fx, fy, cx, cy) in pixels at :data:`KITTI_SIZE` of KITTI odometry's colour camera
+(sequence 00, ``image_2``): the synthetic world's camera (:meth:`Pinhole.kitti_calibrated`)."""
+
 
 DISTORTION_MODELS = {
     "plumb_bob": (("k1", "k2", "p1", "p2", "k3"), 4),
@@ -256,6 +260,13 @@ class Pinhole:
             height,
         )
 
+    @classmethod
+    def kitti_calibrated(cls, width: int, height: int) -> Pinhole:
+        """KITTI's calibrated colour camera (:data:`KITTI_K`, its own principal point) resized
+        to ``width`` x ``height`` (each axis on its own, :meth:`scaled`): the synthetic world's
+        camera. Unlike :meth:`kitti`, the principal point is not moved to the centre."""
+        return cls(*KITTI_K, *KITTI_SIZE).scaled(width, height)
+
     @property
     def size(self) -> tuple[int, int]:
         """(width, height), pixels."""
@@ -368,6 +379,13 @@ class Pinhole:
             lens = ", ".join(f"{n} {v:.6g}" for n, v in zip(names, self.coeffs, strict=True))
             text += f", {self.distortion} lens ({lens})"
         return text
+
+
+def kitti_intrinsics(width: int, height: int) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) of :meth:`Pinhole.kitti_calibrated`: KITTI's calibrated colour camera
+    resized to ``width`` x ``height`` pixels, each axis on its own (1280 x 384 and 640 x 192 keep
+    KITTI's aspect ratio within 1 %; other sizes get non-square pixels)."""
+    return Pinhole.kitti_calibrated(width, height).intrinsics
 
 
 def _fisheye_angle(k: tuple[float, ...], rd: np.ndarray) -> np.ndarray:

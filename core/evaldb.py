@@ -6,18 +6,29 @@ Tables:
   one row per checkpoint *content* (sha256 of its state.pt, from meta.json). ``status`` is
   ``claimed`` (a scorer is on it), ``done`` or ``failed`` (it did not load; never retried).
 * ``scores(run, epoch, sha256, sequence, t_rel, r_rel, ate, segments, metrics, time,
-  t_rel_scale_aligned, scale_fit, split)``: the KITTI numbers of one checkpoint on one sequence
+  t_rel_scale_aligned, scale_fit, split, ...)``: the metrics of one checkpoint on one sequence
   (``metrics``: the full JSON incl. by length/speed). ``t_rel`` is at metric scale (no
   alignment); ``t_rel_scale_aligned`` after the least-squares scale ``scale_fit`` (gt / est), so
   a reader sees whether the error is in the shape or in the scale (``core.metrics``). ``split``
   is ``validation`` (selects the best epoch and drives retention) or ``generalisation`` (a world
   family the run never trained on: reported beside validation, never selects).
+* ``nightly(night, run, epoch, sha256, store, sequence, t_rel, r_rel, ate, segments, time,
+  t_rel_scale_aligned, scale_fit, ...)``: each night's numbers of ``evaluate nightly``
+  (``deploy/evaluate/nightly.py``), one row per run, store and sequence.
+
+**Metric columns.** Every metric of :mod:`core.metric_registry` is a ``REAL`` column of
+``scores`` and ``nightly`` (NaN stored as NULL: no value). The KITTI ones are in the versioned
+schema below; a metric registered beyond them gets its two columns when a database is opened by
+a process that has it registered (NULL in the rows scored before; a process without it leaves
+them alone). Readers take the columns by name, so a database with more of them reads the same.
 
 Migrations: ``PRAGMA user_version`` is the schema version (:data:`SCHEMA_VERSION`). Opening an
 older database adds what it lacks (version 1: the two scale columns, NULL in older rows: their
 checkpoints were scored before the scale view existed; reports show "-"; version 2: ``split``,
-``validation`` in older rows, which is what they were) in one transaction, so
-two services opening it at once migrate it once.
+``validation`` in older rows, which is what they were; version 3: the ``nightly`` table, which
+``evaluate nightly`` created on its own before, and the scale columns of an older one) in one
+transaction, so two services opening it at once migrate it once. A database of a newer version
+opens as it is.
 
 Exactly once: a scorer *claims* a checkpoint with ``INSERT OR IGNORE`` on its primary key; SQLite
 serialises writers, so of two racing scorers one insert wins and the other sees ``rowcount``
@@ -35,6 +46,8 @@ import sqlite3
 import time
 from pathlib import Path
 
+from core import metric_registry
+
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS checkpoints (
     run TEXT NOT NULL, epoch INTEGER NOT NULL, sha256 TEXT NOT NULL, path TEXT NOT NULL,
@@ -48,23 +61,38 @@ CREATE TABLE IF NOT EXISTS scores (
     t_rel_scale_aligned REAL, scale_fit REAL, split TEXT NOT NULL DEFAULT 'validation',
     PRIMARY KEY (run, epoch, sha256, sequence)
 );
+CREATE TABLE IF NOT EXISTS nightly (
+    night TEXT NOT NULL, run TEXT NOT NULL, epoch INTEGER NOT NULL, sha256 TEXT NOT NULL,
+    store TEXT NOT NULL, sequence TEXT NOT NULL, t_rel REAL, r_rel REAL, ate REAL,
+    segments INTEGER, time REAL, t_rel_scale_aligned REAL, scale_fit REAL,
+    PRIMARY KEY (night, run, store, sequence)
+);
 """
+"""Version 3's tables (the KITTI metrics' columns included; other metrics' are added on
+open, see the module docstring)."""
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """0: the first schema; 1: ``scores.t_rel_scale_aligned`` and ``scores.scale_fit``; 2:
-``scores.split``."""
+``scores.split``; 3: the ``nightly`` table (and its scale columns, which nightly added itself
+before)."""
 
 ADDED_COLUMNS = {
     "scores": (
         ("t_rel_scale_aligned", "REAL"),
         ("scale_fit", "REAL"),
         ("split", "TEXT NOT NULL DEFAULT 'validation'"),
-    )
+    ),
+    "nightly": (("t_rel_scale_aligned", "REAL"), ("scale_fit", "REAL")),
 }
-"""Columns added since version 0, per table: what :func:`migrate` gives an older database."""
+"""Columns added since a table's first version: what :func:`migrate` gives an older one."""
 
-SCORE_COLUMNS = ("run", "epoch", "sha256", "sequence", "t_rel", "r_rel", "ate", "segments",
-                 "metrics", "time", "t_rel_scale_aligned", "scale_fit", "split")  # fmt: skip
+KEYS = {
+    "scores": ("run", "epoch", "sha256", "sequence", "segments", "metrics", "time", "split"),
+    "nightly": ("night", "run", "epoch", "sha256", "store", "sequence", "segments", "time"),
+}
+"""The columns of each table that are not metrics (every other one is a registered metric's)."""
+
+METRIC_TABLES = ("scores", "nightly")
 
 
 def columns(con: sqlite3.Connection, table: str) -> list[str]:
@@ -83,18 +111,38 @@ def add_columns(con: sqlite3.Connection, table: str, cols) -> list[str]:
 
 
 def migrate(con: sqlite3.Connection) -> int:
-    """Bring a database to :data:`SCHEMA_VERSION` (see the module docstring); the version it
-    had."""
+    """Bring a database to :data:`SCHEMA_VERSION` (see the module docstring) and give its
+    metric tables a column for every registered metric; the version it had."""
     (found,) = con.execute("PRAGMA user_version").fetchone()
-    if found >= SCHEMA_VERSION:
-        return found
-    with con:
-        con.execute("BEGIN IMMEDIATE")  # one migrator at a time; the next sees it done
-        (found,) = con.execute("PRAGMA user_version").fetchone()
-        if found < SCHEMA_VERSION:
-            add_columns(con, "scores", ADDED_COLUMNS["scores"])
-            con.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+    if found < SCHEMA_VERSION:
+        with con:
+            con.execute("BEGIN IMMEDIATE")  # one migrator at a time; the next sees it done
+            (found,) = con.execute("PRAGMA user_version").fetchone()
+            if found < SCHEMA_VERSION:
+                for table, cols in ADDED_COLUMNS.items():
+                    add_columns(con, table, cols)
+                con.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+    add_metric_columns(con)
     return found
+
+
+def add_metric_columns(con: sqlite3.Connection) -> list[str]:
+    """A ``REAL`` column in each metric table for every registered metric it lacks (in one
+    write transaction, only when one is missing); the ``table.column`` names added."""
+    want = [(m.name, "REAL") for m in metric_registry.registered()]
+
+    def missing() -> bool:
+        return any(
+            name not in have
+            for have in (set(columns(con, t)) for t in METRIC_TABLES)
+            for name, _ in want
+        )
+
+    if not missing():  # the common case: no write lock for a reader
+        return []
+    with con:
+        con.execute("BEGIN IMMEDIATE")
+        return [f"{t}.{c}" for t in METRIC_TABLES for c in add_columns(con, t, want)]
 
 
 def worker_id() -> str:
@@ -179,18 +227,20 @@ class EvalDB:
         return cur.rowcount == 1
 
     def record(self, run: str, epoch: int, sha256: str, rows: list[dict]) -> None:
-        """The scores of a claimed checkpoint, and its ``done`` status, in one transaction."""
+        """The scores of a claimed checkpoint, and its ``done`` status, in one transaction.
+        ``rows``: per sequence, ``SequenceScore.as_dict()`` (``sequence``, ``segments``,
+        ``split`` and each registered metric by name; the whole row is kept as JSON)."""
         now = time.time()
+        names = metric_registry.names()
+        cols = (*KEYS["scores"], *names)
         with self.con:
             self.con.execute("BEGIN IMMEDIATE")
             for r in rows:
                 self.con.execute(
-                    f"INSERT OR REPLACE INTO scores ({', '.join(SCORE_COLUMNS)}) VALUES "
-                    f"({', '.join('?' * len(SCORE_COLUMNS))})",
-                    (run, epoch, sha256, r["sequence"], finite_or_none(r.get("t_rel")),
-                     finite_or_none(r.get("r_rel")), finite_or_none(r.get("ate")), r.get("segments"),
-                     json.dumps(r), now, finite_or_none(r.get("t_rel_scale_aligned")),
-                     finite_or_none(r.get("scale_fit")), r.get("split") or "validation"),
+                    f"INSERT OR REPLACE INTO scores ({', '.join(cols)}) VALUES "
+                    f"({', '.join('?' * len(cols))})",
+                    (run, epoch, sha256, r["sequence"], r.get("segments"), json.dumps(r), now,
+                     r.get("split") or "validation", *(finite_or_none(r.get(n)) for n in names)),
                 )  # fmt: skip
             self.con.execute(
                 "UPDATE checkpoints SET status = 'done', finished_at = ? WHERE run = ? AND "
@@ -217,9 +267,9 @@ class EvalDB:
         ]
 
     def scores(self, run: str | None = None) -> list[dict]:
-        """Every score row (without the metrics JSON), by run, epoch and sequence."""
-        cols = ("run", "epoch", "sha256", "sequence", "t_rel", "r_rel", "ate", "segments", "time",
-                "t_rel_scale_aligned", "scale_fit", "split")  # fmt: skip
+        """Every score row (without the metrics JSON), by run, epoch and sequence: the table's
+        keys and registered metrics, in the table's column order."""
+        cols = self._row_columns("scores", skip=("metrics",))
         q = f"SELECT {', '.join(cols)} FROM scores"
         args: tuple = ()
         if run is not None:
@@ -227,6 +277,71 @@ class EvalDB:
         return [
             dict(zip(cols, row, strict=True))
             for row in self.con.execute(q + " ORDER BY run, epoch, sequence", args)
+        ]
+
+    def _row_columns(self, table: str, skip: tuple[str, ...] = ()) -> list[str]:
+        """``table``'s columns that rows carry: its keys and the registered metrics (a column
+        of a metric this process does not know is left out), in the table's order."""
+        known = set(KEYS[table]) | set(metric_registry.names())
+        return [c for c in columns(self.con, table) if c in known and c not in skip]
+
+    # -- nightly (``deploy/evaluate/nightly.py``) -------------------------------------------
+
+    def previous_night(self, night: str) -> str | None:
+        """The latest night before ``night`` (names sort in time order), or None."""
+        return self.con.execute(
+            "SELECT MAX(night) FROM nightly WHERE night < ?", (night,)
+        ).fetchone()[0]
+
+    def nightly_keys(self) -> list[str]:
+        """The keys a night's row has, in the table's column order (without ``time``, which
+        :meth:`record_night` stamps)."""
+        return self._row_columns("nightly", skip=("time",))
+
+    def night_value(self, night: str, run: str, store: str, sequence: str, metric: str):
+        """``metric`` of (run, store, sequence) on ``night``; None without a row or value."""
+        got = self.con.execute(
+            f"SELECT {_metric_column(metric)} FROM nightly WHERE night = ? AND run = ? AND "
+            "store = ? AND sequence = ?",
+            (night, run, store, sequence),
+        ).fetchone()
+        return got[0] if got else None
+
+    def best_night_value(self, run: str, store: str, sequence: str, metric: str):
+        """The best ``metric`` of (run, store, sequence) over every recorded night (the lowest,
+        or the highest for a metric where higher is better); None without one."""
+        how = "MIN" if metric_registry.get(metric).better != "higher" else "MAX"
+        return self.con.execute(
+            f"SELECT {how}({_metric_column(metric)}) FROM nightly WHERE run = ? AND store = ? "
+            "AND sequence = ?",
+            (run, store, sequence),
+        ).fetchone()[0]
+
+    def record_night(self, rows: list[dict]) -> None:
+        """A night's rows (each with the :meth:`nightly_keys`; a metric it lacks is NULL), in
+        one transaction; an earlier row of the same night, run, store and sequence is
+        replaced."""
+        cols = (*KEYS["nightly"], *metric_registry.names())
+        with self.con:
+            self.con.execute("BEGIN IMMEDIATE")
+            for row in rows:
+                self.con.execute(
+                    f"INSERT OR REPLACE INTO nightly ({', '.join(cols)}) VALUES "
+                    f"({', '.join('?' * len(cols))})",
+                    tuple(time.time() if c == "time" else row.get(c) for c in cols),
+                )
+
+    def nightly_rows(self, night: str | None = None) -> list[dict]:
+        """The recorded nights' rows (``night``: that one's only), by night, run, store and
+        sequence."""
+        cols = self._row_columns("nightly")
+        q = f"SELECT {', '.join(cols)} FROM nightly"
+        args: tuple = ()
+        if night is not None:
+            q, args = q + " WHERE night = ?", (night,)
+        return [
+            dict(zip(cols, row, strict=True))
+            for row in self.con.execute(q + " ORDER BY night, run, store, sequence", args)
         ]
 
     def retention(self, run: str) -> tuple[dict[int, float], set[int]]:
@@ -261,6 +376,12 @@ class EvalDB:
             (run,),
         ).fetchone()
         return None if row is None else (int(row[0]), float(row[1]))
+
+
+def _metric_column(name: str) -> str:
+    """``name`` as a column to put in SQL: a registered metric (so a name from a config file is
+    never SQL), whose name is an identifier (``Metric`` checks)."""
+    return metric_registry.get(name).name
 
 
 def finite_or_none(v) -> float | None:

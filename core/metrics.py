@@ -31,6 +31,11 @@ least-squares factor of the ``"scale"`` alignment (``> 1``: the estimate is too 
 scale-aligned t_rel is an error of scale; both large, an error of shape. Rotation errors do not
 depend on scale (r_rel is the same either way). :func:`pair_errors` gives the same split per
 frame pair, for sequences too short for any 100 m segment.
+
+**More metrics.** :mod:`core.metric_registry` lists every metric a result carries: the KITTI
+ones above (fields of :class:`KittiResult`) and any registered beyond them, which
+:func:`kitti_metrics` computes into ``KittiResult.extra`` (:meth:`KittiResult.value` reads
+either kind by name).
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from core import metric_registry
 from core.errors import GeometryError
 
 LENGTHS = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
@@ -71,7 +77,10 @@ class KittiResult:
 
     The scale view (module docstring), whatever ``align`` was: ``scale_fit`` the least-squares
     factor on positions (gt / est; NaN when the estimate does not move), ``t_rel_scale_aligned``
-    (%) and ``ate_scale_aligned`` (m) with the estimate's positions multiplied by it."""
+    (%) and ``ate_scale_aligned`` (m) with the estimate's positions multiplied by it.
+
+    ``extra``: {name: value} of the metrics registered beyond the KITTI ones
+    (:mod:`core.metric_registry`), as :func:`kitti_metrics` computed them."""
 
     t_rel: float
     r_rel: float
@@ -84,6 +93,17 @@ class KittiResult:
     scale_fit: float = float("nan")
     t_rel_scale_aligned: float = float("nan")
     ate_scale_aligned: float = float("nan")
+    extra: dict[str, float] = field(default_factory=dict)
+
+    def value(self, name: str) -> float:
+        """The registered metric ``name`` of this result (a KITTI field or an ``extra``); NaN
+        for one registered after this result was computed."""
+        if name in self.extra:
+            return self.extra[name]
+        if name in metric_registry.KITTI:
+            return getattr(self, name)
+        metric_registry.get(name)  # an unknown name is an error, not a missing value
+        return float("nan")
 
     def as_dict(self) -> dict:
         return {
@@ -96,6 +116,7 @@ class KittiResult:
             "scale_fit": self.scale_fit,
             "t_rel_scale_aligned": self.t_rel_scale_aligned,
             "ate_scale_aligned": self.ate_scale_aligned,
+            **self.extra,
             "by_length": {f"{k:g}": list(v) for k, v in self.by_length.items()},
             "by_speed": {f"{k:g}": list(v) for k, v in self.by_speed.items()},
         }
@@ -300,7 +321,18 @@ def scale_fit(g: np.ndarray, p: np.ndarray) -> float:
 
 
 def kitti_metrics(gt, est, how: str = "none") -> KittiResult:
-    """t_rel, r_rel (mean over all segments), ATE, and the errors by length and by speed."""
+    """t_rel, r_rel (mean over all segments), ATE, the errors by length and by speed, and every
+    metric registered beyond them (``extra``; :mod:`core.metric_registry`)."""
+    result = _kitti(gt, est, how)
+    more = metric_registry.extras()
+    if more:
+        g, e = _check_pair(gt, est)
+        result.extra = {m.name: float(m.compute(g, e, result)) for m in more}
+    return result
+
+
+def _kitti(gt, est, how: str) -> KittiResult:
+    """The KITTI numbers of :func:`kitti_metrics`."""
     if how == "none":
         # align(..., "none") only re-bases, which the (relative) segment errors do not see:
         # score the poses as given and re-base just the positions the ATE needs.
@@ -323,7 +355,7 @@ def kitti_metrics(gt, est, how: str = "none") -> KittiResult:
             view = (scale if float((e[have, :3, 3] ** 2).sum()) > 0 else float("nan"),
                     _mean_pct(seg.t_err), ate_m)  # fmt: skip
         else:  # the scale view is of the unaligned estimate: score it that way too
-            r = kitti_metrics(gt, est, "none")
+            r = _kitti(gt, est, "none")
             view = (r.scale_fit, r.t_rel_scale_aligned, r.ate_scale_aligned)
     t_rel = _mean_pct(seg.t_err)
     r_rel = float(np.degrees(seg.r_err.mean()) * 100) if len(seg) else float("nan")

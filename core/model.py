@@ -51,10 +51,12 @@ VARIANTS = ("PoseConvGRU", "onlyCNN", "PoseConvGRU-cons", "onlyCNN-cons")
 """The paper's four branches. "-cons" trains the same network with the mirror-like constraint
 (the loss of the time-reversed clip added, see ``core.loss.consistency_loss``)."""
 
+IN_CHANNELS = 6  # two RGB frames stacked along channels
+
 # Table 1 of the paper: (name, kernel size, stride, input channels, output channels) at width 1.
 # Every layer uses padding kernel // 2 and is followed by a ReLU.
 ENCODER_LAYERS: tuple[tuple[str, int, int, int, int], ...] = (
-    ("conv1", 7, 2, 6, 64),
+    ("conv1", 7, 2, IN_CHANNELS, 64),
     ("conv2", 5, 2, 64, 128),
     ("conv3", 5, 2, 128, 256),
     ("conv3_1", 3, 1, 256, 256),
@@ -68,7 +70,6 @@ ENCODER_LAYERS: tuple[tuple[str, int, int, int, int], ...] = (
 POOL_KERNEL = 2
 POOL_STRIDE = 2
 POSE_DIM = 6
-IN_CHANNELS = 6  # two RGB frames stacked along channels
 
 
 def scale_channels(channels: int, width: float) -> int:

@@ -1,8 +1,10 @@
 """The ``deploy`` command: ``export`` (checkpoint -> model package) and ``infer`` (model over a log).
 
 One parser per subcommand, each calling one library function (``deploy.export.export_model``,
-``deploy.infer.infer``). Exit codes: 0 success, 1 a known error (bad input; the message names
-the file), 2 a usage error, 130 interrupted.
+``deploy.infer.infer``). ``--format``'s choices are the table of ``deploy.formats`` when the
+parser is built (a format registered before :func:`main` runs is one). Exit codes: 0 success,
+1 a known error (bad input; the message names the file), 2 a usage error (an unknown
+``--format`` too: argparse names the known ones), 130 interrupted.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import sys
 from pathlib import Path
 
 from core.errors import PoseConvGRUError
+from deploy import formats
 
 EPILOG = """\
 examples:
@@ -32,9 +35,10 @@ exit codes: 0 ok, 1 bad input (message names the file), 2 usage error, 130 inter
 
 
 def _add_export(sub) -> None:
+    known = formats.names()
     p = sub.add_parser(
         "export",
-        help="package a checkpoint as TorchScript or ONNX",
+        help=f"package a checkpoint ({' or '.join(known)})",
         description="Write a self-contained model package: the network as one frame-pair step "
         "with the ConvGRU state as explicit inputs/outputs, and model.json (input size, "
         "normalisation, state shapes, config, version, sha256). The exported network is checked "
@@ -44,7 +48,12 @@ def _add_export(sub) -> None:
     )
     # str, not Path: Path() would fold a URI's "//"
     p.add_argument("checkpoint", help="checkpoint directory or URI (RUN_DIR/epoch_NNNN)")
-    p.add_argument("--format", choices=["torchscript", "onnx"], required=True)
+    p.add_argument(
+        "--format",
+        choices=known,
+        required=True,
+        help="; ".join(f"{n}: {formats.get(n).description or formats.get(n).file}" for n in known),
+    )
     p.add_argument(
         "--out", required=True, help="package directory to create (or a URI: s3://bucket/models/x)"
     )
@@ -95,6 +104,13 @@ def _add_infer(sub) -> None:
         "(path or URI)",
     )
     p.add_argument("--out", required=True, help="folder for the outputs (or a URI: uploaded)")
+    _add_source_options(p)
+    _add_stream_options(p)
+    p.set_defaults(run=_run_infer)
+
+
+def _add_source_options(p) -> None:
+    """``deploy infer``: which sequence, camera and ground truth of SOURCE."""
     p.add_argument("--sequence", help="store or KITTI root: the sequence to run on")
     p.add_argument(
         "--camera",
@@ -115,6 +131,17 @@ def _add_infer(sub) -> None:
     ):
         p.add_argument(flag, help=what)
     p.add_argument(
+        "--fov",
+        type=float,
+        metavar="DEG",
+        help="horizontal field of view in degrees of a source without camera calibration "
+        "(square pixels, centred principal point); refused where the source has one",
+    )
+
+
+def _add_stream_options(p) -> None:
+    """``deploy infer``: the recurrent state, the outputs and the run."""
+    p.add_argument(
         "--state",
         choices=["reset", "carry"],
         default="reset",
@@ -129,15 +156,7 @@ def _add_infer(sub) -> None:
         "--path-every", type=int, default=10, help="frames between /vo/path messages (default 10)"
     )
     p.add_argument("--threads", type=int, help="ONNX Runtime intra-op threads (default: all cores)")
-    p.add_argument(
-        "--fov",
-        type=float,
-        metavar="DEG",
-        help="horizontal field of view in degrees of a source without camera calibration "
-        "(square pixels, centred principal point); refused where the source has one",
-    )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(run=_run_infer)
 
 
 def _run_infer(args) -> int:
@@ -183,6 +202,7 @@ def _infer(infer, args, out: Path, reset):
 
 
 def _print_infer(r) -> None:
+    from core import metric_registry
     from core.pair_table import pair_table
     from core.text import number, t_rel_words
 
@@ -195,10 +215,11 @@ def _print_infer(r) -> None:
     if r.metrics is not None:
         m = r.metrics
         if m.segments:
+            # r_rel, ATE and every metric registered beyond the KITTI ones (core.metric_registry)
+            more = metric_registry.phrases(metric_registry.after_t_rel(), m.value, digits=2)
             print(
-                f"{r.sequence}: {t_rel_words(m.t_rel, m.t_rel_scale_aligned, m.scale_fit)}  "
-                f"r_rel {m.r_rel:.2f} deg/100m  ATE {m.ate:.2f} m  ({m.segments} segments, "
-                "KITTI metric; t_rel at metric scale)"
+                f"{r.sequence}: {t_rel_words(m.t_rel, m.t_rel_scale_aligned, m.scale_fit)}"
+                f"{more}  ({m.segments} segments, KITTI metric; t_rel at metric scale)"
             )
         else:
             print(

@@ -1,11 +1,13 @@
 """``deploy export``: a training checkpoint -> a self-contained model package (TorchScript or ONNX).
 
-Both formats hold :class:`deploy.streaming.StepModule`: one frame pair per call, the ConvGRU
-state as explicit inputs and outputs (ONNX names ``prev``, ``cur``, ``h0``.. -> ``pose``,
-``h0_out``..), uint8 frames in, normalisation inside. Shapes are static (batch 1, the training
-size): a package serves one camera stream at the size it was trained for. After writing, the
-exported network is run once against eager PyTorch on a random pair and refused when the two
-differ by more than ``tolerance`` (the tests check 1e-4 on random and synthetic-world frames).
+The format (its writer, file name and runner) is an entry of ``deploy.formats``; the writers of
+the built-in ones are here. Both hold :class:`deploy.streaming.StepModule`: one frame pair per
+call, the ConvGRU state as explicit inputs and outputs (ONNX names ``prev``, ``cur``, ``h0``..
+-> ``pose``, ``h0_out``..), uint8 frames in, normalisation inside. Shapes are static (batch 1,
+the training size): a package serves one camera stream at the size it was trained for. After
+writing, the exported network (any format's, through its runner) is run once against eager
+PyTorch on a random pair and refused when the two differ by more than ``tolerance`` (the tests
+check 1e-4 on random and synthetic-world frames).
 """
 
 from __future__ import annotations
@@ -19,12 +21,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from deploy.package import RUNTIMES, PackageError, model_version, software_version, write_package
+from deploy import formats
+from deploy.formats import ONNX_OPSET, ExportJob
+from deploy.package import PackageError, model_version, software_version, write_package
 from deploy.streaming import StepModule
 from trainer import checkpoint as ckpt
 from trainer.config import config_to_dict
 
-ONNX_OPSET = 18
 TOLERANCE = 1e-4
 
 
@@ -41,19 +44,22 @@ def _example(step: StepModule, height: int, width: int, seed: int = 0) -> tuple[
     return (frames[0], frames[1], *state)
 
 
-def _write_torchscript(step: StepModule, example, path: Path) -> None:
+def write_torchscript(job: ExportJob, path: Path) -> None:
+    """The ``torchscript`` format's writer: the step traced on ``job.example``."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # TorchScript's deprecation notice; the format still loads
-        traced = torch.jit.trace(step, example, check_trace=False)
+        traced = torch.jit.trace(job.step, job.example, check_trace=False)
         torch.jit.save(traced, str(path))
 
 
-def _write_onnx(step: StepModule, example, path: Path) -> None:
-    """The step as ONNX through the exporter torch recommends (``dynamo=True``: torch.export,
-    then onnxscript); one file (``external_data=False``: the paper's network is ~0.8 GB, under
-    protobuf's 2 GB). ``export_model`` checks it against eager PyTorch like every package."""
+def write_onnx(job: ExportJob, path: Path) -> None:
+    """The ``onnx`` format's writer: the step as ONNX through the exporter torch recommends
+    (``dynamo=True``: torch.export, then onnxscript); one file (``external_data=False``: the
+    paper's network is ~0.8 GB, under protobuf's 2 GB). ``export_model`` checks it against
+    eager PyTorch like every package."""
     import logging
 
+    step, example = job.step, job.example
     ins, outs = _names(len(example) - 2)
     quiet = logging.getLogger("torch.onnx")
     level = quiet.level
@@ -79,31 +85,37 @@ def _write_onnx(step: StepModule, example, path: Path) -> None:
 def export_model(
     checkpoint: str | Path, runtime: str, out: str | Path, overwrite: bool = False
 ) -> Path:
-    """Write the package of ``checkpoint`` (an ``epoch_NNNN`` directory) for ``runtime`` to ``out``."""
-    if runtime not in RUNTIMES:
-        raise PackageError(f"--format {runtime!r}: expected one of {RUNTIMES}")
+    """Write the package of ``checkpoint`` (an ``epoch_NNNN`` directory) in export format
+    ``runtime`` (a name in ``deploy.formats``) to ``out``."""
+    fmt = formats.get(runtime)  # an unknown name fails here, before the checkpoint is read
     from deploy.evaluate.checkpoint import load_model
 
     model, cfg = load_model(checkpoint)
     meta = ckpt.read_meta(checkpoint)
     step = StepModule(model).eval()
-    h, w = cfg.model.image_height, cfg.model.image_width
-    example = _example(step, h, w)
-    writer = _write_torchscript if runtime == "torchscript" else _write_onnx
+    job = ExportJob(step, _example(step, cfg.model.image_height, cfg.model.image_width), cfg)
 
     def write(path: Path) -> None:
         with torch.no_grad():
-            writer(step, example, path)
-        check_export(step, runtime, path, example)
+            fmt.writer(job, path)
+        check_export(step, runtime, path, job.example)
 
+    manifest = _manifest(checkpoint, meta, cfg, step, fmt)
+    return write_package(out, runtime, fmt.file, write, manifest, overwrite)
+
+
+def _manifest(checkpoint, meta: dict, cfg, step: StepModule, fmt: formats.ExportFormat) -> dict:
+    """The package manifest less what ``write_package`` adds (kind, format, runtime, file,
+    sha256, bytes): see ``deploy.package``."""
+    h, w = cfg.model.image_height, cfg.model.image_width
     ins, outs = _names(len(step.state_shapes))
-    manifest = {
+    return {
         "model_version": model_version(checkpoint, meta),
         "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         "software": {
             "poseconvgru": software_version(),
             "torch": torch.__version__,
-            **({"onnx_opset": ONNX_OPSET} if runtime == "onnx" else {}),
+            **fmt.software,
         },
         "variant": cfg.model.variant,
         "input": {
@@ -145,7 +157,6 @@ def export_model(
         },
         "config": config_to_dict(cfg),
     }
-    return write_package(out, runtime, write, manifest, overwrite)
 
 
 def check_export(

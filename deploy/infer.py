@@ -143,10 +143,7 @@ def infer(
     """Run ``model`` (package or checkpoint directory) over ``source``; see the module docstring.
     ``fov_deg``: the horizontal field of view (degrees) of a source without calibration.
     ``frames``: ``world_frame`` / ``camera_frame`` / ``pose_frame`` of a recording's TF tree."""
-    from tqdm import tqdm
-
     opened = open_model(model, threads=threads)
-    runner = opened.runner
     src = open_source(
         source,
         sequence=sequence,
@@ -159,106 +156,166 @@ def infer(
     to_model = _to_model(src, opened.camera, fov_deg)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    name = src.name
-    n = src.num_frames
-    est = np.full((n, 4, 4), np.nan)
-    have = np.zeros(n, bool)
-    stamps = np.zeros(n, np.int64)
-    skipped: list[tuple[int, str]] = []
-    writer = None
-    if mcap_out:
-        from deploy.mcap_out import TrajectoryMcapWriter
+    writer = _mcap_writer(out, src, path_every) if mcap_out else None
+    track, seconds, outputs = _stream(src, opened.runner, to_model, every, writer, progress)
+    for pos, why in track.skipped:
+        log(f"skipped frame {pos}: {why}")
+    outputs = {**_write_trajectory(out, src.name, track), **outputs}
+    result = InferResult(
+        src.name,
+        track.frames,
+        int(track.have.sum()),
+        track.skipped,
+        outputs,
+        seconds,
+        notes=src.notes,
+    )
+    if src.has_gt:
+        _score(result, src.gt, track.est)
+    summary = _summary(result, source, src, opened, every)
+    path = out / "summary.json"
+    with _atomic(path) as tmp:  # last: its presence says the run finished
+        tmp.write_text(json.dumps(summary, indent=1, default=float) + "\n")
+    result.outputs["summary"] = str(path)
+    return result
 
-        writer = TrajectoryMcapWriter(
-            out / f"{name}.mcap",
-            camera_topic=src.camera_topic,
-            camera_schema=src.camera_schema,
-            path_every=path_every,
-        )
-    runner.reset()
-    prev, pairs = None, 0
-    start = time.perf_counter()
+
+@dataclass
+class _Track:
+    """The trajectory of a run, one row per source frame (``have``: estimated)."""
+
+    est: np.ndarray
+    """(n, 4, 4) camera-to-world poses (the first estimated frame's ground truth or identity as
+    world); NaN where not estimated."""
+    have: np.ndarray
+    stamps: np.ndarray
+    """(n,) int64 nanoseconds of each estimated frame."""
+    skipped: list[tuple[int, str]] = field(default_factory=list)
+    """(frame position, why) of the frames left out."""
+
+    @classmethod
+    def empty(cls, n: int) -> _Track:
+        return cls(np.full((n, 4, 4), np.nan), np.zeros(n, bool), np.zeros(n, np.int64))
+
+    @property
+    def frames(self) -> int:
+        return len(self.have)
+
+
+def _mcap_writer(out: Path, src, path_every: int):
+    """The ``--mcap-out`` writer of ``OUT/NAME.mcap`` (``deploy.mcap_out``)."""
+    from deploy.mcap_out import TrajectoryMcapWriter
+
+    return TrajectoryMcapWriter(
+        out / f"{src.name}.mcap",
+        camera_topic=src.camera_topic,
+        camera_schema=src.camera_schema,
+        path_every=path_every,
+    )
+
+
+def _stream(src, runner, to_model, every: int, writer, progress: bool):
+    """Step ``runner`` over the frames of ``src``: ``(track, seconds, outputs)``, ``outputs``
+    holding the finished MCAP's path when there is a ``writer`` (aborted on an error)."""
+    from tqdm import tqdm
+
     try:
-        bar = tqdm(total=n, desc=f"infer {name}", unit="frame", disable=not progress)
-        for f, img in _prefetched(src.frames(), to_model):
-            bar.update(1)
-            if writer is not None:
-                writer.image(f.stamp_ns, f.rgb, f.message)
-            if img is None:
-                skipped.append((f.pos, f.error or "no image"))
-                continue
-            if prev is None:
-                start_pose = src.gt[f.pos]
-                pose = start_pose.copy() if np.isfinite(start_pose).all() else np.eye(4)
-            else:
-                if every and pairs == every:
-                    runner.reset()
-                    pairs = 0
-                pose = pose @ geometry.pose6_to_matrix(runner.step(prev, img))
-                pairs += 1
-            prev = img
-            est[f.pos], have[f.pos], stamps[f.pos] = pose, True, f.stamp_ns
-            if writer is not None:
-                writer.pose(f.stamp_ns, pose)
+        start = time.perf_counter()
+        bar = tqdm(
+            total=src.num_frames, desc=f"infer {src.name}", unit="frame", disable=not progress
+        )
+        track = _step_frames(src, runner, to_model, every, writer, bar)
         bar.close()
         seconds = time.perf_counter() - start
-        outputs = {}
-        if writer is not None:
-            outputs["mcap"] = str(writer.finish())
-            writer = None
+        outputs = {"mcap": str(writer.finish())} if writer is not None else {}
     except BaseException:
         if writer is not None:
             writer.abort()
         raise
-    for pos, why in skipped:
-        log(f"skipped frame {pos}: {why}")
+    return track, seconds, outputs
+
+
+def _step_frames(src, runner, to_model, every: int, writer, bar) -> _Track:
+    """The frame loop: compose the steps, reset the state every ``every`` pairs (0: never)."""
+    track = _Track.empty(src.num_frames)
+    runner.reset()
+    prev, pairs = None, 0
+    for f, img in _prefetched(src.frames(), to_model):
+        bar.update(1)
+        if writer is not None:
+            writer.image(f.stamp_ns, f.rgb, f.message)
+        if img is None:
+            track.skipped.append((f.pos, f.error or "no image"))
+            continue
+        if prev is None:
+            start_pose = src.gt[f.pos]
+            pose = start_pose.copy() if np.isfinite(start_pose).all() else np.eye(4)
+        else:
+            if every and pairs == every:
+                runner.reset()
+                pairs = 0
+            pose = pose @ geometry.pose6_to_matrix(runner.step(prev, img))
+            pairs += 1
+        prev = img
+        track.est[f.pos], track.have[f.pos], track.stamps[f.pos] = pose, True, f.stamp_ns
+        if writer is not None:
+            writer.pose(f.stamp_ns, pose)
+    return track
+
+
+def _write_trajectory(out: Path, name: str, track: _Track) -> dict[str, str]:
+    """``NAME.txt`` (KITTI) and ``NAME.tum`` of the estimated frames: their paths by kind."""
+    est, have = track.est, track.have
     kitti_path, tum_path = out / f"{name}.txt", out / f"{name}.tum"
     # Each output is written beside and renamed: a run killed while writing leaves no short
     # trajectory that reads as a whole one (a cut KITTI file is still a valid KITTI file).
     with _atomic(kitti_path) as tmp:
         write_kitti_poses(tmp, est[have], None if have.all() else np.flatnonzero(have))
     with _atomic(tum_path) as tmp:
-        write_tum(tmp, stamps[have] / 1e9, est[have])
-    outputs = {"kitti": str(kitti_path), "tum": str(tum_path), **outputs}
-    result = InferResult(name, n, int(have.sum()), skipped, outputs, seconds, notes=src.notes)
-    if src.has_gt:
-        a, b = gt_window(src.gt)
-        if (a, b) != (0, n):
-            result.notes = [
-                *result.notes,
-                f"ground truth covers frames {a}-{b - 1} of 0-{n - 1} (its longest run without "
-                "a gap): the metrics and the per-pair table score those frames only",
-            ]
-        gt_w, est_w = src.gt[a:b], est[a:b]  # the metrics re-base: no need to move est
-        if np.isfinite(est_w).all(axis=(1, 2)).sum() >= 2:
-            result.metrics = metrics.kitti_metrics(gt_w, est_w, "none")
-            result.pairs = pair_errors_with_baselines(gt_w, est_w)
-            result.scored_from = a
-    summary = {
-        "sequence": name,
+        write_tum(tmp, track.stamps[have] / 1e9, est[have])
+    return {"kitti": str(kitti_path), "tum": str(tum_path)}
+
+
+def _score(result: InferResult, gt: np.ndarray, est: np.ndarray) -> None:
+    """Fill ``result``'s metrics and per-pair errors from ground truth ``gt`` (n, 4, 4), on
+    its longest run without a gap (:func:`gt_window`; a note says so when that is not all)."""
+    n = result.frames
+    a, b = gt_window(gt)
+    if (a, b) != (0, n):
+        result.notes = [
+            *result.notes,
+            f"ground truth covers frames {a}-{b - 1} of 0-{n - 1} (its longest run without "
+            "a gap): the metrics and the per-pair table score those frames only",
+        ]
+    gt_w, est_w = gt[a:b], est[a:b]  # the metrics re-base: no need to move est
+    if np.isfinite(est_w).all(axis=(1, 2)).sum() >= 2:
+        result.metrics = metrics.kitti_metrics(gt_w, est_w, "none")
+        result.pairs = pair_errors_with_baselines(gt_w, est_w)
+        result.scored_from = a
+
+
+def _summary(result: InferResult, source, src, opened, every: int) -> dict:
+    """``summary.json``'s content (see the module docstring)."""
+    return {
+        "sequence": result.sequence,
         "source": str(source),
         "source_kind": src.kind,
         "model": opened.source,
         "model_version": opened.version,
-        "runtime": runner.runtime,
+        "runtime": opened.runner.runtime,
         "reset_every": every,
-        "frames": n,
+        "frames": result.frames,
         "estimated": result.estimated,
-        "skipped": [{"frame": p, "why": w} for p, w in skipped],
-        "seconds": round(seconds, 3),
+        "skipped": [{"frame": p, "why": w} for p, w in result.skipped],
+        "seconds": round(result.seconds, 3),
         "frames_per_s": round(result.fps, 2),
-        "outputs": outputs,
+        "outputs": result.outputs,
         "notes": result.notes,
         "metrics": result.metrics.as_dict() if result.metrics else None,
         "pair_errors": pair_summary(result.pairs, first=result.scored_from)
         if result.pairs
         else None,
     }
-    path = out / "summary.json"
-    with _atomic(path) as tmp:  # last: its presence says the run finished
-        tmp.write_text(json.dumps(summary, indent=1, default=float) + "\n")
-    result.outputs["summary"] = str(path)
-    return result
 
 
 def gt_window(gt: np.ndarray) -> tuple[int, int]:

@@ -3,20 +3,22 @@
 A package is a directory::
 
     model.ts | model.onnx   the step network (deploy.streaming.StepModule), TorchScript or ONNX
+                            (each export format's file name: ``deploy.formats``)
     model.json              the manifest, written last: what a runtime needs to feed the network
 
-The manifest (``PACKAGE_FORMAT`` 1) holds the runtime and file name, the file's sha256 and size,
-the input contract (two uint8 RGB frames ``[1, H, W, 3]`` at the model's size, each resampled
-from its source's calibration into the model's canonical pinhole camera ``input.camera``: fx,
-fy, cx, cy in pixels at that size, ``core.camera.resample``; the network normalises
-``x / 255 - 0.5`` itself), the state tensors (name,
-shape, dtype; zeros start a sequence), the output (``pose`` ``[1, 6]``: dx, dy, dz metres and
+The manifest (``PACKAGE_FORMAT`` 1) holds the runtime (the export format's name) and file name,
+the file's sha256 and size, the input contract (two uint8 RGB frames ``[1, H, W, 3]`` at the
+model's size, each resampled from its source's calibration into the model's canonical pinhole
+camera ``input.camera``: fx, fy, cx, cy in pixels at that size, ``core.camera.resample``; the
+network normalises ``x / 255 - 0.5`` itself), the state tensors (name, shape, dtype; zeros start
+a sequence), the output (``pose`` ``[1, 6]``: dx, dy, dz metres and
 Euler rx, ry, rz radians of the current camera in the previous one's frame), ``reset_every`` (the
 pairs per training clip: the default state-reset period of streaming), the training config, the
 source checkpoint (path, epoch, sha256, metrics), the model version and the software versions.
 
 A package is written into a temporary sibling directory and renamed into place, so a directory
-named like the package is whole; :func:`read_package` checks the checksum before anything runs.
+named like the package is whole; :func:`read_package` checks the checksum before anything runs
+(and ``deploy.runtime.open_model`` that its runtime is a registered format).
 """
 
 from __future__ import annotations
@@ -34,8 +36,6 @@ from trainer.checkpoint import sha256_of, verify_file  # one check for checkpoin
 PACKAGE_FORMAT = 1
 MANIFEST = "model.json"
 KIND = "poseconvgru-model"
-FILES = {"torchscript": "model.ts", "onnx": "model.onnx"}
-RUNTIMES = tuple(FILES)
 
 
 class PackageError(PoseConvGRUError):
@@ -120,10 +120,8 @@ def read_package(path: str | Path) -> ModelPackage:
             f"{d / MANIFEST}: kind {manifest.get('kind')!r} format {manifest.get('format')!r}, "
             f"expected {KIND!r} format {PACKAGE_FORMAT}"
         )
-    if manifest.get("runtime") not in FILES:
-        raise PackageError(
-            f"{d / MANIFEST}: runtime {manifest.get('runtime')!r} is not one of {RUNTIMES}"
-        )
+    if not isinstance(manifest.get("runtime"), str) or not isinstance(manifest.get("file"), str):
+        raise PackageError(f"{d / MANIFEST}: no runtime or file named")
     file = d / manifest["file"]
     if not file.is_file():
         raise PackageError(f"{d}: {manifest['file']} is missing")
@@ -132,11 +130,12 @@ def read_package(path: str | Path) -> ModelPackage:
 
 
 def write_package(
-    out: str | Path, runtime: str, write_model, manifest: dict, overwrite: bool
+    out: str | Path, runtime: str, file: str, write_model, manifest: dict, overwrite: bool
 ) -> Path:
-    """Create package ``out``: ``write_model(path)`` writes the network file, then the manifest
-    (``manifest`` plus file, checksum and format fields) goes in and the directory is renamed
-    into place. An existing ``out`` is refused unless ``overwrite``."""
+    """Create package ``out`` of export format ``runtime`` (``deploy.formats``):
+    ``write_model(path)`` writes the network file ``file``, then the manifest (``manifest`` plus
+    file, checksum and format fields) goes in and the directory is renamed into place. An
+    existing ``out`` is refused unless ``overwrite``."""
     out = Path(out)
     if out.exists() and not overwrite:
         raise PackageError(f"{out} exists; pass --overwrite to replace it, or choose another --out")
@@ -144,13 +143,13 @@ def write_package(
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     try:
-        write_model(tmp / FILES[runtime])
-        digest, size = sha256_of(tmp / FILES[runtime])
+        write_model(tmp / file)
+        digest, size = sha256_of(tmp / file)
         full = {
             "kind": KIND,
             "format": PACKAGE_FORMAT,
             "runtime": runtime,
-            "file": FILES[runtime],
+            "file": file,
             "sha256": digest,
             "bytes": size,
             **manifest,

@@ -1,4 +1,5 @@
-"""Runners: the step network (deploy.streaming) on eager PyTorch, TorchScript or ONNX Runtime.
+"""Runners: the step network (deploy.streaming) on eager PyTorch, TorchScript or ONNX Runtime
+(or any runtime an export format of ``deploy.formats`` names).
 
 Every runner keeps the recurrent state between calls::
 
@@ -20,7 +21,8 @@ import numpy as np
 import torch
 
 from core.camera import Pinhole
-from deploy.package import PackageError, model_version, read_package
+from deploy import formats
+from deploy.package import MANIFEST, PackageError, model_version, read_package
 
 
 class Runner:
@@ -88,16 +90,18 @@ class OnnxRunner(Runner):
         return self.session.run(None, dict(zip(self.inputs, arrays, strict=True)))
 
 
+def load_torchscript(path: str | Path, state_shapes, threads: int | None = None) -> TorchRunner:
+    """The ``torchscript`` format's runner (``threads`` is ONNX Runtime's; torch keeps its own)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit still loads it
+        module = torch.jit.load(str(path), map_location="cpu")
+    return TorchRunner(module, state_shapes, "torchscript")
+
+
 def load_runner(runtime: str, path: str | Path, state_shapes, threads: int | None = None) -> Runner:
-    """A runner for a network file of ``runtime`` ("torchscript" or "onnx")."""
-    if runtime == "torchscript":
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)  # torch.jit still loads it
-            module = torch.jit.load(str(path), map_location="cpu")
-        return TorchRunner(module, state_shapes, runtime)
-    if runtime == "onnx":
-        return OnnxRunner(path, state_shapes, threads)
-    raise PackageError(f"runtime {runtime!r}: expected torchscript or onnx")
+    """A runner for a network file of export format ``runtime`` (``deploy.formats``; an unknown
+    one is a :class:`PackageError` naming the known ones)."""
+    return formats.get(runtime).runner(Path(path), state_shapes, threads)
 
 
 @dataclass
@@ -122,7 +126,7 @@ class OpenedModel:
 
 
 def open_model(path: str | Path, threads: int | None = None) -> OpenedModel:
-    """``path``: a package from ``deploy export`` (TorchScript or ONNX), or a checkpoint directory
+    """``path``: a package from ``deploy export`` (any format), or a checkpoint directory
     (``RUN_DIR/epoch_NNNN``, run eagerly in PyTorch); either may be a URI (s3://...): a package
     is downloaded first, a checkpoint read where it is."""
     from trainer import checkpoint as ckpt
@@ -136,6 +140,11 @@ def open_model(path: str | Path, threads: int | None = None) -> OpenedModel:
     d = Path(path)
     if (d / "model.json").is_file():
         pkg = read_package(d)
+        if pkg.runtime not in formats.names():
+            raise PackageError(
+                f"{d / MANIFEST}: runtime {pkg.runtime!r} is not a known export format "
+                f"({', '.join(formats.names())})"
+            )
         runner = load_runner(pkg.runtime, pkg.model_file, pkg.state_shapes, threads)
         return OpenedModel(
             runner,

@@ -174,6 +174,7 @@ def _kitti_camera(seq) -> Pinhole:
     undecodable frame is skipped and reported later, not a reason to refuse the folder)."""
     from ingest.errors import IngestError
     from ingest.kitti import read_frame
+    from ingest.source_camera import kitti_camera
 
     for path in seq.image_paths:
         try:
@@ -181,9 +182,9 @@ def _kitti_camera(seq) -> Pinhole:
         except IngestError:
             continue
         try:
-            return Pinhole(*seq.intrinsics(), w, h)
-        except CameraError as exc:
-            raise SourceError(f"{path.parent.parent / 'calib.txt'}: {exc}") from None
+            return kitti_camera(seq, (w, h))
+        except IngestError as exc:
+            raise SourceError(str(exc)) from None
     raise SourceError(f"{seq.image_paths[0].parent}: no frame decodes")
 
 
@@ -242,7 +243,9 @@ def _recording(p: Path, camera_topic, pose_topic, frames: dict) -> Source:
 
 def _mcap_camera(log) -> Pinhole:
     """The calibration of a recording at its stated size (else the first decodable frame's)."""
+    from ingest.errors import IngestError
     from ingest.recording import read_log_frames as read_frames
+    from ingest.source_camera import recording_camera
 
     size = log.calibration_size
     if size is None:
@@ -256,11 +259,10 @@ def _mcap_camera(log) -> Pinhole:
         )
         if size is None:
             raise SourceError(f"{log.path}: no image of {log.camera_topic} decodes")
-    lens = log.calibration
     try:
-        return Pinhole(*log.intrinsics, *size, lens.distortion, tuple(lens.coeffs))
-    except CameraError as exc:
-        raise SourceError(f"{log.path}: calibration of {log.camera_topic}: {exc}") from None
+        return recording_camera(log, size)
+    except IngestError as exc:
+        raise SourceError(str(exc)) from None
 
 
 def _store(uri: str, sequence: str | None) -> Source:

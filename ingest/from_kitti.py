@@ -21,8 +21,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from core.camera import CameraError, Pinhole
-from core.store import SequenceMeta
 from core.store.codec import encode_image
 from core.store.writer import DEFAULT_FRAMES_PER_SHARD, empty_rows
 from ingest.engine import IngestReport, SequencePlan, run_ingest
@@ -35,6 +33,7 @@ from ingest.kitti import (
     open_sequence,
     read_frame,
 )
+from ingest.source_camera import check_fov, kitti_camera, sequence_meta
 
 __all__ = ["IngestReport", "KittiChunk", "KittiSource", "ingest_kitti", "parse_size"]
 
@@ -67,11 +66,7 @@ class KittiSource:
 
     def __post_init__(self):
         self.root = Path(self.root).resolve()
-        if self.fov_deg is not None:
-            try:
-                Pinhole.from_fov(self.fov_deg, 2, 2)
-            except CameraError as exc:
-                raise IngestError(f"--fov: {exc}") from None
+        check_fov(self.fov_deg)
 
     def _open(self, name: str) -> KittiSequence:
         return open_sequence(self.root, name, self.camera, require_calib=self.fov_deg is None)
@@ -99,27 +94,17 @@ class KittiSource:
     def _plan(self, seq: KittiSequence) -> SequencePlan:
         data, first = read_frame(seq.image_paths[0], rgb=False)
         height, width = first.shape[:2]
-        out_w, out_h = self.resize or (width, height)
-        cam = self._camera(seq, width, height).scaled(out_w, out_h)
-        fx, fy, cx, cy = cam.intrinsics
-        meta = SequenceMeta(
-            source=str(self.root),
-            camera=seq.camera,
-            width=out_w,
-            height=out_h,
-            fx=fx,
-            fy=fy,
-            cx=cx,
-            cy=cy,
-            # meta.json (e.g. the synthetic world's draw) rides along; it cannot override these.
-            extra={
-                **seq.meta,
-                "format": "kitti-odometry",
-                "source_size": [width, height],
-                "source_channels": 1 if is_grayscale_png(data) else 3,
-                "intrinsics_from": "calib.txt" if self.fov_deg is None else f"--fov {self.fov_deg}",
-            },  # fmt: skip
-        )
+        # The camera: calib.txt's, or the --fov one (open_sequence refused a sequence with neither).
+        cam = kitti_camera(seq, (width, height), self.fov_deg)
+        # meta.json (e.g. the synthetic world's draw) rides along; it cannot override these.
+        extra = {
+            **seq.meta,
+            "format": "kitti-odometry",
+            "source_size": [width, height],
+            "source_channels": 1 if is_grayscale_png(data) else 3,
+            "intrinsics_from": "calib.txt" if self.fov_deg is None else f"--fov {self.fov_deg}",
+        }  # fmt: skip
+        meta = sequence_meta(str(self.root), seq.camera, cam, self.resize or (width, height), extra)
         return SequencePlan(
             name=seq.name,
             meta=meta,
@@ -127,22 +112,6 @@ class KittiSource:
             source_key=self._fingerprint(seq, (width, height)),
             frames_with_poses=0 if seq.poses is None else len(seq),
         )
-
-    def _camera(self, seq: KittiSequence, width: int, height: int) -> Pinhole:
-        """The sequence's camera at its frames' size: calib.txt's, or the --fov one."""
-        calib = seq.intrinsics()
-        where = self.root / "sequences" / seq.name / "calib.txt"
-        if calib is not None and self.fov_deg is not None:
-            raise IngestError(
-                f"{where}: sequence {seq.name} has its own calibration (fx {calib[0]:g} px); "
-                "--fov is for sequences without calib.txt: drop it"
-            )
-        if calib is None:
-            return Pinhole.from_fov(self.fov_deg, width, height)
-        try:
-            return Pinhole(*calib, width, height)
-        except CameraError as exc:
-            raise IngestError(f"{where}: camera {seq.camera}: {exc}") from None
 
     def _fingerprint(self, seq: KittiSequence, size) -> str:
         """Input files (names, sizes, mtimes) + poses + times + the options shaping the output."""

@@ -31,13 +31,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from core.camera import CameraError, Pinhole
-from core.store import SequenceMeta
+from core.camera import Pinhole
 from core.store.codec import encode_image
 from core.store.writer import DEFAULT_FRAMES_PER_SHARD, empty_rows
 from ingest.engine import IngestReport, SequencePlan, run_ingest
 from ingest.errors import IngestError
-from ingest.mcap.reader import CameraLog, poses_from_file, read_metadata
+from ingest.mcap.poses import poses_from_file
+from ingest.mcap.reader import CameraLog, read_metadata
 from ingest.recording import (
     KINDS,
     PoseOptions,
@@ -48,6 +48,7 @@ from ingest.recording import (
     read_log_frames,
     scan_recording,
 )
+from ingest.source_camera import check_fov, recording_camera, sequence_meta
 
 
 def sequence_name_for(path: Path) -> str:
@@ -76,11 +77,7 @@ class McapOptions:
     """Frame whose pose the pose topic gives (default: an Odometry's child_frame_id)."""
 
     def __post_init__(self) -> None:
-        if self.fov_deg is not None:
-            try:
-                Pinhole.from_fov(self.fov_deg, 2, 2)
-            except CameraError as exc:
-                raise IngestError(f"--fov: {exc}") from None
+        check_fov(self.fov_deg)
 
 
 @dataclass
@@ -142,13 +139,8 @@ class McapSource:
             )
         self.logs[name], self.poses[name] = log, poses
         width, height = self._size(log)
-        out_w, out_h = o.resize or (width, height)
-        fx = fy = cx = cy = None
         cam = self._camera(log, width, height)
-        if cam is not None:
-            fx, fy, cx, cy = cam.scaled(out_w, out_h).intrinsics
-            lens = (cam.distortion, list(cam.coeffs)) if cam.distortion else (None, None)
-        else:
+        if cam is None:
             notes.append(
                 f"{name}: no camera calibration topic: stored without intrinsics, which "
                 "training and inference refuse; re-ingest with --fov DEG to give the camera's "
@@ -170,19 +162,8 @@ class McapSource:
             extra.update(recording=rec.kind, files=[f.name for f in rec.files])
         if pose_source and pose_source != f"pose topic {log.pose_topic}":
             extra["poses_from"] = pose_source  # TF, or a body pose joined to the camera
-        meta = SequenceMeta(
-            source=str(path.resolve()),
-            camera=log.camera_topic,
-            width=out_w,
-            height=out_h,
-            fx=fx,
-            fy=fy,
-            cx=cx,
-            cy=cy,
-            extra=extra,
-        )
-        if cam is not None and lens[0] is not None:
-            meta.distortion, meta.distortion_coeffs = lens
+        size = o.resize or (width, height)
+        meta = sequence_meta(str(path.resolve()), log.camera_topic, cam, size, extra)
         fingerprint = self._fingerprint(rec, name)
         return SequencePlan(name, meta, n, fingerprint, with_pose, tuple(notes))
 
@@ -198,22 +179,8 @@ class McapSource:
 
     def _camera(self, log: CameraLog, width: int, height: int) -> Pinhole | None:
         """The log's camera at its frames' size: the calibration's, the --fov one, or None."""
-        fov = self.options.fov_deg
-        if log.intrinsics is not None:
-            if fov is not None:
-                raise IngestError(
-                    f"{log.path}: the log has its own camera calibration (fx "
-                    f"{log.intrinsics[0]:g} px); --fov is for logs without one: drop it"
-                )
-            cw, ch = log.calibration_size or (width, height)
-            lens = log.calibration
-            try:
-                return Pinhole(*log.intrinsics, cw, ch, lens.distortion, tuple(lens.coeffs)).scaled(
-                    width, height
-                )
-            except CameraError as exc:
-                raise IngestError(f"{log.path}: calibration of {log.camera_topic}: {exc}") from None
-        return Pinhole.from_fov(fov, width, height) if fov is not None else None
+        cam = recording_camera(log, (width, height), self.options.fov_deg)
+        return cam.scaled(width, height) if cam is not None else None
 
     def _size(self, log: CameraLog) -> tuple[int, int]:
         for payload in read_log_frames(log, 0, len(log.log_times_ns) - 1, salvage=True):

@@ -142,3 +142,29 @@ def test_peaks_and_modes():
 
 def test_gpu_sh_parses():
     subprocess.run(["bash", "-n", str(ROOT / "bench" / "gpu.sh")], check=True)
+
+
+def test_the_gpu_bench_trains_with_the_trainers_optimizer(monkeypatch):
+    """bench/train_gpu.py builds its optimizer with trainer.schedule.make_optimizer (one piece of
+    code for the idea), and its fallback for a python without the config's dependencies holds
+    the trainer's own defaults."""
+    import dataclasses
+    import types
+
+    sys.path.insert(0, str(ROOT / "bench"))
+    import train_gpu
+
+    from trainer.config import OptimConfig
+    from trainer.schedule import make_optimizer
+
+    fields = ("lr", "amsgrad", "weight_decay", "beta", "grad_clip")
+    real = train_gpu._optim()
+    assert isinstance(real, OptimConfig)
+    monkeypatch.setitem(sys.modules, "trainer.config", None)  # `import` now raises ImportError
+    fallback = train_gpu._optim()
+    assert isinstance(fallback, types.SimpleNamespace)
+    assert {f: getattr(fallback, f) for f in fields} == {
+        f: v for f, v in dataclasses.asdict(real).items() if f in fields
+    }
+    opt = make_optimizer(torch.nn.Linear(2, 2), fallback)
+    assert opt.defaults["amsgrad"] is True and opt.defaults["fused"] is True

@@ -207,7 +207,7 @@ def test_clips_are_bit_for_bit_what_stacking_the_images_gave(tmp_path, encoding,
         positions = start + skip * np.arange(4)
         if positions[-1] >= n[name]:
             continue
-        got = ds._make(name, positions, skip, hflip, tflip)
+        got = ds.clip(name, start, skip=skip, hflip=hflip, tflip=tflip)
         frames, poses = _clip_as_before(ds, name, positions, hflip, tflip)
         assert got["frames"].is_contiguous() and got["poses"].is_contiguous()
         np.testing.assert_array_equal(got["frames"].numpy(), frames)
@@ -222,6 +222,6 @@ def test_a_non_rigid_pose_names_its_position_when_a_clip_reads_it(tmp_path):
     bent = poses.copy()
     bent[5, :3, :3] *= 1.1  # scaled: not a rotation
     ds._poses["a"] = (bent, geometry.rigid_mask(bent))
-    ds._make("a", np.array([0, 1, 2]), 1, False, False)  # clips without it still read
+    ds.clip("a", 0)  # clips without it still read
     with pytest.raises(StoreError, match="sequence a position 5: .*not a rigid transform"):
-        ds._make("a", np.array([4, 5, 6]), 1, False, False)
+        ds.clip("a", 4)

@@ -95,10 +95,12 @@ def test_a_misspelt_nightly_key_is_named_with_its_likely_meaning(tmp_path):
 
 
 def test_an_old_nightly_table_gains_the_scale_columns(tmp_path):
+    """A database whose ``nightly`` table predates the scale view (nightly.py created it on its
+    own then): opening it migrates the table once (schema version 3), old rows keep NULL."""
     import sqlite3
 
+    from core import evaldb
     from core.evaldb import EvalDB, columns
-    from deploy.evaluate.nightly import nightly_table
 
     path = tmp_path / "eval.sqlite"
     con = sqlite3.connect(path)
@@ -112,9 +114,23 @@ def test_an_old_nightly_table_gains_the_scale_columns(tmp_path):
     con.commit()
     con.close()
     db = EvalDB(path)
-    nightly_table(db)
-    nightly_table(db)  # a second night: nothing more to add
-    assert columns(db.con, "nightly")[-2:] == ["t_rel_scale_aligned", "scale_fit"]
-    row = db.con.execute("SELECT t_rel, t_rel_scale_aligned, scale_fit FROM nightly").fetchone()
-    assert row == (5.0, None, None)
     db.close()
+    db = EvalDB(path)  # a second night: nothing more to add
+    assert evaldb.migrate(db.con) == evaldb.SCHEMA_VERSION
+    assert columns(db.con, "nightly")[-2:] == ["t_rel_scale_aligned", "scale_fit"]
+    (row,) = db.nightly_rows()
+    assert (row["t_rel"], row["t_rel_scale_aligned"], row["scale_fit"]) == (5.0, None, None)
+    assert db.previous_night("n2") == "n1" and db.previous_night("n1") is None
+    assert db.night_value("n1", "r", "s", "v", "ate") == 2.0
+    db.record_night([{**row, "night": "n2", "t_rel": 4.0, "scale_fit": 1.5}])
+    assert db.best_night_value("r", "s", "v", "t_rel") == 4.0
+    assert [r["scale_fit"] for r in db.nightly_rows()] == [None, 1.5]
+    db.close()
+
+
+def test_nightly_reaches_the_database_through_evaldb_only():
+    """No SQL of its own beside ``core/evaldb.py`` (it had an INSERT twin of ``record``)."""
+    from pathlib import Path
+
+    src = (Path(__file__).resolve().parents[1] / "deploy" / "evaluate" / "nightly.py").read_text()
+    assert ".con" not in src and "INSERT" not in src and "SELECT" not in src

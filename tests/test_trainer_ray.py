@@ -2,6 +2,7 @@
 (``ray job submit`` against a ``ray start --head`` cluster: test_trainer_job.py.)"""
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -11,7 +12,7 @@ from trainer_setup import records, tiny_config, tiny_store
 
 from trainer import checkpoint as ckpt
 from trainer.launch import fit
-from trainer.loop import FAULT_ENV, LocalContext, run
+from trainer.loop import LocalContext, run
 
 pytestmark = pytest.mark.slow
 
@@ -32,6 +33,7 @@ def ray_local():
 def _inspecting_worker(config):
     """The real per-worker function, plus a record of what this rank did: its clip indices per
     epoch and its final parameters."""
+    import trainer.data
     import trainer.loop as loop
     from core.store import ClipSampler
     from trainer.config import config_from_dict
@@ -47,7 +49,7 @@ def _inspecting_worker(config):
                 out.write_text(json.dumps(idx))
             return iter(idx)
 
-    loop.ClipSampler = Recording
+    trainer.data.ClipSampler = Recording  # the training sampler is built there
     model = loop.run(cfg, ctx, log=lambda s: None)
     torch.save(model.state_dict(), Path(cfg.run_dir) / f"final_rank{ctx.rank}.pt")
 
@@ -102,15 +104,35 @@ def test_two_workers_sync_gradients_and_match_one_process(ray_local, tmp_path):
         assert torch.equal(state["model"][k], r0[k])
 
 
-def test_killed_worker_is_replaced_and_the_run_ends_as_without_failure(
-    ray_local, tmp_path, monkeypatch
-):
+class KillAt:
+    """A step hook (``trainer.steps.StepHook``): SIGKILL this rank's process before step
+    ``step`` of ``epoch`` on rank ``rank``, once per run directory (a marker file there says
+    it happened; the rank Ray starts again trains on)."""
+
+    def __init__(self, run_dir: Path, rank: int, epoch: int, step: int):
+        self.marker = Path(run_dir) / ".fault-injected"
+        self.at = (rank, epoch, step)
+
+    def __call__(self, rank: int, epoch: int, step: int) -> None:
+        if (rank, epoch, step) == self.at and not self.marker.exists():
+            self.marker.write_text(f"rank={rank},epoch={epoch},step={step}")
+            os.kill(os.getpid(), 9)
+
+
+def _worker_killed_once(config):
+    """The real per-worker function with a :class:`KillAt` hook: rank 1 dies mid-epoch 1."""
+    from trainer.loop import train_loop_per_worker
+
+    run_dir = config["config"]["run_dir"]
+    train_loop_per_worker(config, on_step=KillAt(run_dir, rank=1, epoch=1, step=2))
+
+
+def test_killed_worker_is_replaced_and_the_run_ends_as_without_failure(ray_local, tmp_path):
     store = tiny_store(tmp_path / "store")
     clean = tiny_config(store, tmp_path / "clean", "scaling.num_workers=2", "epochs=3")
     assert fit(clean, progress=False, log=lambda s: None).error is None
-    monkeypatch.setenv(FAULT_ENV, "rank=1,epoch=1,step=2")  # SIGKILL rank 1 mid-epoch 1
     faulty = tiny_config(store, tmp_path / "faulty", "scaling.num_workers=2", "epochs=3")
-    result = fit(faulty, progress=False, log=lambda s: None)
+    result = fit(faulty, progress=False, log=lambda s: None, train_fn=_worker_killed_once)
     assert result.error is None
     assert (tmp_path / "faulty" / ".fault-injected").is_file()
     starts = records(tmp_path / "faulty", "start")

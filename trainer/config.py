@@ -17,18 +17,23 @@ from typing import Any
 
 import tomli_w
 
+from core.camera import Pinhole
 from core.errors import PoseConvGRUError, StoreError, unknown_keys
 from core.model import ModelConfig
+from core.store import augment
+from core.store.augment import Range
+from core.store.clips import ClipSpec, spec_problem
 from core.store.slices import overlapping
 from trainer.precision import PRECISIONS
 
-PAPER_TRAIN = ["00", "01", "02", "08", "09"]
+# The paper's split: train 00 01 02 08 09, test 03 04 05 06 07 10.
 PAPER_TEST = ["03", "04", "05", "06", "07", "10"]
 PAPER_VAL = ["08[3430:4071]"]
 """The paper draws 640 validation pairs from its training sequences; we take them as one
 contiguous slice, the last 641 frames of 08 (about 500 m: long enough for the KITTI metric's
 100-400 m segments), and train on 08 up to frame 3429."""
 PAPER_TRAIN_FIT = ["00", "01", "02", "08[0:3430]", "09"]
+"""The paper's training sequences less that validation slice."""
 
 
 class ConfigError(PoseConvGRUError):
@@ -66,12 +71,25 @@ class DataConfig:
     """Probability of a horizontal flip per clip."""
     tflip_prob: float = 0.5
     """Probability of a temporal flip per clip."""
+    augment: dict[str, Any] = field(default_factory=dict)
+    """Strengths of the registered augmentations besides the three above, by field name
+    (``core.store.augment``: ``[data.augment] NAME = value``, ``--set data.augment.NAME=value``);
+    one not given is off. The clip fields' valid values are ``ClipSpec``'s
+    (``core.store.clips.spec_problem``)."""
     num_workers: int = 2
     """DataLoader worker processes decoding images."""
     cache_mb: float = 0.0
     """Keep each process's decoded, resampled training frames in memory up to this many MiB
     (``core.store.clips.FrameCache``): a store that fits is decoded once, not once per epoch.
     0: decode every time (the default; the demo and CPU recipes set it)."""
+
+    def clip_spec(self, camera: Pinhole | None, augmented: bool = True) -> ClipSpec:
+        """The clips these settings cut, every frame resampled into ``camera``: with these
+        augmentations (training's), or with none (``augmented=False``: validation's). Every
+        field of ``ClipSpec`` this config names is passed on by name."""
+        shared = {f.name for f in dataclasses.fields(ClipSpec)} & set(_field_types(DataConfig))
+        spec = ClipSpec(**{k: getattr(self, k) for k in shared}, camera=camera)
+        return spec if augmented else spec.unaugmented()
 
 
 @dataclass
@@ -248,13 +266,10 @@ def _build(cls, values: dict, prefix: str = ""):
 SCHEDULES = ("step", "cosine")
 
 
-# (field, lowest, highest, what): values outside are refused before any work starts.
+# (field, lowest, highest, what): values outside are refused before any work starts. The clip
+# fields (data.clip_length, the augmentations' strengths) are ClipSpec's: core.store.clips
+# checks them (spec_problem), for a ClipSpec and for this config alike.
 RANGES = (
-    ("data.clip_length", 2, None, "frames a clip (2: one pair)"),
-    ("data.clip_stride", 1, None, "frames between clip starts"),
-    ("data.max_skip", 1, None, "the largest frame skip"),
-    ("data.hflip_prob", 0.0, 1.0, "a probability"),
-    ("data.tflip_prob", 0.0, 1.0, "a probability"),
     ("data.num_workers", 0, None, "DataLoader processes"),
     ("optim.lr", 1e-12, None, "a learning rate"),
     ("optim.weight_decay", 0.0, None, "a weight decay"),
@@ -278,17 +293,31 @@ RANGES = (
 
 
 def _check_ranges(cfg: TrainConfig) -> None:
+    problem = spec_problem(cfg.data)
+    if problem:
+        raise ConfigError(f"config field data.{problem}")
     for name, lo, hi, what in RANGES:
         value = cfg
         for part in name.split("."):
             value = getattr(value, part)
-        if (lo is not None and value < lo) or (hi is not None and value > hi):
-            bounds = f">= {lo:g}" if hi is None else f"in [{lo:g}, {hi:g}]"
-            raise ConfigError(f"config field {name} is {value!r}; it must be {bounds} ({what})")
+        problem = Range(lo, hi, what).problem(value)
+        if problem:
+            raise ConfigError(f"config field {name} {problem}")
+
+
+def _coerce_augment(d: DataConfig) -> None:
+    """Each ``data.augment`` entry of a registered augmentation as its field's type (that of
+    its default: 1 is 1.0 for a probability); an unregistered key is left for
+    :func:`_check_ranges` to name."""
+    for key, value in d.augment.items():
+        aug = augment.by_field(key)
+        if aug is not None:
+            d.augment[key] = _coerce(value, type(aug.default), f"data.augment.{key}")
 
 
 def config_from_dict(values: dict) -> TrainConfig:
     cfg = _build(TrainConfig, values)
+    _coerce_augment(cfg.data)
     _check_ranges(cfg)
     o = cfg.optim
     if o.schedule not in SCHEDULES:

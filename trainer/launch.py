@@ -8,10 +8,21 @@ on CPU workers, NCCL with ``use_gpu``), ``FailureConfig(max_failures)`` and
 RUN_DIR may be a ``pyarrow.fs`` URI (``s3://bucket/runs/gru``), which Ray's storage takes as is.
 While ``fit()`` runs, a thread follows RUN_DIR/metrics.jsonl for the progress bar (rank 0
 uploads it after every epoch where RUN_DIR is a URI, so the bar moves per epoch there).
+
+The console: rank 0's lines (one per epoch: train and validation loss, pairs/s, data wait)
+and, with ``eval.db``, one per checkpoint the eval service scored (validation t_rel, r_rel),
+printed by the validation task as the score arrives. Ray's own INFO lines (the driver's
+"Started a local Ray instance", the TrainController's resource requests, worker group and
+validation bookkeeping, the workers' per-report lines) are held back to warnings and errors
+unless ``verbose`` (``python -m trainer.main -v``): ``ray.init(logging_level=...)`` for the
+driver, ``RunConfig(logging_config=LoggingConfig(log_level=...))`` for Ray Train's
+``ray.train.*`` loggers in the controller and the workers, and the workers' file-named
+loggers by :func:`trainer.loop.train_loop_per_worker`.
 """
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import threading
@@ -22,13 +33,13 @@ from tqdm import tqdm
 
 from trainer.config import ConfigError, TrainConfig, config_to_dict, save_config
 
-# Measured on Ray 2.61 (FIELD-NOTES): worker prints once, no preemption watcher, a faster
-# health check, no usage stats; several seconds less per fit().
 # Passed on to every Ray worker: how to reach object storage (AWS_ENDPOINT_URL, credentials,
 # region; pyarrow reads them on each node). Not the shard cache's folder: that is each node's
 # own (POSECONVGRU_CACHE in the environment `ray start` ran in, or the default).
 STORAGE_ENV = ("AWS_",)
 
+# Measured on Ray 2.61 (FIELD-NOTES): worker prints once, no preemption watcher, a faster
+# health check, no usage stats; several seconds less per fit().
 RAY_ENV = {
     "RAY_TRAIN_ENABLE_PRINT_PATCH": "0",
     "RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0",
@@ -49,29 +60,50 @@ def _job_env_vars() -> dict:
         return {}
 
 
-def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
+def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None, verbose: bool = False):
     """Train with Ray Train; returns the ``ray.train.Result``. ``train_fn`` replaces the
-    per-worker function (tests wrap :func:`trainer.loop.run` to look inside the ranks)."""
+    per-worker function (tests wrap :func:`trainer.loop.train_loop_per_worker` to look inside
+    the ranks or install a step hook). ``verbose``: Ray's own INFO lines too (the controller's
+    resource requests, worker group, validation tasks); else its warnings and errors only."""
     for k, v in RAY_ENV.items():
-        os.environ.setdefault(k, v)
-    import ray
-    from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
-    from ray.train.torch import TorchTrainer
+        os.environ.setdefault(k, v)  # read when Ray is imported: before it
+    from core.store import ClipStore
+    from trainer.config import check_against_store
+    from trainer.retention import apply_retention
 
+    run_dir = _resolve_paths(cfg)
+    check_against_store(cfg, ClipStore.open(cfg.data.store))  # before Ray: nothing to retry
+    write_run_config(cfg)
+    level = "INFO" if verbose else "WARNING"
+    _start_ray(_worker_env(cfg), level)
+    _check_cpus(cfg)
+    trainer = _trainer(cfg, run_dir, train_fn, _validation(cfg, run_dir), level)
+    s = cfg.scaling
+    log(
+        f"trainer: {s.num_workers} Ray Train worker(s) ({'GPU, nccl' if s.use_gpu else 'CPU, gloo'}); "
+        f"run directory {run_dir}"
+    )
+    result = _fit_following(trainer, run_dir, progress)
+    # Every scoring task has finished now: epochs kept only while pending can go.
+    apply_retention(cfg, log=log)
+    return result
+
+
+def _resolve_paths(cfg: TrainConfig):
+    """Make the config's paths absolute (Ray's workers and ``ray job submit``'s unpacked copy
+    run elsewhere); returns the run directory as a Path, or the URI as it is (Path() would
+    fold its "//": pyarrow and Ray resolve it)."""
     from trainer import checkpoint as ckpt
-    from trainer.loop import apply_retention, train_loop_per_worker
 
-    # A URI is left as it is (Path() would fold its "//"): pyarrow and Ray resolve it.
     cfg.run_dir = _absolute(cfg.run_dir)
-    run_dir = cfg.run_dir if ckpt.is_uri(cfg.run_dir) else Path(cfg.run_dir)
     cfg.data.store = _absolute(cfg.data.store)
     if cfg.init_from:
         cfg.init_from = _absolute(cfg.init_from)
-    from core.store import ClipStore
-    from trainer.config import check_against_store
+    return cfg.run_dir if ckpt.is_uri(cfg.run_dir) else Path(cfg.run_dir)
 
-    check_against_store(cfg, ClipStore.open(cfg.data.store))  # before Ray: nothing to retry
-    write_run_config(cfg)
+
+def _worker_env(cfg: TrainConfig) -> dict:
+    """The environment of every Ray process of the run (``runtime_env`` env_vars)."""
     env = dict(RAY_ENV)
     # Object storage as the driver reaches it (endpoint, credentials): the workers and the
     # eval task may run on nodes started without these variables. Not those the Ray job was
@@ -87,54 +119,87 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
         # instead of 60 s with 2 threads in each of 2 workers on 2 vCPUs); passive waiting
         # runs it at about the speed of one thread. Read at OpenMP start: set before workers.
         env["OMP_WAIT_POLICY"] = "PASSIVE"
+    return env
+
+
+def _start_ray(env: dict, level: str) -> None:
+    """``ray.init()``: a private instance, or the cluster of ``RAY_ADDRESS`` (``ray job
+    submit``); the driver's "ray" logger at ``level`` ("Started a local Ray instance" is
+    INFO)."""
+    import logging
+
+    import ray
+
     if not ray.is_initialized():
         ray.init(
             address=os.environ.get("RAY_ADDRESS"),
             log_to_driver=True,
+            logging_level=getattr(logging, level),
             runtime_env={"env_vars": env},
         )
+
+
+def _check_cpus(cfg: TrainConfig) -> None:
+    """A private instance cannot grow: Ray Train would wait for the CPUs forever."""
+    import ray
+
     s = cfg.scaling
     need = s.num_workers * s.cpus_per_worker
     have = ray.cluster_resources().get("CPU", 0.0)
     if not os.environ.get("RAY_ADDRESS") and need > have:
-        # A private instance cannot grow: Ray Train would wait for the CPUs forever.
         raise ConfigError(
             f"{s.num_workers} worker(s) x scaling.cpus_per_worker = {s.cpus_per_worker} need "
             f"{need:g} CPUs; this machine's Ray instance has {have:g}: lower --workers or "
             f"set scaling.cpus_per_worker (e.g. --set scaling.cpus_per_worker={have / s.num_workers:g})"
         )
-    validation = None
-    if cfg.eval.db:
-        # The eval service during training: Ray Train runs this on every reported checkpoint,
-        # asynchronously, and merges its metrics (val_t_rel, val_r_rel) into the record.
-        from ray.train import ValidationConfig, ValidationTaskConfig
 
-        cfg.eval.db = _absolute(cfg.eval.db)
-        validation = ValidationConfig(
-            fn=validator(),
-            task_config=ValidationTaskConfig(
-                fn_kwargs={
-                    "run_dir": str(run_dir),
-                    "db": cfg.eval.db,
-                    "store": cfg.data.store,
-                    "sequences": cfg.eval.sequences
-                    or cfg.data.val_sequences + cfg.data.generalisation_sequences,
-                }
-            ),
-            ray_remote_kwargs={"num_cpus": cfg.eval.cpus},
-        )
-    trainer = TorchTrainer(
+
+def _validation(cfg: TrainConfig, run_dir):
+    """The eval service during training (with ``eval.db``; else None): Ray Train runs the
+    validator on every reported checkpoint, asynchronously, and merges its metrics (val_t_rel,
+    val_r_rel) into the record; :func:`scored_and_said` prints them as they arrive."""
+    if not cfg.eval.db:
+        return None
+    from ray.train import ValidationConfig, ValidationTaskConfig
+
+    cfg.eval.db = _absolute(cfg.eval.db)
+    return ValidationConfig(
+        fn=functools.partial(scored_and_said, validator()),
+        task_config=ValidationTaskConfig(
+            fn_kwargs={
+                "run_dir": str(run_dir),
+                "db": cfg.eval.db,
+                "store": cfg.data.store,
+                "sequences": cfg.eval.sequences
+                or cfg.data.val_sequences + cfg.data.generalisation_sequences,
+            }
+        ),
+        ray_remote_kwargs={"num_cpus": cfg.eval.cpus},
+    )
+
+
+def _trainer(cfg: TrainConfig, run_dir, train_fn, validation, level: str):
+    """The ``TorchTrainer`` of the run: ``[scaling]``, ``[checkpoint]``, Ray's log level."""
+    from ray.train import CheckpointConfig, FailureConfig, LoggingConfig, RunConfig, ScalingConfig
+    from ray.train.torch import TorchTrainer
+
+    from trainer import checkpoint as ckpt
+    from trainer.loop import train_loop_per_worker
+
+    s = cfg.scaling
+    return TorchTrainer(
         train_fn or train_loop_per_worker,
-        # The driver's POSECONVGRU_* variables (fault injection) reach the workers this way:
-        # Ray's worker processes may predate them.
         train_loop_config={
             "config": config_to_dict(cfg),
-            # Not the shard cache's folder and bound: each node's are its own.
+            # The driver's POSECONVGRU_* variables reach the workers this way (Ray's worker
+            # processes may predate them). Not the shard cache's folder and bound: each
+            # node's are its own.
             "env": {
                 k: v
                 for k, v in os.environ.items()
                 if k.startswith("POSECONVGRU_") and not k.startswith("POSECONVGRU_CACHE")
             },
+            "ray_log_level": level,
         },
         scaling_config=ScalingConfig(
             num_workers=s.num_workers,
@@ -149,26 +214,25 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None):
             name=ckpt.name(run_dir),
             storage_path=str(ckpt.parent(run_dir)),
             failure_config=FailureConfig(max_failures=cfg.checkpoint.max_failures),
-            # Retention is ours (trainer.loop.apply_retention): newest N *and* the best.
+            # Retention is ours (trainer.retention.apply_retention): newest N *and* the best.
             checkpoint_config=CheckpointConfig(num_to_keep=None),
+            # Ray Train's own ray.train.* lines, in the controller and the workers.
+            logging_config=LoggingConfig(log_level=level),
         ),
         validation_config=validation,
     )
-    log(
-        f"trainer: {s.num_workers} Ray Train worker(s) ({'GPU, nccl' if s.use_gpu else 'CPU, gloo'}); "
-        f"run directory {run_dir}"
-    )
+
+
+def _fit_following(trainer, run_dir, progress: bool):
+    """``trainer.fit()`` while a thread follows metrics.jsonl for the progress bar."""
     stop = threading.Event()
     bar = threading.Thread(target=_follow, args=(run_dir, stop, progress), daemon=True)
     bar.start()
     try:
-        result = trainer.fit()
+        return trainer.fit()
     finally:
         stop.set()
         bar.join(timeout=2)
-    # Every scoring task has finished now: epochs kept only while pending can go.
-    apply_retention(cfg, log=log)
-    return result
 
 
 def write_run_config(cfg: TrainConfig) -> None:
@@ -265,3 +329,17 @@ def validator(name: str = "kitti"):
             "installed from an older checkout; eval.db needs it"
         )
     return found[0].load()
+
+
+def scored_and_said(score, checkpoint, **kwargs) -> dict:
+    """The validation task's function: ``score(checkpoint, **kwargs)`` (the validator), then
+    its line printed (``trainer.runlog.scored_line``: the epoch's validation t_rel and r_rel),
+    which Ray forwards to the driver's console as the score arrives."""
+    from trainer import checkpoint as ckpt
+    from trainer.runlog import scored_line
+
+    metrics = score(checkpoint, **kwargs)
+    name = ckpt.name(checkpoint.path)
+    m = ckpt.NAME.match(name)
+    print(scored_line(int(m.group(1)) if m else name, metrics), flush=True)
+    return metrics

@@ -60,6 +60,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--local", action="store_true", help="train in this process without Ray (world size 1)"
     )
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "-v",
+        "--verbose",
+        action="store_true",
+        help="Ray's own INFO lines too (controller, worker group, validation tasks); "
+        "by default only its warnings and errors",
+    )
     return p
 
 
@@ -78,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         overrides.append(f"init_from={json.dumps(args.init_from)}")
     try:
         cfg = load_config(args.config, overrides)
-        return train(cfg, local=args.local, progress=not args.quiet)
+        return train(cfg, local=args.local, progress=not args.quiet, verbose=args.verbose)
     except PoseConvGRUError as exc:
         print(f"trainer: error: {exc}", file=sys.stderr)
         return 1
@@ -88,8 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def train(cfg, local: bool = False, progress: bool = True) -> int:
-    """One library call per command: train ``cfg``; 0 when it finished, 1 when it failed."""
+def train(cfg, local: bool = False, progress: bool = True, verbose: bool = False) -> int:
+    """One library call per command: train ``cfg``; 0 when it finished, 1 when it failed.
+    ``verbose``: Ray's INFO lines too (see ``trainer.launch``)."""
     from core.store import ClipStore
     from trainer.config import check_against_store
 
@@ -105,7 +113,7 @@ def train(cfg, local: bool = False, progress: bool = True) -> int:
     from trainer import checkpoint as ckpt
     from trainer.launch import fit
 
-    result = fit(cfg, progress=progress)
+    result = fit(cfg, progress=progress, verbose=verbose)
     if result.error is not None:
         print(f"trainer: error: the run failed: {result.error}", file=sys.stderr)
         return 1

@@ -1,14 +1,8 @@
 """Clips for training: T consecutive frames of one sequence with their T-1 relative poses.
 
-Augmentations (the paper's, all on the fly and deterministic given (seed, epoch, clip index)):
-
-- random frame skipping: the clip takes every k-th stored frame, k uniform in 1..max_skip,
-  which simulates faster driving (k is reduced where the sequence ends first);
-- horizontal flip: every image mirrored left-right, and every relative pose conjugated by
-  M = diag(-1, 1, 1) (see ``core.geometry.mirror_x``). The flip is applied to the image already
-  resampled into the model's canonical camera, whose principal point is centred: only then is
-  the flipped image the mirrored scene seen by the same camera (``core.camera``);
-- temporal flip: frames in reverse order, relative poses reversed and inverted.
+Augmentations (the paper's: random frame skipping, horizontal and temporal flips; all on the
+fly and deterministic given (seed, epoch, clip index)) are registered in ``core.store.augment``,
+which says in what order they draw and apply.
 
 Frames are resampled from their sequence's calibration (the manifest's fx, fy, cx, cy) into
 ``ClipSpec.camera`` (``core.camera.resample``), or kept as stored when it is None.
@@ -19,9 +13,10 @@ radians in the camera frame of the earlier frame (the convention of ``core.geome
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
+from dataclasses import dataclass, field, fields
+from typing import Any
 
-import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
@@ -29,7 +24,16 @@ from torch.utils.data import Dataset, Sampler
 from core import geometry
 from core.camera import CameraError, Pinhole, canonical_frame, resamples_unchanged
 from core.errors import ClipRangeError, StoreError
+from core.store import augment
+from core.store.augment import FRAMES, POSITIONS, ClipCut, Range
 from core.store.reader import ClipStore
+
+SPEC_RANGES = {
+    "clip_length": Range(2, None, "frames a clip (2: one pair)"),
+    "clip_stride": Range(1, None, "frames between clip starts"),
+}
+"""The valid values of ClipSpec's own fields; an augmentation's field is checked by the range
+it registered (``core.store.augment``)."""
 
 
 @dataclass(frozen=True)
@@ -49,17 +53,64 @@ class ClipSpec:
     camera: Pinhole | None = None
     """The model's canonical camera every frame is resampled into (``ModelConfig.camera``), or
     None to keep the frames as stored."""
+    augment: dict[str, Any] = field(default_factory=dict, hash=False)
+    """The strengths of the registered augmentations besides the three above, by field name
+    (``core.store.augment``); one not given is off (its registered default)."""
 
     def __post_init__(self):
-        if self.clip_length < 2:
-            raise StoreError(
-                f"clip_length must be >= 2 (a clip needs a pair), got {self.clip_length}"
+        object.__setattr__(self, "augment", dict(self.augment))  # the spec's own copy
+        problem = spec_problem(self)
+        if problem:
+            raise StoreError(f"clip spec field {problem}")
+
+    def strength(self, aug: augment.Augmentation) -> Any:
+        """The value of ``aug``'s field: an attribute of the spec, or its ``augment`` entry."""
+        return strength(self, aug)
+
+    def unaugmented(self) -> ClipSpec:
+        """The same clips with every augmentation off (validation's)."""
+        own = {f.name for f in fields(self)}
+        off = {a.field: a.default for a in augment.registered() if a.field in own}
+        return dataclasses.replace(self, **off, augment={})
+
+
+def strength(spec, aug: augment.Augmentation) -> Any:
+    """The value of ``aug``'s field in ``spec``: a :class:`ClipSpec` or anything naming its
+    fields alike (``trainer.config.DataConfig``): an attribute, else an ``augment`` entry."""
+    if aug.field in _OWN_FIELDS:
+        return getattr(spec, aug.field)
+    return spec.augment.get(aug.field, aug.default)
+
+
+def spec_problem(spec) -> str | None:
+    """``"NAME is V; it must be ..."`` for the first field of ``spec`` (a :class:`ClipSpec`, or
+    anything naming its fields alike: ``trainer.config.DataConfig``) outside its valid values,
+    or an ``augment`` key no augmentation registered; None when all are valid. The one range
+    check of a clip's settings: ClipSpec raises it as a StoreError, the trainer's config as a
+    ConfigError before any work starts."""
+    for name, valid in SPEC_RANGES.items():
+        problem = valid.problem(getattr(spec, name))
+        if problem:
+            return f"{name} {problem}"
+    for key in spec.augment:
+        aug = augment.by_field(key)
+        if key in _OWN_FIELDS:
+            return f"augment.{key}: set {key} itself, not in the augment table"
+        if aug is None:
+            known = [a.field for a in augment.registered() if a.field not in _OWN_FIELDS]
+            return (
+                f"augment.{key} is the field of no registered augmentation (registered: "
+                f"{', '.join(known) or 'none'}; see core.store.augment)"
             )
-        if self.clip_stride < 1 or self.max_skip < 1:
-            raise StoreError("clip_stride and max_skip must be >= 1")
-        for name in ("hflip_prob", "tflip_prob"):
-            if not 0.0 <= getattr(self, name) <= 1.0:
-                raise StoreError(f"{name} must be in [0, 1], got {getattr(self, name)}")
+    for aug in augment.registered():
+        problem = aug.valid.problem(strength(spec, aug))
+        if problem:
+            name = aug.field if aug.field in _OWN_FIELDS else f"augment.{aug.field}"
+            return f"{name} {problem}"
+    return None
+
+
+_OWN_FIELDS = frozenset(f.name for f in fields(ClipSpec)) - {"augment"}
 
 
 class ClipDataset(Dataset):
@@ -68,8 +119,9 @@ class ClipDataset(Dataset):
     Each item is a dict: ``frames`` uint8 [T, H, W, 3] (RGB, as decoded: the layout change to
     the model's [T, 3, H, W] happens in ``core.loss.normalise_frames``, in the training process
     or on the GPU, not in the loader workers), ``poses`` float32 [T-1, 6],
-    ``sequence`` (str), ``positions`` int64 [T] (store positions, in clip order), ``skip``,
-    ``hflip`` and ``tflip``.
+    ``sequence`` (str), ``positions`` int64 [T] (store positions, in clip order), and each
+    registered augmentation's value under its name (``skip``, ``hflip``, ``tflip``, ...:
+    ``core.store.augment``).
     """
 
     def __init__(
@@ -142,56 +194,72 @@ class ClipDataset(Dataset):
             raise IndexError(f"clip {index} of {len(self._starts)}")
         name, start = self._starts[index]
         rng = np.random.default_rng([self.seed, epoch, index])
-        spec = self.spec
-        skip = int(rng.integers(1, spec.max_skip + 1))
-        hflip = bool(rng.random() < spec.hflip_prob)
-        tflip = bool(rng.random() < spec.tflip_prob)
-        limit = (self.store.num_frames(name) - 1 - start) // (spec.clip_length - 1)
-        skip = max(1, min(skip, limit))
-        positions = start + skip * np.arange(spec.clip_length)
-        return self._make(name, positions, skip, hflip, tflip)
+        cut = self._cut(name, start)
+        values = augment.draw_values(self.spec.strength, rng, cut)
+        return self._make(name, cut, values)
 
-    def clip(
-        self, sequence: str, start: int, skip: int = 1, hflip: bool = False, tflip: bool = False
-    ) -> dict:
-        """One clip by hand: T frames from position ``start`` taking every ``skip``-th frame."""
-        n = self.store.num_frames(sequence)
-        positions = start + skip * np.arange(self.spec.clip_length)
-        if start < 0 or skip < 1 or positions[-1] >= n:
+    def clip(self, sequence: str, start: int, **values) -> dict:
+        """One clip by hand: T frames from position ``start``, augmented by the values given
+        by augmentation name (``skip=2``: every 2nd frame; ``hflip=True``...); the others are
+        off."""
+        cut = self._cut(sequence, start)
+        names = [a.name for a in augment.registered()]
+        unknown = set(values) - set(names)
+        if unknown:
+            raise TypeError(f"no augmentation {sorted(unknown)}; registered: {names}")
+        values = {a.name: values.get(a.name, a.off) for a in augment.registered()}
+        return self._make(sequence, cut, values)
+
+    def _cut(self, name: str, start: int) -> ClipCut:
+        """The clip of T frames from ``start`` before any augmentation."""
+        n = self.store.num_frames(name)
+        return ClipCut(start + np.arange(self.spec.clip_length), n)
+
+    def _make(self, name: str, cut: ClipCut, values: dict[str, Any]) -> dict:
+        """The item of ``cut`` augmented at ``values`` (by augmentation name), in the phases
+        of ``core.store.augment``."""
+        augment.apply_phase(POSITIONS, cut, values)
+        positions = cut.positions
+        step = self._check_positions(name, cut, values)
+        cut.frames = self._frames(name, positions)
+        augment.apply_phase(FRAMES, cut, values)
+        # pair i is (positions[i], positions[i + 1]): the table's pair (j, j + skip) at its
+        # earlier position j, inverted where the clip runs backwards
+        table = self._pair_targets(name, abs(step), step < 0, cut.mirrored)
+        targets = table[np.minimum(positions[:-1], positions[1:])]
+        return {
+            "frames": torch.from_numpy(np.ascontiguousarray(cut.frames)),
+            "poses": torch.from_numpy(np.ascontiguousarray(targets)),
+            "sequence": name,
+            "positions": torch.from_numpy(np.ascontiguousarray(positions, dtype=np.int64)),
+            **values,
+        }
+
+    def _check_positions(self, name: str, cut: ClipCut, values: dict[str, Any]) -> int:
+        """The step between the clip's positions (+-skip), once they are checked: inside the
+        sequence, one step apart, each with a rigid pose."""
+        positions = cut.positions
+        steps = np.diff(positions)
+        if (
+            positions.min() < 0
+            or positions.max() >= cut.num_frames
+            or steps[0] == 0
+            or (steps != steps[0]).any()
+        ):
             raise ClipRangeError(
-                f"{self.store.uri}: sequence {sequence} has {n} frames; a clip of "
-                f"{self.spec.clip_length} frames from {start} with skip {skip} needs frame "
-                f"{positions[-1]}"
+                f"{self.store.uri}: sequence {name} has {cut.num_frames} frames; a clip of "
+                f"{self.spec.clip_length} frames from {positions[0]} ({values}) needs positions "
+                f"{positions.tolist()}, inside it and one step apart"
             )
-        return self._make(sequence, positions, skip, hflip, tflip)
-
-    def _make(self, name, positions, skip, hflip, tflip) -> dict:
-        poses, usable = self._sequence_poses(name)
-        ok = usable[positions]
+        ok = self._sequence_poses(name)[1][positions]
         if not ok.all():
-            bad = int(positions[~ok][0])
+            bad = int(positions[~ok].min())
             raise StoreError(
                 f"{self.store.uri}: sequence {name} position {bad}: no pose, or a pose that is "
                 f"not a rigid transform (within {geometry.INPUT_TOLERANCE}); a clip needs a "
                 "rigid pose at every frame (check the source's poses, re-ingest)"
             )
-        # the clip's pairs (positions j, j + skip) out of the sequence's table of every pair
-        targets = self._pair_targets(name, skip, tflip, hflip)[positions[:-1]]
-        if tflip:
-            positions, targets = positions[::-1], targets[::-1]
-        frames = self._frames(name, positions)
-        if hflip:
-            for f in frames:  # in place: the clip is copied once, when decoded
-                cv2.flip(f, 1, dst=f)
-        return {
-            "frames": torch.from_numpy(frames),
-            "poses": torch.from_numpy(np.ascontiguousarray(targets)),
-            "sequence": name,
-            "positions": torch.from_numpy(np.ascontiguousarray(positions, dtype=np.int64)),
-            "skip": skip,
-            "hflip": hflip,
-            "tflip": tflip,
-        }
+        return int(steps[0])
 
     def _sequence_poses(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """The sequence's (N, 4, 4) poses and which are usable (finite and rigid), checked
@@ -378,15 +446,14 @@ class ClipSampler(Sampler[int]):
 
 
 def collate_clips(items: list[dict]) -> dict:
-    """Stack a list of clip dicts into a batch (frames [B, T, H, W, 3], poses [B, T-1, 6])."""
+    """Stack a list of clip dicts into a batch (frames [B, T, H, W, 3], poses [B, T-1, 6], each
+    augmentation's values [B])."""
     return {
         "frames": torch.stack([it["frames"] for it in items]),
         "poses": torch.stack([it["poses"] for it in items]),
         "positions": torch.stack([it["positions"] for it in items]),
         "sequence": [it["sequence"] for it in items],
-        "skip": torch.tensor([it["skip"] for it in items]),
-        "hflip": torch.tensor([it["hflip"] for it in items]),
-        "tflip": torch.tensor([it["tflip"] for it in items]),
+        **{a.name: torch.tensor([it[a.name] for it in items]) for a in augment.registered()},
     }
 
 

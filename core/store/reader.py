@@ -352,9 +352,6 @@ class ClipStore:
 
     # -- internals -----------------------------------------------------------------------------
 
-    def _check_sequence(self, sequence: str) -> None:
-        self._span(sequence)
-
     def _span(self, sequence: str) -> tuple[str, int, int]:
         """(stored sequence, first position, end position) of a sequence name or a slice
         ``NAME[START:STOP]`` (``core.store.slices``)."""

@@ -11,9 +11,10 @@ import json
 import sys
 from pathlib import Path
 
+from core import metric_registry
 from core.errors import PoseConvGRUError
 from core.metrics import ALIGNMENTS
-from core.text import number, t_rel_words
+from core.text import t_rel_words
 
 EPILOG = """\
 examples:
@@ -101,10 +102,11 @@ def _run_checkpoint(args) -> int:
             print(f"{s.sequence}: {s.frames} frames -> {s.path} (no ground truth to score)")
         else:
             r = s.result
+            # t_rel with its scale view, then every other registered metric (r_rel, ATE, ...)
+            rest = metric_registry.phrases(metric_registry.after_t_rel(), r.value)
             print(
-                f"{s.sequence}: {t_rel_words(r.t_rel, r.t_rel_scale_aligned, r.scale_fit, 3)}  "
-                f"r_rel {r.r_rel:.3f} deg/100m  ATE {r.ate:.3f} m  ({r.segments} segments) "
-                f"-> {s.path}"
+                f"{s.sequence}: {t_rel_words(r.t_rel, r.t_rel_scale_aligned, r.scale_fit, 3)}"
+                f"{rest}  ({r.segments} segments) -> {s.path}"
             )
     return 0
 
@@ -154,11 +156,14 @@ def _run_nightly(args) -> int:
     from deploy.evaluate.nightly import EXIT_REGRESSION, run_nightly
 
     r = run_nightly(args.config)
+    # t_rel with its scale view, r_rel, and the metrics registered beyond the KITTI ones (ATE
+    # is in the night's summary.md)
+    shown = [metric_registry.get("r_rel"), *metric_registry.extras()]
     for row in r.rows:
         words = t_rel_words(row["t_rel"], row["t_rel_scale_aligned"], row["scale_fit"], 3)
         print(
             f"{row['run']} epoch {row['epoch']} {row['store']}/{row['sequence']}: "
-            f"{words}  r_rel {number(row['r_rel'])} deg/100m"
+            f"{words}{metric_registry.phrases(shown, row.get)}"
         )
     print(f"compared with: {r.compared_with or 'no earlier night'}")
     for line in r.regressions:

@@ -7,8 +7,8 @@ Config (TOML)::
     out = "/var/lib/poseconvgru/nightly"         # NIGHT/ folders: trajectories, summary (or
                                                  # s3://bucket/nightly: uploaded)
     threshold = 0.05                             # relative worsening that counts as regression
-    metrics = ["t_rel", "r_rel"]                 # tracked (lower is better); also ate,
-                                                 # t_rel_scale_aligned
+    metrics = ["t_rel", "r_rel"]                 # tracked; also ate, t_rel_scale_aligned and
+                                                 # any registered metric with a direction
 
     [[runs]]
     name = "paper"
@@ -19,13 +19,14 @@ Config (TOML)::
     store = "/shared/stores/kitti"               # or s3://bucket/stores/kitti
     sequences = ["03", "04", "05", "06", "07", "10"]
 
-Each night's numbers go into the ``nightly`` table of the database (night, run, epoch, sha256,
-store, sequence, t_rel, r_rel, ate, segments, t_rel_scale_aligned, scale_fit: t_rel at metric
-scale and after the least-squares scale fit, and that fit, gt / est; the two columns are added
-to an older table when the night opens it). A tracked metric regresses when it is worse than
-the previous night's value or the best value so far by more than ``threshold`` (relative);
-every regression is named (run, store, sequence, metric, values) and the command exits 3.
-``OUT/NIGHT/summary.json`` and ``summary.md`` hold the night's table, and
+Each night's numbers go into the ``nightly`` table of the eval database (``core.evaldb``:
+night, run, epoch, sha256, store, sequence, segments and every registered metric of
+``core.metric_registry``: t_rel at metric scale and after the least-squares scale fit, that fit
+(gt / est), r_rel, ATE, and any metric registered beyond them), read and written through
+:class:`~core.evaldb.EvalDB`'s methods only. A tracked metric regresses when it is worse (in
+its ``better`` direction) than the previous night's value or the best value so far by more than
+``threshold`` (relative); every regression is named (run, store, sequence, metric, values) and
+the command exits 3. ``OUT/NIGHT/summary.json`` and ``summary.md`` hold the night's table, and
 ``OUT/NIGHT/RUN/report/report.html`` each run's report (``evaluate report``: metrics per epoch,
 the baselines, the figures) on the first registered store.
 """
@@ -36,33 +37,17 @@ import dataclasses
 import json
 import shutil
 import tempfile
-import time
 import tomllib
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
 
+from core import metric_registry
 from core.errors import PoseConvGRUError, unknown_keys
-from core.evaldb import EvalDB, add_columns, finite_or_none
+from core.evaldb import EvalDB, finite_or_none
 from trainer import checkpoint as ckpt
 
 EXIT_REGRESSION = 3
-
-NIGHTLY_SCHEMA = """
-CREATE TABLE IF NOT EXISTS nightly (
-    night TEXT NOT NULL, run TEXT NOT NULL, epoch INTEGER NOT NULL, sha256 TEXT NOT NULL,
-    store TEXT NOT NULL, sequence TEXT NOT NULL, t_rel REAL, r_rel REAL, ate REAL,
-    segments INTEGER, time REAL, t_rel_scale_aligned REAL, scale_fit REAL,
-    PRIMARY KEY (night, run, store, sequence)
-);
-"""
-
-NIGHTLY_ADDED = (("t_rel_scale_aligned", "REAL"), ("scale_fit", "REAL"))
-"""Columns the ``nightly`` table gained after its first version (the scale view)."""
-
-NIGHTLY_COLUMNS = ("night", "run", "epoch", "sha256", "store", "sequence", "t_rel", "r_rel",
-                   "ate", "segments", "time", "t_rel_scale_aligned", "scale_fit")  # fmt: skip
-TRACKABLE = ("t_rel", "r_rel", "ate", "t_rel_scale_aligned")
 
 
 class NightlyConfigError(PoseConvGRUError):
@@ -117,10 +102,11 @@ class NightlyConfig:
                 "0.05 = 5 %), "
                 f"got {threshold!r}"
             )
-        bad = set(raw.get("metrics", [])) - set(TRACKABLE)
+        trackable = metric_registry.trackable()
+        bad = set(raw.get("metrics", [])) - set(trackable)
         if bad:
             raise NightlyConfigError(
-                f"{path}: unknown metrics {sorted(bad)}; {', '.join(TRACKABLE)}"
+                f"{path}: unknown metrics {sorted(bad)}; {', '.join(trackable)}"
             )
         return NightlyConfig(**raw)
 
@@ -133,14 +119,6 @@ class NightResult:
     compared_with: str | None
 
 
-def nightly_table(db: EvalDB) -> None:
-    """Create the ``nightly`` table, or give an older one the columns it lacks."""
-    db.con.executescript(NIGHTLY_SCHEMA)
-    with db.con:  # in one write transaction: of two nights opening it, one adds them
-        db.con.execute("BEGIN IMMEDIATE")
-        add_columns(db.con, "nightly", NIGHTLY_ADDED)
-
-
 def run_nightly(config: str | Path, night: str | None = None, log=print) -> NightResult:
     """One night: see the module docstring. ``night`` defaults to the current UTC time."""
     from deploy.evaluate.checkpoint import evaluate_checkpoint
@@ -149,10 +127,8 @@ def run_nightly(config: str | Path, night: str | None = None, log=print) -> Nigh
     # UTC to the microsecond: names sort in time order, and two runs never share one
     night = night or datetime.now(UTC).strftime("%Y-%m-%dT%H-%M-%S.%fZ")
     db = EvalDB(cfg.db)
-    nightly_table(db)
-    previous = db.con.execute(
-        "SELECT MAX(night) FROM nightly WHERE night < ?", (night,)
-    ).fetchone()[0]
+    previous = db.previous_night(night)
+    keys = db.nightly_keys()  # a row's keys, in the table's order (summary.json's too)
     rows, regressions = [], []
     # Runs and stores may be URIs (s3://...: checkpoints and shards are read through
     # pyarrow.fs); so may ``out``: the night is written to a local folder, then uploaded.
@@ -172,24 +148,16 @@ def run_nightly(config: str | Path, night: str | None = None, log=print) -> Nigh
                 if s.result is None:
                     continue
                 r = s.result
-                row = {
+                values = {
                     "night": night, "run": run["name"], "epoch": int(meta["epoch"]),
                     "sha256": meta["sha256"], "store": st["name"], "sequence": s.sequence,
-                    "t_rel": finite_or_none(r.t_rel), "r_rel": finite_or_none(r.r_rel), "ate": finite_or_none(r.ate),
                     "segments": r.segments,
-                    "t_rel_scale_aligned": finite_or_none(r.t_rel_scale_aligned),
-                    "scale_fit": finite_or_none(r.scale_fit),
+                    **{m.name: finite_or_none(r.value(m.name)) for m in metric_registry.registered()},
                 }  # fmt: skip
+                row = {k: values[k] for k in keys}
                 regressions += _compare(db, row, previous, cfg)
                 rows.append(row)
-    with db.con:
-        db.con.execute("BEGIN IMMEDIATE")
-        for row in rows:
-            db.con.execute(
-                f"INSERT OR REPLACE INTO nightly ({', '.join(NIGHTLY_COLUMNS)}) VALUES "
-                f"({', '.join('?' * len(NIGHTLY_COLUMNS))})",
-                tuple(time.time() if c == "time" else row[c] for c in NIGHTLY_COLUMNS),
-            )
+    db.record_night(rows)
     db.close()
     _write_summary(out_root, night, rows, regressions, previous)
     # Each run's report (metrics per epoch, baselines, figures) beside the night's summary.
@@ -214,24 +182,24 @@ def _compare(db: EvalDB, row: dict, previous: str | None, cfg: NightlyConfig) ->
         value = row[m]
         if value is None:
             continue
-        prev = None
-        if previous is not None:
-            got = db.con.execute(
-                f"SELECT {m} FROM nightly WHERE night = ? AND run = ? AND store = ? AND sequence = ?",
-                (previous, *key),
-            ).fetchone()
-            prev = got[0] if got else None
-        best = db.con.execute(
-            f"SELECT MIN({m}) FROM nightly WHERE run = ? AND store = ? AND sequence = ?", key
-        ).fetchone()[0]
+        prev = None if previous is None else db.night_value(previous, *key, m)
+        best = db.best_night_value(*key, m)
         for label, ref in (("the previous night", prev), ("the best so far", best)):
-            if ref is not None and value > ref * (1 + cfg.threshold) + 1e-12:
+            if ref is not None and _worse(metric_registry.get(m), value, ref, cfg.threshold):
                 found.append(
                     f"run {row['run']} (epoch {row['epoch']}), store {row['store']}, sequence "
                     f"{row['sequence']}: {m} {value:.4f} is worse than {label} ({ref:.4f}) by "
                     f"more than {cfg.threshold:.0%}"
                 )
     return found
+
+
+def _worse(metric: metric_registry.Metric, value: float, ref: float, threshold: float) -> bool:
+    """Whether ``value`` is worse than ``ref`` by more than ``threshold`` (relative) in the
+    metric's direction; 1e-12 absorbs a last-bit difference of an unchanged number."""
+    if metric.better == "higher":
+        return value < ref * (1 - threshold) - 1e-12
+    return value > ref * (1 + threshold) + 1e-12
 
 
 def _write_summary(out: Path, night, rows, regressions, previous) -> None:
@@ -248,22 +216,14 @@ def _write_summary(out: Path, night, rows, regressions, previous) -> None:
         f"Compared with: {previous or 'no earlier night'}",
         "",
     ]
-    lines += [
-        "| run | epoch | store | sequence | t_rel % | t_rel % (scale-aligned) | scale fit | "
-        "r_rel deg/100m | ATE m |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
+    shown = metric_registry.shown()
+    head = ["run", "epoch", "store", "sequence", *(m.label for m in shown)]
+    lines += [f"| {' | '.join(head)} |", f"|{'---|' * len(head)}"]
     for r in rows:
-        lines.append(
-            f"| {r['run']} | {r['epoch']} | {r['store']} | {r['sequence']} | {_fmt(r['t_rel'])} | "
-            f"{_fmt(r['t_rel_scale_aligned'])} | {_fmt(r['scale_fit'])} | "
-            f"{_fmt(r['r_rel'])} | {_fmt(r['ate'])} |"
-        )
+        cells = [r["run"], r["epoch"], r["store"], r["sequence"]]
+        cells += [m.format(r.get(m.name)) for m in shown]
+        lines.append(f"| {' | '.join(str(c) for c in cells)} |")
     lines += ["", "t_rel is at metric scale; the scale-aligned one after the least-squares "
               "scale fit (gt / est): a gap between them is an error of scale, not of shape."]  # fmt: skip
     lines += ["", "## Regressions", ""] + ([f"- {x}" for x in regressions] or ["none"])
     (out / "summary.md").write_text("\n".join(lines) + "\n")
-
-
-def _fmt(v) -> str:
-    return "-" if v is None else f"{v:.3f}"

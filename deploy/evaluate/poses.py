@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core import metrics, text
+from core import metric_registry, metrics, text
 from core.errors import PoseFileError
 from core.trajectory_io import read_kitti_poses_indexed, read_tum
 
@@ -126,18 +126,22 @@ def evaluate_poses(gt: str | Path, est: str | Path, align: str = "none") -> list
 
 def table(scores: list[SequenceScore]) -> str:
     """The scores as a text table; an estimate that lacks frames says so under it (segments
-    that touch a missing frame are not scored, so its t_rel covers the rest only). The last two
-    columns are the scale view (``core.metrics``), whatever the alignment: t_rel after the
-    least-squares scale, and that scale (gt / est)."""
-    rows = [["sequence", "estimated/frames", "t_rel %", "r_rel deg/100m", "ATE m", "segments",
-             "align", "t_rel % (scale-aligned)", "scale fit"]]  # fmt: skip
+    that touch a missing frame are not scored, so its t_rel covers the rest only). A column per
+    registered metric (``core.metric_registry``, at its ``precise_digits``); the last ones are
+    the scale view (``core.metrics``), whatever the alignment: t_rel after the least-squares
+    scale, and that scale (gt / est)."""
+    ms = metric_registry.registered()
+    first = [m for m in ms if not m.scale_view]
+    view = [m for m in ms if m.scale_view]
+    rows = [["sequence", "estimated/frames", *(m.label for m in first), "segments", "align",
+             *(m.label for m in view)]]  # fmt: skip
     for s in scores:
         r = s.result
         rows.append(
-            [s.sequence, f"{s.estimated}/{s.frames}", f"{r.t_rel:.4f}", f"{r.r_rel:.4f}",
-             f"{r.ate:.3f}", str(r.segments),
+            [s.sequence, f"{s.estimated}/{s.frames}",
+             *(m.format(r.value(m.name), m.precise_digits) for m in first), str(r.segments),
              r.align if r.align != "scale" else f"scale x{r.scale:.4f}",
-             text.number(r.t_rel_scale_aligned, 4), text.number(r.scale_fit, 4)]
+             *(m.format(r.value(m.name), m.precise_digits) for m in view)]
         )  # fmt: skip
     lines = [text.table(rows)]
     for s in scores:

@@ -2,7 +2,8 @@
 
 ``OUT/report.html`` (no server needed; open the file) holds:
 
-* validation: the KITTI metrics per epoch and sequence from the eval database, the best epoch
+* validation: the metrics per epoch and sequence from the eval database (every registered one,
+  ``core.metric_registry``: the KITTI numbers and any beyond them), the best epoch
   (selected on validation only, on the metric-scale t_rel) marked, and which epochs'
   checkpoints are still on disk;
 * everywhere a t_rel is shown, the scale view beside it: t_rel after the least-squares scale
@@ -27,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core import metrics
+from core import metric_registry, metrics
 from core.errors import ClipRangeError, StoreError
 from core.evaldb import EvalDB
 from core.store import ClipStore
@@ -235,8 +236,17 @@ def _loss_png(path: Path, metrics_path: Path) -> str | None:
     return path.name
 
 
-SCALE_HEADERS = "<th>t_rel %</th><th>t_rel % (scale-aligned)</th><th>scale fit</th>"
-"""The three t_rel columns every table of the page has (the scale view, ``core.metrics``)."""
+def _headers() -> str:
+    """A ``<th>`` per registered metric, in the order tables show them: t_rel and its scale
+    view (``core.metrics``) first, in every table of the page."""
+    return "".join(f"<th>{html.escape(m.label)}</th>" for m in metric_registry.shown())
+
+
+def _cells(value) -> str:
+    """A ``<td>`` per registered metric (as :func:`_headers`), at its ``digits``; ``value(name)``
+    gives each (None or NaN: ``-``)."""
+    return "".join(f"<td>{m.format(value(m.name))}</td>" for m in metric_registry.shown())
+
 
 SCALE_NOTE = (
     "<p class='note'>t_rel % is at metric scale, as the model's trajectory comes out; "
@@ -250,18 +260,12 @@ SCALE_NOTE = (
 
 def _table(rows, first: str) -> str:
     e = html.escape
-    out = [f"<table><tr><th>{e(first)}</th><th>sequence</th>{SCALE_HEADERS}<th>r_rel deg/100m</th><th>ATE m</th></tr>"]  # fmt: skip
+    out = [f"<table><tr><th>{e(first)}</th><th>sequence</th>{_headers()}</tr>"]
     for kind, name, r in rows:
         out.append(
-            f"<tr><td>{e(kind.replace('_', ' '))}</td><td>{e(name)}</td><td>{_cell(r.t_rel)}</td>"
-            f"<td>{_cell(r.t_rel_scale_aligned)}</td><td>{_cell(r.scale_fit)}</td>"
-            f"<td>{_cell(r.r_rel)}</td><td>{_cell(r.ate)}</td></tr>"
+            f"<tr><td>{e(kind.replace('_', ' '))}</td><td>{e(name)}</td>{_cells(r.value)}</tr>"
         )
     return "\n".join(out) + "</table>"
-
-
-def _cell(v) -> str:
-    return "-" if v is None or v != v else f"{v:.3f}"
 
 
 def _nan(v) -> float:
@@ -323,15 +327,13 @@ def _html(
                "<p class='note'>generalisation test: a world family training never drew from "
                "(data.generalisation_sequences), scored beside validation; only validation "
                "selects the best epoch.</p><table><tr><th>epoch</th><th>split</th><th>sequence</th>"
-               f"{SCALE_HEADERS}<th>r_rel deg/100m</th><th>ATE m</th><th>segments</th><th>checkpoint</th></tr>")  # fmt: skip
+               f"{_headers()}<th>segments</th><th>checkpoint</th></tr>")  # fmt: skip
     for r in rows:
         cls = " class='best'" if best and r["epoch"] == best[0] else ""
         kept = "kept" if r["epoch"] in on_disk else "pruned"
         out.append(
             f"<tr{cls}><td>{r['epoch']}</td><td>{e(LABELS.get(r.get('split') or 'validation', ''))}</td>"
-            f"<td>{e(r['sequence'])}</td><td>{_cell(r['t_rel'])}</td>"
-            f"<td>{_cell(r.get('t_rel_scale_aligned'))}</td><td>{_cell(r.get('scale_fit'))}</td>"
-            f"<td>{_cell(r['r_rel'])}</td><td>{_cell(r['ate'])}</td><td>{r['segments']}</td><td>{kept}</td></tr>"
+            f"<td>{e(r['sequence'])}</td>{_cells(r.get)}<td>{r['segments']}</td><td>{kept}</td></tr>"
         )
     out.append("</table>")
     if val_curve:

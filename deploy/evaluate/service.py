@@ -4,8 +4,9 @@ Watches ``RUN_DIR/epoch_*/meta.json`` (meta.json is written last, so a checkpoin
 is not picked up half-done); RUN_DIR is a path or a ``pyarrow.fs`` URI
 (``s3://bucket/runs/gru``), listed and read through ``trainer.checkpoint``. For each checkpoint
 not yet in the database it claims it (:meth:`EvalDB.claim`), runs :func:`evaluate_checkpoint`
-on the held-out sequences (default: the run's validation sequences), and records the KITTI
-numbers per sequence; a checkpoint that does not load is recorded as ``failed`` with the reason
+on the held-out sequences (default: the run's validation sequences), and records every
+registered metric (``core.metric_registry``: the KITTI numbers and any beyond them) per
+sequence; a checkpoint that does not load is recorded as ``failed`` with the reason
 and never retried. After each scored checkpoint the run's best epoch by mean t_rel is reported.
 Several services may watch the same run against one database: the claim makes each checkpoint
 scored once. A checkpoint whose meta.json is there but not yet its state.pt (Ray copies the
@@ -21,6 +22,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from core import metric_registry
 from core.evaldb import EvalDB
 from core.text import t_rel_words
 from trainer import checkpoint as ckpt
@@ -131,9 +133,11 @@ def score_once(
             log(f"evaluate serve: {run} epoch {epoch}: failed: {detail}")
         else:
             report.scored.append(epoch)
+            # t_rel with its scale view, then the metrics registered beyond the KITTI ones
             line = ", ".join(
                 f"{s.sequence}{' (generalisation)' if s.split == 'generalisation' else ''} "
                 f"{t_rel_words(r.t_rel, r.t_rel_scale_aligned, r.scale_fit)}"
+                f"{metric_registry.phrases(metric_registry.extras(), r.value)}"
                 for s in detail
                 if (r := s.result) is not None
             )
@@ -151,8 +155,9 @@ def validate_checkpoint(
 ) -> dict:
     """Ray Train ``ValidationConfig`` function: score one reported checkpoint into the eval
     database (claimed like :func:`score_once` does, so a service watching the same run does not
-    score it again) and return its mean KITTI numbers for the run's metrics. ``run_dir``: a
-    path or URI."""
+    score it again) and return, for the run's metrics, the mean per split of every registered
+    metric ``during_training`` (``val_t_rel``, ``gen_r_rel``, ...). ``run_dir``: a path or
+    URI."""
     run_dir = _run_dir(run_dir)
     # Named from Ray's path: as_directory() of a checkpoint on object storage is a download
     # into a temporary folder of another name.
@@ -186,14 +191,11 @@ def validate_checkpoint(
         ]
         if not scored:
             continue
-        out[f"{prefix}_t_rel"] = sum(r.t_rel for r in scored) / len(scored)
-        out[f"{prefix}_r_rel"] = sum(r.r_rel for r in scored) / len(scored)
-        out[f"{prefix}_t_rel_scale_aligned"] = sum(r.t_rel_scale_aligned for r in scored) / len(
-            scored
-        )
-        fits = [r.scale_fit for r in scored if r.scale_fit == r.scale_fit]  # NaN: stood still
-        if fits:
-            out[f"{prefix}_scale_fit"] = sum(fits) / len(fits)
+        for m in metric_registry.registered():
+            # NaN: no value (scale_fit of an estimate that stood still): left out of the mean
+            mean = metric_registry.mean_of_values(r.value(m.name) for r in scored)
+            if m.during_training and mean is not None:
+                out[f"{prefix}_{m.name}"] = mean
     return out
 
 

@@ -21,6 +21,7 @@ intact (or the damaged chunk's framing is), the frames after it, and lists what 
 
 from __future__ import annotations
 
+import functools
 import os
 from collections import defaultdict
 from collections.abc import Iterator
@@ -30,7 +31,6 @@ import numpy as np
 from mcap.records import Message, Schema
 
 from ingest.errors import IngestError
-from ingest.mcap import poses as _poses
 from ingest.mcap.container import (
     MAGIC,
     ChunkDamage,
@@ -53,18 +53,15 @@ from ingest.mcap.decode import (
     stamp_of,
 )
 from ingest.mcap.errors import McapDamageError, McapTopicError
-from ingest.mcap.poses import associate_poses, body_to_optical, poses_from_file
+from ingest.mcap.poses import body_to_optical as _body_to_optical
 
 __all__ = [
-    "read_metadata",
     "CameraLog",
     "FramePayload",
     "TopicInfo",
-    "associate_poses",
-    "body_to_optical",
     "list_topics",
-    "poses_from_file",
     "read_frames",
+    "read_metadata",
     "scan_camera_log",
 ]
 
@@ -530,70 +527,94 @@ def scan_camera_log(
     """
     path = os.fspath(path)
     paths = [os.fspath(f) for f in files] if files else [path]
-    damage_text: list[str] = []
-
-    def hit(where: str, text: str) -> None:
-        if not salvage:
-            raise McapDamageError(f"{where}: {text}. {_SALVAGE_HINT}.")
-        damage_text.append(text if where == path else f"{where}: {text}")
-
-    # The camera topic, chosen up front from the summaries when every file has one.
-    infos, complete = [], True
-    for part in paths:
-        with _Opened(part) as o:
-            summary, _ = read_summary(o.f, o.size)
-        if summary is None or not summary.channels:
-            complete = False
-            break
-        infos += _topic_infos(summary.channels, summary.schemas, None)
+    damage = _DamageText(path, salvage)
+    chosen = _camera_from_summaries(path, paths, camera_topic, tf_only)
     if tf_only:
-        complete, camera_topic = False, "\0no camera"  # a topic name no channel has
-    chosen = _choose_camera(path, _merge_infos(infos), camera_topic) if complete else None
+        camera_topic = "\0no camera"  # a topic name no channel has
     coll = _Collector(chosen or camera_topic, pose_topic)
     parts: list[_Part] = []
     base = 0
     for k, part in enumerate(paths):
-        parts.append(_scan_part(part, k, base, coll, salvage, hit, chosen))
+        parts.append(_scan_part(part, k, base, coll, salvage, damage.hit, chosen))
         base += parts[-1].size
     all_topics = _merge_infos([i for p in parts for i in _topic_infos(p.channels, p.schemas, None)])
     if tf_only:
-        return CameraLog(
-            path,
-            "",
-            "",
-            *(np.zeros(0, np.int64),) * 2,
-            None,
-            None,
-            None,
-            np.zeros(0, np.int64),
-            np.zeros((0, 4, 4)),
-            damage=damage_text,
-            files=tuple(paths),
-            file_sizes=tuple(p.size for p in parts),
-            tf=coll.tf,
-        )
+        return _empty_log(path, "", paths, parts, damage=damage.texts, tf=coll.tf)
     if chosen is None:
         chosen = _choose_camera(path, all_topics, camera_topic)
+    locate = _empty_log(path, chosen, paths, parts).locate
+    _note_camera_damage(damage, parts, coll, chosen, locate)
+    chosen_pose = _choose_pose(path, all_topics, pose_topic)
+    _note_pose_damage(damage, coll, all_topics, chosen_pose, locate)
+    pose_times, pose_mats = _pose_arrays(coll.poses.get(chosen_pose, []) if chosen_pose else [])
+    if body_to_optical and len(pose_mats):
+        pose_mats = _body_to_optical(pose_mats)
+    calibration = _pick_calibration(chosen, coll.calib)
+    arr, ids = _frame_table(coll.frames.get(chosen, []), parts, chosen)
+    return CameraLog(
+        path=path,
+        camera_topic=chosen,
+        schema_name=next(t.schema_name for t in all_topics if t.topic == chosen),
+        log_times_ns=arr[:, 0].copy(),
+        stamps_ns=arr[:, 3].copy(),
+        intrinsics=calibration.intrinsics if calibration is not None else None,
+        calibration_size=calibration.size if calibration is not None else None,
+        pose_topic=chosen_pose,
+        pose_times_ns=pose_times,
+        poses=pose_mats,
+        damage=damage.texts,
+        indexed=all(p.indexed for p in parts),
+        frame_offsets=arr[:, 1].copy(),
+        frame_slots=arr[:, 2].astype(np.int32),
+        frame_ids=ids,
+        camera_channels=dict(coll.frame_channels.get(chosen, {})),
+        file_size=sum(p.size for p in parts),
+        files=tuple(paths),
+        file_sizes=tuple(p.size for p in parts),
+        camera_frame=coll.frame_ids.get(chosen),
+        pose_frame=coll.pose_frames.get(chosen_pose) or None if chosen_pose else None,
+        tf=coll.tf,
+        calibration=calibration,
+    )
 
-    camera_keys = {
-        k << 16 | cid
-        for k, p in enumerate(parts)
-        for cid, ch in p.channels.items()
-        if ch.topic == chosen
-    }
-    for p in parts:
-        ids = {cid for cid, ch in p.channels.items() if ch.topic == chosen}
-        for d in p.damages:
-            text = _describe(d, ids, chosen)
-            damage_text.append(text if p.path == path else f"{p.path}: {text}")
-    if coll.unknown_channel:
-        hit(
-            path,
-            f"{coll.unknown_channel} messages refer to channels whose Channel record was lost (in a damaged part of the file)",
-        )
-    log_stub = CameraLog(
+
+class _DamageText:
+    """What a scan found wrong, in the order found, each text naming its file when that is not
+    the recording's ``path``. Without ``salvage``, :meth:`hit` raises instead."""
+
+    def __init__(self, path: str, salvage: bool):
+        self.path, self.salvage = path, salvage
+        self.texts: list[str] = []
+
+    def hit(self, where: str, text: str) -> None:
+        """Damage that stops a scan without ``--salvage``: McapDamageError, else noted."""
+        if not self.salvage:
+            raise McapDamageError(f"{where}: {text}. {_SALVAGE_HINT}.")
+        self.note(where, text)
+
+    def note(self, where: str, text: str) -> None:
+        self.texts.append(text if where == self.path else f"{where}: {text}")
+
+
+def _camera_from_summaries(path: str, paths: list[str], camera_topic, tf_only: bool):
+    """The camera topic chosen up front from the files' summaries when every file has one, so
+    the pass collects that topic only; None: chosen after the pass (or ``tf_only``: none)."""
+    infos = []
+    for part in paths:
+        with _Opened(part) as o:
+            summary, _ = read_summary(o.f, o.size)
+        if summary is None or not summary.channels:
+            return None
+        infos += _topic_infos(summary.channels, summary.schemas, None)
+    return None if tf_only else _choose_camera(path, _merge_infos(infos), camera_topic)
+
+
+def _empty_log(path: str, camera_topic: str, paths: list[str], parts, **kw) -> CameraLog:
+    """A log of the recording's files without frames or poses: what a ``tf_only`` scan
+    returns, and what places a global offset in its file (:meth:`CameraLog.locate`)."""
+    return CameraLog(
         path,
-        chosen,
+        camera_topic,
         "",
         np.zeros(0, np.int64),
         np.zeros(0, np.int64),
@@ -604,44 +625,73 @@ def scan_camera_log(
         np.zeros((0, 4, 4)),
         files=tuple(paths),
         file_sizes=tuple(p.size for p in parts),
+        **kw,
     )
+
+
+def _note_camera_damage(damage: _DamageText, parts, coll: _Collector, chosen: str, locate):
+    """The skipped chunks (named with what they held of the camera topic), messages of lost
+    channels and camera messages that do not parse, in that order."""
+    for p in parts:
+        ids = {cid for cid, ch in p.channels.items() if ch.topic == chosen}
+        for d in p.damages:
+            damage.note(p.path, _describe(d, ids, chosen))
+    if coll.unknown_channel:
+        damage.hit(
+            damage.path,
+            f"{coll.unknown_channel} messages refer to channels whose Channel record was lost (in a damaged part of the file)",
+        )
     for t, container, why in coll.errors.get(chosen, []):
-        where, local, _ = log_stub.locate(container)
-        hit(
+        where, local, _ = locate(container)
+        damage.hit(
             where,
             f"message on {chosen} at log time {t} ns (record at byte {local}) does not parse ({why}); the frame is skipped",
         )
 
-    # Pose topic: the given one, or the only one.
-    pose_topics = [t.topic for t in all_topics if t.role == "pose"]
+
+def _choose_pose(path, topics: list[TopicInfo], pose_topic: str | None) -> str | None:
+    """The pose topic: ``pose_topic`` (:class:`McapTopicError` unless it is one of the
+    recording's pose topics), else the only pose topic, else None."""
+    pose_topics = [t.topic for t in topics if t.role == "pose"]
     if pose_topic is not None:
         if pose_topic not in pose_topics:
             raise McapTopicError(
-                f"{path}: pose topic {pose_topic!r} is not a pose topic of the file; pose topics: {', '.join(pose_topics) or 'none'}; all topics: {_topic_line(all_topics)}"
+                f"{path}: pose topic {pose_topic!r} is not a pose topic of the file; pose topics: {', '.join(pose_topics) or 'none'}; all topics: {_topic_line(topics)}"
             )
-        chosen_pose = pose_topic
-    else:
-        chosen_pose = pose_topics[0] if len(pose_topics) == 1 else None
+        return pose_topic
+    return pose_topics[0] if len(pose_topics) == 1 else None
+
+
+def _note_pose_damage(damage: _DamageText, coll: _Collector, topics, chosen_pose, locate):
+    """Pose messages (of the chosen pose topic) and TF messages that do not parse."""
     bad_topics = [chosen_pose] if chosen_pose else []
-    bad_topics += [t.topic for t in all_topics if t.role == "tf"]
+    bad_topics += [t.topic for t in topics if t.role == "tf"]
     for topic in bad_topics:
         for t, container, why in coll.errors.get(topic, []):
-            where, local, _ = log_stub.locate(container)
-            hit(
+            where, local, _ = locate(container)
+            damage.hit(
                 where,
                 f"{'pose' if topic == chosen_pose else 'TF'} message on {topic} at log time {t} ns (record at byte {local}) does not parse or is not a pose ({why}); it is skipped",
             )
-    pose_list = sorted(coll.poses.get(chosen_pose, []), key=lambda p: p[0]) if chosen_pose else []
-    pose_times = np.array([p[0] for p in pose_list], dtype=np.int64)
-    pose_mats = np.array([p[1] for p in pose_list], dtype=np.float64).reshape(-1, 4, 4)
-    if body_to_optical and len(pose_mats):
-        pose_mats = _poses.body_to_optical(pose_mats)
 
-    calibration = _pick_calibration(chosen, coll.calib)
-    intrinsics = calibration.intrinsics if calibration is not None else None
-    size = calibration.size if calibration is not None else None
 
-    entries = coll.frames.get(chosen, [])
+def _pose_arrays(samples: list[tuple[int, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """(stamps (M,) int64 ns, poses (M, 4, 4) float64) of (stamp, 4x4 pose) samples, sorted by
+    stamp (samples at one stamp keep their order)."""
+    ordered = sorted(samples, key=lambda p: p[0])
+    times = np.array([p[0] for p in ordered], dtype=np.int64)
+    return times, np.array([p[1] for p in ordered], dtype=np.float64).reshape(-1, 4, 4)
+
+
+def _frame_table(entries, parts, chosen: str) -> tuple[np.ndarray, np.ndarray]:
+    """(frames (N, 4) int64: log time, container, slot, stamp; frame ids (N,) int64) of the
+    camera topic's ``entries`` in log order: log time, then place in the file."""
+    camera_keys = {
+        k << 16 | cid
+        for k, p in enumerate(parts)
+        for cid, ch in p.channels.items()
+        if ch.topic == chosen
+    }
     # Frames a salvage skipped, where the chunk's message index says how many (they keep their
     # place, so the frames after a lost chunk keep the numbers an intact log gives them).
     lost = []
@@ -661,33 +711,7 @@ def scan_camera_log(
     arr = arr[order]
     ids = np.arange(len(arr), dtype=np.int64)
     kept = arr[:, 2] >= 0
-    arr, ids = arr[kept], ids[kept]
-    schema_name = next(t.schema_name for t in all_topics if t.topic == chosen)
-    return CameraLog(
-        path=path,
-        camera_topic=chosen,
-        schema_name=schema_name,
-        log_times_ns=arr[:, 0].copy(),
-        stamps_ns=arr[:, 3].copy(),
-        intrinsics=intrinsics,
-        calibration_size=size,
-        pose_topic=chosen_pose,
-        pose_times_ns=pose_times,
-        poses=pose_mats,
-        damage=damage_text,
-        indexed=all(p.indexed for p in parts),
-        frame_offsets=arr[:, 1].copy(),
-        frame_slots=arr[:, 2].astype(np.int32),
-        frame_ids=ids,
-        camera_channels=dict(coll.frame_channels.get(chosen, {})),
-        file_size=sum(p.size for p in parts),
-        files=tuple(paths),
-        file_sizes=tuple(p.size for p in parts),
-        camera_frame=coll.frame_ids.get(chosen),
-        pose_frame=coll.pose_frames.get(chosen_pose) or None if chosen_pose else None,
-        tf=coll.tf,
-        calibration=calibration,
-    )
+    return arr[kept], ids[kept]
 
 
 def _merge_infos(infos: list[TopicInfo]) -> list[TopicInfo]:
@@ -822,25 +846,25 @@ def read_frames(
                     f"{file}: record {slot} of the chunk at byte {local} is not frame {i} ({where}) found by the scan; the file changed since the scan, scan it again"
                 )
             schema, enc = log.camera_channels[key]
-            try:
-                obj = parser.parse(schema, enc, msg.data)
-            except Exception as exc:  # protobuf DecodeError, CDR reader errors
-                yield FramePayload(
-                    i,
-                    stamp,
-                    None,
-                    None,
-                    None,
-                    f"{where}: message does not parse ({type(exc).__name__}: {exc})",
-                    msg.data,
-                )
-                continue
-            try:
-                pixels, encoded, fmt = decode_image(schema.name, obj, rgb)
-            except PixelDecodeError as exc:
-                yield FramePayload(i, stamp, None, None, None, f"{where}: {exc}", msg.data)
-                continue
-            yield FramePayload(i, stamp, pixels, encoded, fmt, None, msg.data)
+            parse = functools.partial(parser.parse, schema, enc, msg.data)
+            yield _decoded_payload(i, stamp, where, parse, schema.name, rgb, msg.data)
+
+
+def _decoded_payload(index, stamp, where, parse, schema_name, rgb, message) -> FramePayload:
+    """Frame ``index`` from its message: ``parse()`` gives the message object, whose pixels are
+    decoded (see :func:`decode_image`); a message that does not parse or decode gives the
+    payload with ``rgb`` None and ``error`` saying why (``where``: topic and log time). The one
+    decoding step of :func:`read_frames` and :func:`ingest.rosbag.reader.read_bag_frames`."""
+    try:
+        obj = parse()
+    except Exception as exc:  # protobuf DecodeError, CDR reader errors
+        error = f"{where}: message does not parse ({type(exc).__name__}: {exc})"
+        return FramePayload(index, stamp, None, None, None, error, message)
+    try:
+        pixels, encoded, fmt = decode_image(schema_name, obj, rgb)
+    except PixelDecodeError as exc:
+        return FramePayload(index, stamp, None, None, None, f"{where}: {exc}", message)
+    return FramePayload(index, stamp, pixels, encoded, fmt, None, message)
 
 
 def read_metadata(path: str | os.PathLike, name: str = "sequence") -> dict:

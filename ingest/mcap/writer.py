@@ -162,56 +162,9 @@ def write_camera_log(
     ``metadata``: MCAP Metadata records, name -> {key: string value}.
     """
     ts = _check_frames(frames, timestamps_ns)
-    if encoding not in ("protobuf", "ros2"):
-        raise IngestError(
-            f"write_camera_log: encoding must be 'protobuf' or 'ros2', got {encoding!r}"
-        )
-    if image_format not in ("jpeg", "png", "raw"):
-        raise IngestError(
-            f"write_camera_log: image_format must be jpeg, png or raw, got {image_format!r}"
-        )
-    if image_format == "raw" and raw_encoding not in _RAW_ENCODINGS:
-        raise IngestError(
-            f"write_camera_log: raw_encoding must be one of {_RAW_ENCODINGS}, got {raw_encoding!r}"
-        )
-    if compression not in _COMPRESSION:
-        raise IngestError(
-            f"write_camera_log: compression must be 'zstd', 'lz4' or None, got {compression!r}"
-        )
-    if poses is not None:
-        poses = np.asarray(poses, dtype=np.float64)
-        if poses.shape != (len(frames), 4, 4):
-            raise IngestError(
-                f"write_camera_log: poses has shape {poses.shape}, expected ({len(frames)}, 4, 4)"
-            )
-    if pose_schema is None:
-        pose_schema = (
-            "foxglove.PoseInFrame" if encoding == "protobuf" else "geometry_msgs/msg/PoseStamped"
-        )
-    allowed = (
-        ("foxglove.PoseInFrame",)
-        if encoding == "protobuf"
-        else ("geometry_msgs/msg/PoseStamped", "nav_msgs/msg/Odometry")
-    )
-    if pose_schema not in allowed:
-        raise IngestError(
-            f"write_camera_log: pose_schema for {encoding} must be one of {allowed}, got {pose_schema!r}"
-        )
-
-    writer = McapWriter(
-        os.fspath(path),
-        chunk_size=chunk_size,
-        compression=_COMPRESSION[compression],
-        index_types=IndexType.ALL if index else IndexType.NONE,
-        repeat_channels=index,
-        repeat_schemas=index,
-        use_chunking=chunked,
-        use_statistics=index,
-        use_summary_offsets=index,
-    )
-    writer.start(
-        profile="ros2" if encoding == "ros2" else "", library="poseconvgru ingest.mcap.writer"
-    )
+    _check_formats(encoding, image_format, raw_encoding, compression)
+    poses, pose_schema = _check_poses(poses, len(frames), encoding, pose_schema)
+    writer = _open_writer(path, encoding, compression, chunked, chunk_size, index)
     out = _Channels(writer, encoding)
     for name, data in (metadata or {}).items():
         writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
@@ -243,6 +196,71 @@ def write_camera_log(
                 int(ts[i]),
             )
     writer.finish()
+
+
+def _check_formats(encoding: str, image_format: str, raw_encoding: str, compression) -> None:
+    """IngestError naming the option of :func:`write_camera_log` that is not one it writes."""
+    if encoding not in ("protobuf", "ros2"):
+        raise IngestError(
+            f"write_camera_log: encoding must be 'protobuf' or 'ros2', got {encoding!r}"
+        )
+    if image_format not in ("jpeg", "png", "raw"):
+        raise IngestError(
+            f"write_camera_log: image_format must be jpeg, png or raw, got {image_format!r}"
+        )
+    if image_format == "raw" and raw_encoding not in _RAW_ENCODINGS:
+        raise IngestError(
+            f"write_camera_log: raw_encoding must be one of {_RAW_ENCODINGS}, got {raw_encoding!r}"
+        )
+    if compression not in _COMPRESSION:
+        raise IngestError(
+            f"write_camera_log: compression must be 'zstd', 'lz4' or None, got {compression!r}"
+        )
+
+
+def _check_poses(poses, n: int, encoding: str, pose_schema: str | None):
+    """(poses as (n, 4, 4) float64 or None, the pose schema: ``pose_schema`` checked against
+    ``encoding``, or the encoding's default)."""
+    if poses is not None:
+        poses = np.asarray(poses, dtype=np.float64)
+        if poses.shape != (n, 4, 4):
+            raise IngestError(
+                f"write_camera_log: poses has shape {poses.shape}, expected ({n}, 4, 4)"
+            )
+    if pose_schema is None:
+        pose_schema = (
+            "foxglove.PoseInFrame" if encoding == "protobuf" else "geometry_msgs/msg/PoseStamped"
+        )
+    allowed = (
+        ("foxglove.PoseInFrame",)
+        if encoding == "protobuf"
+        else ("geometry_msgs/msg/PoseStamped", "nav_msgs/msg/Odometry")
+    )
+    if pose_schema not in allowed:
+        raise IngestError(
+            f"write_camera_log: pose_schema for {encoding} must be one of {allowed}, got {pose_schema!r}"
+        )
+    return poses, pose_schema
+
+
+def _open_writer(path, encoding: str, compression, chunked: bool, chunk_size: int, index: bool):
+    """The started :class:`McapWriter` at ``path``; ``index=False``: no summary section,
+    statistics or chunk / message indexes."""
+    writer = McapWriter(
+        os.fspath(path),
+        chunk_size=chunk_size,
+        compression=_COMPRESSION[compression],
+        index_types=IndexType.ALL if index else IndexType.NONE,
+        repeat_channels=index,
+        repeat_schemas=index,
+        use_chunking=chunked,
+        use_statistics=index,
+        use_summary_offsets=index,
+    )
+    writer.start(
+        profile="ros2" if encoding == "ros2" else "", library="poseconvgru ingest.mcap.writer"
+    )
+    return writer
 
 
 def _image(encoding, rgb, image_format, raw_encoding, stamp, frame_id, jpeg_quality, row_padding):

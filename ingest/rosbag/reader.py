@@ -17,6 +17,7 @@ library's reason, naming the file (``--salvage`` keeps the frames read before it
 
 from __future__ import annotations
 
+import functools
 import os
 from collections import defaultdict
 from collections.abc import Iterator
@@ -25,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ingest.errors import IngestError
-from ingest.mcap.decode import PixelDecodeError, decode_image, pose_of, role_of, stamp_of
+from ingest.mcap.decode import pose_of, role_of, stamp_of
 from ingest.mcap.errors import McapDamageError
 from ingest.mcap.reader import (
     _SALVAGE_HINT,
@@ -33,10 +34,13 @@ from ingest.mcap.reader import (
     FramePayload,
     TopicInfo,
     _choose_camera,
+    _choose_pose,
+    _decoded_payload,
     _frame_id_of,
     _pick_calibration,
-    _topic_line,
+    _pose_arrays,
 )
+from ingest.tf import transforms_of
 
 __all__ = ["list_bag_topics", "read_bag_frames", "scan_bag"]
 
@@ -100,84 +104,18 @@ def scan_bag(
     messages; pixels are not decoded). The same rules as :func:`ingest.mcap.reader.scan_camera_log`
     for choosing the camera and pose topics, stamps and calibration; ``files`` are the bag's
     files (recorded for the fingerprint and the size check)."""
-    from ingest.tf import transforms_of
-
     path = Path(path)
     topics = list_bag_topics(path)
     chosen = "" if tf_only else _choose_camera(str(path), topics, camera_topic)
-    pose_topics = [t.topic for t in topics if t.role == "pose"]
-    if pose_topic is not None and pose_topic not in pose_topics:
-        from ingest.mcap.errors import McapTopicError
-
-        raise McapTopicError(
-            f"{path}: pose topic {pose_topic!r} is not a pose topic of the file; pose topics: {', '.join(pose_topics) or 'none'}; all topics: {_topic_line(topics)}"
-        )
-    chosen_pose = pose_topic or (pose_topics[0] if len(pose_topics) == 1 else None)
-    damage: list[str] = []
-    frames: list[tuple[int, int]] = []  # log time, stamp
-    poses: list[tuple[int, np.ndarray]] = []
-    calib: dict[str, object] = {}
-    tf: list = []
-    camera_frame = pose_frame = None
-    reader = _reader(_source(path))
-    try:
-        wanted = [
-            c
-            for c in reader.connections
-            if (not tf_only and c.topic in (chosen, chosen_pose))
-            or _role(c.msgtype) in ("calibration", "tf")
-        ]
-        it = reader.messages(connections=wanted)
-        while True:
-            try:
-                conn, t, raw = next(it)
-            except StopIteration:
-                break
-            except Exception as exc:  # the library's reader errors (a damaged file)
-                text = f"reading stops after log time {frames[-1][0] if frames else 0} ns ({type(exc).__name__}: {exc})"
-                if not salvage:
-                    raise McapDamageError(f"{path}: {text}. {_SALVAGE_HINT}.") from None
-                damage.append(text)
-                break
-            role = _role(conn.msgtype)
-            if role == "calibration" and conn.topic in calib:
-                continue
-            try:
-                obj = reader.deserialize(raw, conn.msgtype)
-                if conn.topic == chosen:
-                    frames.append((int(t), stamp_of(obj, int(t))))
-                    if camera_frame is None:
-                        camera_frame = _frame_id_of(obj)
-                elif conn.topic == chosen_pose:
-                    poses.append((stamp_of(obj, int(t)), pose_of(conn.msgtype, obj)))
-                    if pose_frame is None:
-                        pose_frame = str(getattr(obj, "child_frame_id", "") or "") or None
-                elif role == "tf":
-                    tf.extend(transforms_of(obj, static=conn.topic.endswith("tf_static")))
-                elif role == "calibration":
-                    calib[conn.topic] = obj
-            except Exception as exc:
-                text = f"message on {conn.topic} at log time {t} ns does not parse ({type(exc).__name__}: {exc}); it is skipped"
-                if not salvage:
-                    raise McapDamageError(f"{path}: {text}. {_SALVAGE_HINT}.") from None
-                damage.append(text)
-        types = dict(reader.typestore.fielddefs)
-        is2 = bool(reader.is2)
-    finally:
-        reader.close()
-
-    arr = np.array(frames, dtype=np.int64).reshape(-1, 2)
-    order = np.argsort(arr[:, 0], kind="stable")
-    arr = arr[order]
-    # Position among the camera messages logged at the same time (the bag's own order).
-    slots = np.zeros(len(arr), np.int32)
-    for i in range(1, len(arr)):
-        slots[i] = slots[i - 1] + 1 if arr[i, 0] == arr[i - 1, 0] else 0
-    pose_list = sorted(poses, key=lambda p: p[0])
-    calibration = _pick_calibration(chosen, calib)
+    chosen_pose = _choose_pose(path, topics, pose_topic)
+    got = _BagPass(path, chosen, chosen_pose, salvage)
+    got.read(tf_only)
+    arr, slots = _frames_by_time(got.frames)
+    pose_times, poses = _pose_arrays(got.poses)
+    calibration = _pick_calibration(chosen, got.calib)
     files = tuple(str(f) for f in (files or [path]))
     sizes = tuple(_size(Path(f)) for f in files)
-    log = CameraLog(
+    return CameraLog(
         path=str(path),
         camera_topic=chosen,
         schema_name=next((t.schema_name for t in topics if t.topic == chosen), ""),
@@ -186,23 +124,104 @@ def scan_bag(
         intrinsics=calibration.intrinsics if calibration is not None else None,
         calibration_size=calibration.size if calibration is not None else None,
         pose_topic=chosen_pose,
-        pose_times_ns=np.array([p[0] for p in pose_list], dtype=np.int64),
-        poses=np.array([p[1] for p in pose_list], dtype=np.float64).reshape(-1, 4, 4),
-        damage=damage,
+        pose_times_ns=pose_times,
+        poses=poses,
+        damage=got.damage,
         indexed=True,
         frame_offsets=arr[:, 0].copy(),
         frame_slots=slots,
         file_size=sum(sizes),
         files=files,
         file_sizes=sizes,
-        camera_frame=camera_frame,
-        pose_frame=pose_frame,
-        tf=tf,
+        camera_frame=got.camera_frame,
+        pose_frame=got.pose_frame,
+        tf=got.tf,
         calibration=calibration,
         backend="rosbags",
-        bag_types=(types, is2),
+        bag_types=got.types,
     )
-    return log
+
+
+class _BagPass:
+    """The messages a bag scan keeps: the camera topic's log times and stamps, the pose topic's
+    poses, the first message of each calibration topic and every TF transform; ``damage``: what
+    a salvage skipped."""
+
+    def __init__(self, path: Path, chosen: str, chosen_pose: str | None, salvage: bool):
+        self.path, self.chosen, self.chosen_pose, self.salvage = path, chosen, chosen_pose, salvage
+        self.damage: list[str] = []
+        self.frames: list[tuple[int, int]] = []  # log time, stamp
+        self.poses: list[tuple[int, np.ndarray]] = []
+        self.calib: dict[str, object] = {}
+        self.tf: list = []
+        self.camera_frame = self.pose_frame = None
+        self.types = None  # (the bag's message types, rosbag2 or not)
+
+    def _hit(self, text: str) -> None:
+        if not self.salvage:
+            raise McapDamageError(f"{self.path}: {text}. {_SALVAGE_HINT}.") from None
+        self.damage.append(text)
+
+    def read(self, tf_only: bool) -> None:
+        reader = _reader(_source(self.path))
+        try:
+            wanted = [
+                c
+                for c in reader.connections
+                if (not tf_only and c.topic in (self.chosen, self.chosen_pose))
+                or _role(c.msgtype) in ("calibration", "tf")
+            ]
+            it = reader.messages(connections=wanted)
+            while True:
+                try:
+                    conn, t, raw = next(it)
+                except StopIteration:
+                    break
+                except Exception as exc:  # the library's reader errors (a damaged file)
+                    last = self.frames[-1][0] if self.frames else 0
+                    self._hit(
+                        f"reading stops after log time {last} ns ({type(exc).__name__}: {exc})"
+                    )
+                    break
+                self._add(reader, conn, int(t), raw)
+            self.types = (dict(reader.typestore.fielddefs), bool(reader.is2))
+        finally:
+            reader.close()
+
+    def _add(self, reader, conn, t: int, raw) -> None:
+        role = _role(conn.msgtype)
+        if role == "calibration" and conn.topic in self.calib:
+            return
+        try:
+            obj = reader.deserialize(raw, conn.msgtype)
+            if conn.topic == self.chosen:
+                self.frames.append((t, stamp_of(obj, t)))
+                if self.camera_frame is None:
+                    self.camera_frame = _frame_id_of(obj)
+            elif conn.topic == self.chosen_pose:
+                self.poses.append((stamp_of(obj, t), pose_of(conn.msgtype, obj)))
+                if self.pose_frame is None:
+                    self.pose_frame = str(getattr(obj, "child_frame_id", "") or "") or None
+            elif role == "tf":
+                self.tf.extend(transforms_of(obj, static=conn.topic.endswith("tf_static")))
+            elif role == "calibration":
+                self.calib[conn.topic] = obj
+        except Exception as exc:
+            self._hit(
+                f"message on {conn.topic} at log time {t} ns does not parse ({type(exc).__name__}: {exc}); it is skipped"
+            )
+
+
+def _frames_by_time(frames: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
+    """((N, 2) int64 log time, stamp, by log time (stable); (N,) int32 slots: each frame's
+    position among the camera messages logged at the same time, in the bag's own order)."""
+    arr = np.array(frames, dtype=np.int64).reshape(-1, 2)
+    order = np.argsort(arr[:, 0], kind="stable")
+    arr = arr[order]
+    slots = np.zeros(len(arr), np.int32)
+    for i in range(1, len(arr)):
+        slots[i] = slots[i - 1] + 1 if arr[i, 0] == arr[i - 1, 0] else 0
+    return arr, slots
 
 
 def _size(path: Path) -> int:
@@ -282,28 +301,8 @@ def read_bag_frames(
                 raise IngestError(f"{log.path}: {where}: {text}")
             yield FramePayload(i, stamp, None, None, None, f"{where}: {text}")
             continue
-        try:
-            obj = (
-                store.deserialize_cdr(raw, log.schema_name)
-                if is2
-                else store.deserialize_ros1(raw, log.schema_name)
-            )
-        except Exception as exc:
-            yield FramePayload(
-                i,
-                stamp,
-                None,
-                None,
-                None,
-                f"{where}: message does not parse ({type(exc).__name__}: {exc})",
-                None,
-            )
-            continue
-        try:
-            pixels, encoded, fmt = decode_image(log.schema_name, obj, rgb)
-        except PixelDecodeError as exc:
-            yield FramePayload(i, stamp, None, None, None, f"{where}: {exc}", None)
-            continue
+        deserialize = store.deserialize_cdr if is2 else store.deserialize_ros1
+        parse = functools.partial(deserialize, raw, log.schema_name)
         # message None: a bag's bytes are not an MCAP channel's, so `deploy infer --mcap-out`
         # writes the frame as a foxglove CompressedImage instead of copying it.
-        yield FramePayload(i, stamp, pixels, encoded, fmt, None, None)
+        yield _decoded_payload(i, stamp, where, parse, log.schema_name, rgb, None)

@@ -19,9 +19,10 @@ Frames: KITTI camera convention throughout (x right, y down, z forward, metres; 
 camera-to-world, the first one the identity), 10 Hz.
 """
 
+from core.camera import kitti_intrinsics
 from ingest.synth.generate import generate_log, generate_sequence
 from ingest.synth.motion import generate_motion, load_pose_file, rebase
-from ingest.synth.render import Renderer, kitti_intrinsics
+from ingest.synth.render import Renderer
 from ingest.synth.world import World
 
 __all__ = [

@@ -23,6 +23,7 @@ from dataclasses import MISSING, asdict, dataclass, fields, replace
 
 import numpy as np
 
+from core.camera import kitti_intrinsics
 from ingest.errors import IngestError
 
 Range = tuple[float, float]
@@ -132,8 +133,6 @@ class Look:
 
     def intrinsics(self, width: int, height: int) -> tuple[float, float, float, float]:
         """(fx, fy, cx, cy) in pixels at ``width`` x ``height``: the lens this sequence uses."""
-        from ingest.synth.render import kitti_intrinsics
-
         fx, fy, cx, cy = kitti_intrinsics(width, height)
         dx, dy = self.principal_offset
         s = self.focal_scale

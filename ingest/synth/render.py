@@ -16,6 +16,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from core.camera import kitti_intrinsics
 from ingest.errors import IngestError
 from ingest.synth.raster import VIEW_M, draw_scenery
 from ingest.synth.road import sample
@@ -24,30 +25,10 @@ from ingest.synth.sensor import Sensor, motion_blur, vignette_map
 from ingest.synth.textures import NOISE_PERIOD, NOISE_SIZE
 from ingest.synth.world import OCTAVES_M, World
 
-# KITTI odometry colour camera (sequence 00, image_2): 1241 x 376 pixels.
-KITTI_SIZE = (1241.0, 376.0)
-KITTI_K = (718.856, 718.856, 607.1928, 185.2157)  # fx, fy, cx, cy in pixels
 MIN_SIZE = 16  # pixels, each side
 GROUND_MAX_M = 700.0  # farther ground is pure haze
 NEAR_M = 40.0  # m: nearer ground is found by fixed-point steps (see Renderer._cast)
 MARCH_STEPS = 16  # ray-march steps from NEAR_M / 2 to GROUND_MAX_M (28 % apart)
-
-
-def kitti_intrinsics(width: int, height: int) -> tuple[float, float, float, float]:
-    """(fx, fy, cx, cy) of the KITTI camera resized to ``width`` x ``height`` pixels.
-
-    Each axis scales on its own, as when KITTI frames are resized for training (1280 x 384 and
-    640 x 192 keep KITTI's aspect ratio within 1 %; other sizes get non-square pixels).
-    """
-    sx, sy = width / KITTI_SIZE[0], height / KITTI_SIZE[1]
-    fx, fy, cx, cy = KITTI_K
-    return fx * sx, fy * sy, cx * sx, cy * sy
-
-
-def kitti_projection(width: int, height: int) -> np.ndarray:
-    """The 3x4 projection K @ [I | 0] of :func:`kitti_intrinsics` (what calib.txt holds)."""
-    fx, fy, cx, cy = kitti_intrinsics(width, height)
-    return np.array([[fx, 0.0, cx, 0.0], [0.0, fy, cy, 0.0], [0.0, 0.0, 1.0, 0.0]])
 
 
 def _smoothstep(x: np.ndarray) -> np.ndarray:
@@ -72,7 +53,7 @@ class Renderer:
         sensor: Sensor | None = None,
     ):
         """``intrinsics``: (fx, fy, cx, cy) in pixels at ``width`` x ``height``; None is the KITTI
-        camera resized to that size (:func:`kitti_intrinsics`). ``sensor``: noise, vignetting,
+        camera resized to that size (:func:`core.camera.kitti_intrinsics`). ``sensor``: noise, vignetting,
         motion blur, white balance (None: the original world's camera)."""
         if int(width) < MIN_SIZE or int(height) < MIN_SIZE:
             raise IngestError(

@@ -210,11 +210,70 @@ def _free(road: Road, cx, cz, heading, half_len, half_wid, clearance, occupied) 
 
 
 def _place(b, kind, road, rng, j, side, edge, lo, hi, occupied, n_variants):
+    """One object of ``kind`` beside road sample ``j`` on ``side`` (-1 left, +1 right), ``lo`` to
+    ``hi`` metres off the shoulder's ``edge``, unless its footprint is not clear. The draws
+    come in a fixed order: the variant, the size, then (when placed) the shape."""
     t = road.t[j]
     right = np.array([t[1], -t[0]])
     var = int(rng.integers(n_variants))
     if kind in _NEW_KINDS:
         return _place_new(b, kind, road, rng, j, side, edge, lo, hi, occupied, var)
+    depth, length, height, lateral = _classic_size(kind, rng, edge, lo, hi)
+    cx, cz = road.c[j] + side * lateral * right
+    heading = t if kind != "tree" else np.array([1.0, 0.0])
+    foot = _rect(cx, cz, heading, length / 2, depth / 2)
+    # Parked cars may stand on the shoulder; everything else keeps off it.
+    clearance = road.half_width + 0.15 if kind == "car" else edge + 0.2
+    cells = _free(road, cx, cz, heading, length / 2, depth / 2, clearance, occupied)
+    if cells is None:
+        return
+    occupied.update(cells)
+    y0 = float(road.ground_height(np.array([cx]), np.array([cz]))[0])
+    spot = _Spot(cx, cz, y0, t, heading, side, length, depth, foot, var)
+    b.begin()
+    if kind in ("building", "block"):
+        tex = (FACADE, ROOF) if kind == "building" else (BRICK, ROOF)
+        b.prism(foot, foot, y0, y0 - height, tex, var, (3.0, 3.0) if kind == "building" else (1, 1))
+    elif kind == "tree":
+        _tree(b, rng, spot)
+    elif kind == "fence":
+        h = rng.uniform(1.0, 2.2)
+        b.prism(foot, foot, y0, y0 - h, (PLANK, PLANK), var, (1.0, 1.0))
+    elif kind == "hedge":
+        b.prism(foot, foot, y0, y0 - rng.uniform(0.8, 1.8), (LEAVES, LEAVES), var, (1.5, 1.5))
+    elif kind == "car":
+        _parked_car(b, rng, spot)
+    elif kind == "pole":
+        h = rng.uniform(4.0, 9.0)
+        b.prism(foot, foot, y0, y0 - h, (METAL, METAL), var, (1.0, 1.0))
+    else:
+        _sign(b, rng, spot)
+    b.end()
+
+
+@dataclass(frozen=True)
+class _Spot:
+    """Where a classic object stands: centre (cx, cz) on the ground at height y0 (world, m),
+    the road's unit x-z direction ``t`` there, the object's ``heading``, the road ``side``, its
+    footprint (length along the heading, depth across, m; ``foot`` (4, 2) corners) and the
+    texture variant."""
+
+    cx: float
+    cz: float
+    y0: float
+    t: np.ndarray
+    heading: np.ndarray
+    side: float
+    length: float
+    depth: float
+    foot: np.ndarray
+    var: int
+
+
+def _classic_size(kind: str, rng, edge: float, lo: float, hi: float):
+    """(depth, length, height or None, lateral offset of the centre from the road's centre
+    line) of a classic object, metres; ``height`` is drawn here for buildings and blocks only."""
+    height = None
     if kind in ("building", "block"):
         depth, length = rng.uniform(6, 18), rng.uniform(8, 28)
         height = rng.uniform(5, 24) if kind == "building" else rng.uniform(3, 9)
@@ -234,89 +293,78 @@ def _place(b, kind, road, rng, j, side, edge, lo, hi, occupied, n_variants):
     else:  # pole, sign
         depth = length = 0.3 if kind == "sign" else rng.uniform(0.15, 0.35)
         lateral = edge + rng.uniform(lo, hi)
-    cx, cz = road.c[j] + side * lateral * right
-    heading = t if kind != "tree" else np.array([1.0, 0.0])
-    foot = _rect(cx, cz, heading, length / 2, depth / 2)
-    # Parked cars may stand on the shoulder; everything else keeps off it.
-    clearance = road.half_width + 0.15 if kind == "car" else edge + 0.2
-    cells = _free(road, cx, cz, heading, length / 2, depth / 2, clearance, occupied)
-    if cells is None:
-        return
-    occupied.update(cells)
-    y0 = float(road.ground_height(np.array([cx]), np.array([cz]))[0])
-    b.begin()
-    if kind in ("building", "block"):
-        tex = (FACADE, ROOF) if kind == "building" else (BRICK, ROOF)
-        b.prism(foot, foot, y0, y0 - height, tex, var, (3.0, 3.0) if kind == "building" else (1, 1))
-    elif kind == "tree":
-        trunk_h = rng.uniform(1.5, 3.5)
-        crown_h = rng.uniform(3.0, 8.0)
-        r = length / 2
-        ph = rng.uniform(0, np.pi)
-        mid = y0 - trunk_h - crown_h * rng.uniform(0.3, 0.5)
-        # Two frusta sharing their widest ring: convex together, so culling alone sorts them.
-        b.prism(
-            _ring(cx, cz, 0.5 * r, 8, ph),
-            _ring(cx, cz, r, 8, ph),
-            y0 - trunk_h,
-            mid,
-            LEAVES,
-            var,
-            (2.0, 2.0),
-            caps="bottom",
-        )
-        b.prism(
-            _ring(cx, cz, r, 8, ph),
-            _ring(cx, cz, 0.25 * r, 8, ph),
-            mid,
-            y0 - trunk_h - crown_h,
-            LEAVES,
-            var,
-            (2.0, 2.0),
-            caps="top",
-        )
-        tw = rng.uniform(0.12, 0.25)
-        # The trunk ends at the crown's bottom and is drawn after it: in front of that cap.
-        b.prism(
-            _ring(cx, cz, tw, 4, ph),
-            _ring(cx, cz, tw, 4, ph),
-            y0,
-            y0 - trunk_h,
-            BARK,
-            var,
-            (0.5, 1.0),
-            caps="none",
-        )
-    elif kind == "fence":
-        h = rng.uniform(1.0, 2.2)
-        b.prism(foot, foot, y0, y0 - h, (PLANK, PLANK), var, (1.0, 1.0))
-    elif kind == "hedge":
-        b.prism(foot, foot, y0, y0 - rng.uniform(0.8, 1.8), (LEAVES, LEAVES), var, (1.5, 1.5))
-    elif kind == "car":
-        body_top = y0 - rng.uniform(0.9, 1.1)
-        b.prism(foot, foot, y0, body_top, (CAR_PAINT, CAR_PAINT), var, (10, 10))
-        cabin = _rect(cx, cz, heading, length * rng.uniform(0.25, 0.32), depth * 0.42)
-        b.prism(
-            cabin,
-            cabin,
-            body_top,
-            body_top - rng.uniform(0.4, 0.55),
-            (GLASS, CAR_PAINT),
-            var,
-            (10, 10),
-        )
-    elif kind == "pole":
-        h = rng.uniform(4.0, 9.0)
-        b.prism(foot, foot, y0, y0 - h, (METAL, METAL), var, (1.0, 1.0))
-    else:  # sign: a post with a panel facing oncoming traffic on this side
-        h = rng.uniform(2.0, 3.0)
-        post = _rect(cx, cz, t, 0.04, 0.04)
-        b.prism(post, post, y0, y0 - h, (METAL, METAL), var, (1.0, 1.0))
-        face = -t if side > 0 else t
-        pc = np.array([cx, cz]) - face * 0.06
-        panel = _rect(pc[0], pc[1], np.array([face[1], -face[0]]), 0.4, 0.03)
-        b.prism(panel, panel, y0 - h + 0.9, y0 - h, (SIGN, METAL), var, (1.0, 1.0))
-    b.end()
+    return depth, length, height, lateral
+
+
+def _tree(b, rng, s: _Spot) -> None:
+    """A trunk under a crown of two frusta."""
+    cx, cz, y0, var = s.cx, s.cz, s.y0, s.var
+    trunk_h = rng.uniform(1.5, 3.5)
+    crown_h = rng.uniform(3.0, 8.0)
+    r = s.length / 2
+    ph = rng.uniform(0, np.pi)
+    mid = y0 - trunk_h - crown_h * rng.uniform(0.3, 0.5)
+    # Two frusta sharing their widest ring: convex together, so culling alone sorts them.
+    b.prism(
+        _ring(cx, cz, 0.5 * r, 8, ph),
+        _ring(cx, cz, r, 8, ph),
+        y0 - trunk_h,
+        mid,
+        LEAVES,
+        var,
+        (2.0, 2.0),
+        caps="bottom",
+    )
+    b.prism(
+        _ring(cx, cz, r, 8, ph),
+        _ring(cx, cz, 0.25 * r, 8, ph),
+        mid,
+        y0 - trunk_h - crown_h,
+        LEAVES,
+        var,
+        (2.0, 2.0),
+        caps="top",
+    )
+    tw = rng.uniform(0.12, 0.25)
+    # The trunk ends at the crown's bottom and is drawn after it: in front of that cap.
+    b.prism(
+        _ring(cx, cz, tw, 4, ph),
+        _ring(cx, cz, tw, 4, ph),
+        y0,
+        y0 - trunk_h,
+        BARK,
+        var,
+        (0.5, 1.0),
+        caps="none",
+    )
+
+
+def _parked_car(b, rng, s: _Spot) -> None:
+    """A body box with a glass cabin on top."""
+    body_top = s.y0 - rng.uniform(0.9, 1.1)
+    b.prism(s.foot, s.foot, s.y0, body_top, (CAR_PAINT, CAR_PAINT), s.var, (10, 10))
+    cabin = _rect(s.cx, s.cz, s.heading, s.length * rng.uniform(0.25, 0.32), s.depth * 0.42)
+    b.prism(
+        cabin,
+        cabin,
+        body_top,
+        body_top - rng.uniform(0.4, 0.55),
+        (GLASS, CAR_PAINT),
+        s.var,
+        (10, 10),
+    )
+
+
+def _sign(b, rng, s: _Spot) -> None:
+    """A post with a panel facing oncoming traffic on this side."""
+    t, y0 = s.t, s.y0
+    h = rng.uniform(2.0, 3.0)
+    post = _rect(s.cx, s.cz, t, 0.04, 0.04)
+    b.prism(post, post, y0, y0 - h, (METAL, METAL), s.var, (1.0, 1.0))
+    face = -t if s.side > 0 else t
+    pc = np.array([s.cx, s.cz]) - face * 0.06
+    panel = _rect(pc[0], pc[1], np.array([face[1], -face[0]]), 0.4, 0.03)
+    b.prism(panel, panel, y0 - h + 0.9, y0 - h, (SIGN, METAL), s.var, (1.0, 1.0))
 
 
 _NEW_KINDS = ("conifer", "rock", "container", "pylon")

@@ -7,7 +7,7 @@ For each source (a KITTI folder; one MCAP log of the same frames, JPEG Compresse
 - 2 workers vs 1 worker on this 2-core machine. Target >= 1.7x.
 
 Rounds alternate between the contenders; medians are reported.
-``python bench/ingest.py [--frames 700] [--rounds 5]``
+``python bench/ingest_speed.py [--frames 700] [--rounds 5]``
 """
 
 from __future__ import annotations
