@@ -4,6 +4,7 @@ test stops the node it started (and no other Ray on the machine).
 In its own module so that no other Ray instance of the test session is alive meanwhile."""
 
 import os
+import re
 import subprocess
 import sys
 import time
@@ -26,7 +27,10 @@ def test_ray_job_submit_against_a_started_cluster(tmp_path):
         pytest.skip(f"{ray_bin} missing: the ray CLI is not installed beside this Python")
     store = tiny_store(tmp_path / "store")
     cfg_path = tmp_path / "job.toml"
-    save_config(tiny_config(store, tmp_path / "run", "scaling.num_workers=2"), cfg_path)
+    db = tmp_path / "eval.sqlite"  # the eval service on: its per-epoch line is in the log
+    save_config(
+        tiny_config(store, tmp_path / "run", "scaling.num_workers=2", f'eval.db="{db}"'), cfg_path
+    )
     temp = Path(f"/tmp/rj{os.getpid()}")  # short: it holds Unix sockets
     env = cluster_env()  # the cluster and its clients hold one token of their own
     dash = free_port()
@@ -52,5 +56,16 @@ def test_ray_job_submit_against_a_started_cluster(tmp_path):
         assert job.returncode == 0, job.stdout[-3000:] + job.stderr[-3000:]
         assert "trainer: done" in job.stdout
         assert ckpt.read_meta(tmp_path / "run" / "epoch_0001")["epoch"] == 1
+        # The quiet log at `ray job submit`: each epoch's line and the eval service's validation
+        # t_rel / r_rel for it; none of Ray Train's controller lines (only with -v).
+        log = job.stdout + job.stderr
+        for epoch in (0, 1):
+            assert re.search(rf"epoch +{epoch} +train loss [0-9.]+ +val loss", log), log[-3000:]
+            assert re.search(rf"epoch +{epoch} +val t_rel [0-9.]+ % +r_rel [0-9.]+", log), log[
+                -3000:
+            ]
+        for chatter in ("Running validations", "Staged validations", "Requesting resources",
+                        "Attempting to start training worker group", "Launched async validation"):  # fmt: skip
+            assert chatter not in log, chatter
     finally:
         stop_nodes([temp], gcs)
