@@ -214,3 +214,12 @@ def test_the_training_loop_reads_as_the_recipe():
         n for p, n in _functions("trainer") if str(p) == "trainer/loop.py" and n.name == "run"
     ]
     assert node.end_lineno - node.lineno + 1 <= 60
+
+
+def test_no_fault_injection_in_production_code():
+    """The recovery tests kill a rank through a step hook they install (``run(on_step=...)``,
+    tests/test_trainer_ray.py: KillAt); no production step reads an environment switch."""
+    for part in PARTS:
+        for path in (ROOT / part).rglob("*.py"):
+            text = path.read_text()
+            assert "POSECONVGRU_FAULT" not in text and "_maybe_fault" not in text, path
