@@ -11,8 +11,9 @@ import time
 from pathlib import Path
 
 import pytest
+from factories import make_store
 from ray_nodes import cluster_env, free_port, node_ports, start_node, stop_nodes
-from trainer_setup import tiny_config, tiny_store
+from trainer_setup import tiny_config
 
 from trainer import checkpoint as ckpt
 from trainer.config import save_config
@@ -25,7 +26,9 @@ def test_ray_job_submit_against_a_started_cluster(tmp_path):
     ray_bin = Path(sys.executable).with_name("ray")
     if not ray_bin.exists():
         pytest.skip(f"{ray_bin} missing: the ray CLI is not installed beside this Python")
-    store = tiny_store(tmp_path / "store")
+    # validation sequence v long enough for the KITTI metric's 100 m segments, so the eval
+    # service's line carries t_rel / r_rel (as in test_each_epoch_is_scored_during_training)
+    store = make_store(tmp_path / "store", {"a": 40, "b": 40, "v": 130}, width=72, height=72)
     cfg_path = tmp_path / "job.toml"
     db = tmp_path / "eval.sqlite"  # the eval service on: its per-epoch line is in the log
     save_config(
