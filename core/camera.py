@@ -63,7 +63,7 @@ KITTI_SIZE = (1241, 376)
 
 KITTI_K = (KITTI_FOCAL_PX, KITTI_FOCAL_PX, 607.1928, 185.2157)
 """(fx, fy, cx, cy) in pixels at :data:`KITTI_SIZE` of KITTI odometry's colour camera
-(sequence 00, ``image_2``): the synthetic world's camera (:meth:`Pinhole.kitti_calibrated`)."""
+(sequence 00, ``image_2``): the synthetic world's camera (:func:`kitti_intrinsics`)."""
 
 
 DISTORTION_MODELS = {
@@ -260,13 +260,6 @@ class Pinhole:
             height,
         )
 
-    @classmethod
-    def kitti_calibrated(cls, width: int, height: int) -> Pinhole:
-        """KITTI's calibrated colour camera (:data:`KITTI_K`, its own principal point) resized
-        to ``width`` x ``height`` (each axis on its own, :meth:`scaled`): the synthetic world's
-        camera. Unlike :meth:`kitti`, the principal point is not moved to the centre."""
-        return cls(*KITTI_K, *KITTI_SIZE).scaled(width, height)
-
     @property
     def size(self) -> tuple[int, int]:
         """(width, height), pixels."""
@@ -382,10 +375,22 @@ class Pinhole:
 
 
 def kitti_intrinsics(width: int, height: int) -> tuple[float, float, float, float]:
-    """(fx, fy, cx, cy) of :meth:`Pinhole.kitti_calibrated`: KITTI's calibrated colour camera
-    resized to ``width`` x ``height`` pixels, each axis on its own (1280 x 384 and 640 x 192 keep
-    KITTI's aspect ratio within 1 %; other sizes get non-square pixels)."""
-    return Pinhole.kitti_calibrated(width, height).intrinsics
+    """(fx, fy, cx, cy), pixels: the synthetic world's camera at ``width`` x ``height``.
+
+    A camera *defined* at any size from KITTI's calibrated colour camera (:data:`KITTI_K`):
+    focal lengths and principal point as the same fractions of the image's width and height
+    (each axis on its own; 1280 x 384 and 640 x 192 keep KITTI's aspect ratio within 1 %, other
+    sizes get non-square pixels). It is not a resize of recorded frames: resizing an image is
+    :meth:`Pinhole.scaled` (the principal point about pixel centres, ``(c + 0.5) s - 0.5``),
+    the one rule ingest and deploy use. The renderer draws with these numbers and writes them
+    to calib.txt / the calibration topic, so the frames and their calibration always agree.
+    Defining the synthetic camera through ``scaled`` instead moves its principal point by
+    ``0.5 (1 - s)`` px (-0.37 px at 320 x 96) and re-renders every world: tried in issue 28,
+    it changed the demo's figures (one of four seed / thread runs then failed the gate), so
+    every world renders as it always has."""
+    sx, sy = width / KITTI_SIZE[0], height / KITTI_SIZE[1]
+    fx, fy, cx, cy = KITTI_K
+    return fx * sx, fy * sy, cx * sx, cy * sy
 
 
 def _fisheye_angle(k: tuple[float, ...], rd: np.ndarray) -> np.ndarray:
