@@ -256,27 +256,26 @@ class EvalDB:
         )
 
     def checkpoints(self, run: str | None = None) -> list[dict]:
-        q = "SELECT run, epoch, sha256, path, status, worker, error FROM checkpoints"
-        args: tuple = ()
-        if run is not None:
-            q, args = q + " WHERE run = ?", (run,)
         cols = ("run", "epoch", "sha256", "path", "status", "worker", "error")
-        return [
-            dict(zip(cols, row, strict=True))
-            for row in self.con.execute(q + " ORDER BY run, epoch", args)
-        ]
+        return self._select("checkpoints", cols, ("run", run), "run, epoch")
 
     def scores(self, run: str | None = None) -> list[dict]:
         """Every score row (without the metrics JSON), by run, epoch and sequence: the table's
         keys and registered metrics, in the table's column order."""
         cols = self._row_columns("scores", skip=("metrics",))
-        q = f"SELECT {', '.join(cols)} FROM scores"
+        return self._select("scores", cols, ("run", run), "run, epoch, sequence")
+
+    def _select(self, table: str, cols, where: tuple[str, object], order: str) -> list[dict]:
+        """``cols`` of ``table``'s rows as dicts, ordered by ``order``; ``where = (column,
+        value)`` keeps the rows of that value (None: every row)."""
+        q = f"SELECT {', '.join(cols)} FROM {table}"
+        column, value = where
         args: tuple = ()
-        if run is not None:
-            q, args = q + " WHERE run = ?", (run,)
+        if value is not None:
+            q, args = q + f" WHERE {column} = ?", (value,)
         return [
             dict(zip(cols, row, strict=True))
-            for row in self.con.execute(q + " ORDER BY run, epoch, sequence", args)
+            for row in self.con.execute(f"{q} ORDER BY {order}", args)
         ]
 
     def _row_columns(self, table: str, skip: tuple[str, ...] = ()) -> list[str]:
@@ -335,14 +334,7 @@ class EvalDB:
         """The recorded nights' rows (``night``: that one's only), by night, run, store and
         sequence."""
         cols = self._row_columns("nightly")
-        q = f"SELECT {', '.join(cols)} FROM nightly"
-        args: tuple = ()
-        if night is not None:
-            q, args = q + " WHERE night = ?", (night,)
-        return [
-            dict(zip(cols, row, strict=True))
-            for row in self.con.execute(q + " ORDER BY night, run, store, sequence", args)
-        ]
+        return self._select("nightly", cols, ("night", night), "night, run, store, sequence")
 
     def retention(self, run: str) -> tuple[dict[int, float], set[int]]:
         """What checkpoint retention needs (``trainer.checkpoint.prune``): the mean t_rel of

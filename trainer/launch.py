@@ -191,14 +191,6 @@ def _trainer(cfg: TrainConfig, run_dir, train_fn, validation, level: str):
         train_fn or train_loop_per_worker,
         train_loop_config={
             "config": config_to_dict(cfg),
-            # The driver's POSECONVGRU_* variables reach the workers this way (Ray's worker
-            # processes may predate them). Not the shard cache's folder and bound: each
-            # node's are its own.
-            "env": {
-                k: v
-                for k, v in os.environ.items()
-                if k.startswith("POSECONVGRU_") and not k.startswith("POSECONVGRU_CACHE")
-            },
             "ray_log_level": level,
         },
         scaling_config=ScalingConfig(

@@ -20,7 +20,6 @@ a (re)start first takes the run directory's metrics.jsonl, so its history carrie
 from __future__ import annotations
 
 import logging
-import os
 import shutil
 from pathlib import Path
 
@@ -117,10 +116,9 @@ class RayContext:
 
 
 def train_loop_per_worker(config: dict, on_step: StepHook | None = None) -> None:
-    """Ray Train's entry: ``config = {"config": <resolved TrainConfig as a dict>, "env": {..},
+    """Ray Train's entry: ``config = {"config": <resolved TrainConfig as a dict>,
     "ray_log_level": "WARNING" | "INFO"}``. ``on_step``: a test's step hook
     (:data:`trainer.steps.StepHook`), installed by a train function that wraps this one."""
-    os.environ.update(config.get("env", {}))
     # Ray Train logs two INFO lines per rank per report ("Reporting training result ...",
     # "Checkpoint successfully created ..."); metrics.jsonl and the epoch line already say it.
     # Its worker-side loggers are named by module and by file path (Ray 2.61); the first
