@@ -18,6 +18,7 @@ from urllib.parse import parse_qsl, urlencode, urlsplit, urlunsplit
 import pyarrow.fs as pafs
 
 from core.errors import StoreError
+from core.store.retry import retrying
 
 TMP_SUFFIX = ".tmp"
 _CHUNK = 1 << 22
@@ -32,7 +33,10 @@ def filesystem_from_uri(uri: str) -> tuple[pafs.FileSystem, str]:
     environment (``AWS_ENDPOINT_URL_S3`` or ``AWS_ENDPOINT_URL``: MinIO, a local server) and none
     in its query goes to that endpoint with the environment's region (``AWS_REGION``,
     ``AWS_DEFAULT_REGION``, else us-east-1). from_uri would first ask AWS itself for the bucket's
-    region (a HeadBucket to amazonaws.com), which fails where AWS is not reachable."""
+    region (a HeadBucket to amazonaws.com), which fails where AWS is not reachable.
+
+    A remote filesystem comes wrapped by :func:`core.store.retry.retrying`: its calls ride out
+    an outage of ``POSECONVGRU_STORAGE_RETRY_S`` seconds (default 60)."""
     split = urlsplit(uri)
     endpoint = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
     query = dict(parse_qsl(split.query))
@@ -41,7 +45,8 @@ def filesystem_from_uri(uri: str) -> tuple[pafs.FileSystem, str]:
         region = os.environ.get("AWS_REGION") or os.environ.get("AWS_DEFAULT_REGION") or "us-east-1"
         query.update(endpoint_override=ep.netloc, scheme=ep.scheme or "https", region=region)
         uri = urlunsplit(split._replace(query=urlencode(query)))
-    return pafs.FileSystem.from_uri(uri)
+    fs, path = pafs.FileSystem.from_uri(uri)
+    return retrying(fs, split.scheme), path
 
 
 def resolve(where: str | Path) -> tuple[pafs.FileSystem, str]:
