@@ -21,9 +21,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from core.out_path import check_out
 from deploy import formats
 from deploy.formats import ONNX_OPSET, ExportJob
-from deploy.package import PackageError, model_version, software_version, write_package
+from deploy.package import (
+    MANIFEST,
+    PackageError,
+    model_version,
+    software_version,
+    write_package,
+)
 from deploy.streaming import StepModule
 from trainer import checkpoint as ckpt
 from trainer.config import config_to_dict
@@ -88,6 +95,7 @@ def export_model(
     """Write the package of ``checkpoint`` (an ``epoch_NNNN`` directory) in export format
     ``runtime`` (a name in ``deploy.formats``) to ``out``."""
     fmt = formats.get(runtime)  # an unknown name fails here, before the checkpoint is read
+    check_package_out(checkpoint, out, overwrite)
     from deploy.evaluate.checkpoint import load_model
 
     model, cfg = load_model(checkpoint)
@@ -102,6 +110,22 @@ def export_model(
 
     manifest = _manifest(checkpoint, meta, cfg, step, fmt)
     return write_package(out, runtime, fmt.file, write, manifest, overwrite)
+
+
+def check_package_out(checkpoint: str | Path, out: str | Path, overwrite: bool) -> None:
+    """Refuse, before the checkpoint is read, an ``out`` the package cannot replace safely: a
+    file, ``.`` or ``..``, the checkpoint or a folder holding it or inside it (``--overwrite``
+    deletes ``out`` first), or, with ``overwrite``, an existing folder that is no package and
+    not empty (a run directory, a home folder)."""
+    check_out(out, "--out", [checkpoint], replaces=True)
+    path = Path(out)
+    if path.name in ("", ".", ".."):
+        raise PackageError(f"--out {out}: name the package's own folder, e.g. models/gru-onnx")
+    if overwrite and path.is_dir() and any(path.iterdir()) and not (path / MANIFEST).is_file():
+        raise PackageError(
+            f"--out {out}: not a model package (no {MANIFEST}), and --overwrite would delete "
+            "it; choose another --out"
+        )
 
 
 def _manifest(checkpoint, meta: dict, cfg, step: StepModule, fmt: formats.ExportFormat) -> dict:

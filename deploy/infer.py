@@ -53,7 +53,9 @@ import numpy as np
 
 from core import geometry, metrics
 from core.camera import Pinhole, canonical_frame
+from core.out_path import check_out
 from core.pair_table import pair_summary
+from core.store.writer import check_sequence_name
 from core.trajectory_io import write_kitti_poses, write_tum
 from deploy.runtime import open_model
 from deploy.sources import SourceError, open_source
@@ -142,7 +144,11 @@ def infer(
 ) -> InferResult:
     """Run ``model`` (package or checkpoint directory) over ``source``; see the module docstring.
     ``fov_deg``: the horizontal field of view (degrees) of a source without calibration.
-    ``frames``: ``world_frame`` / ``camera_frame`` / ``pose_frame`` of a recording's TF tree."""
+    ``frames``: ``world_frame`` / ``camera_frame`` / ``pose_frame`` of a recording's TF tree.
+    The sequence's name (it names the outputs) and ``out_dir`` are checked before anything is
+    written."""
+    if sequence is not None:
+        check_sequence_name(sequence)
     opened = open_model(model, threads=threads)
     src = open_source(
         source,
@@ -152,6 +158,9 @@ def infer(
         camera=camera,
         frames=frames,
     )
+    # A name from the source itself (a KITTI folder's) names the outputs too: OUT/NAME.txt.
+    check_sequence_name(src.name, f"{src.path}: sequence name")
+    check_out(out_dir, "--out", [model])  # not a file, not inside the model (read-only so far)
     every = opened.reset_every if reset_every is None else int(reset_every)
     to_model = _to_model(src, opened.camera, fov_deg)
     out = Path(out_dir)

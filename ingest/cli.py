@@ -375,6 +375,7 @@ def _run_synth(args) -> None:
         if args.follow
         else [(f"{args.first_name + i:02d}", None) for i in range(args.sequences)]
     )
+    _check_synth_target(args.out, names)
     jobs = [
         SynthJob(
             name,
@@ -403,6 +404,19 @@ def _run_synth(args) -> None:
             progress=bar,
             done=lambda path: tqdm.write(f"wrote {path}"),
         )
+
+
+def _check_synth_target(out: Path, names: list[tuple[str, Path | None]]) -> None:
+    """Before anything is rendered: each sequence's name (a --follow file's stem names
+    OUT/sequences/NAME/ and OUT/poses/NAME.txt, which `ingest kitti` then stores under that
+    name: the store's rule) and OUT itself (a folder, or none yet)."""
+    from core.out_path import check_out
+    from core.store.writer import check_sequence_name
+
+    for name, pose_file in names:
+        what = f"--follow {pose_file}: sequence name" if pose_file else "sequence name"
+        check_sequence_name(name, what)
+    check_out(out, "--out")
 
 
 def _local_dir(value: str) -> Path:

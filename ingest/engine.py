@@ -44,6 +44,7 @@ from core.store.format import SHARD_DIR, SHARD_TEMPLATE
 from core.store.location import Location
 from core.store.writer import (
     DEFAULT_FRAMES_PER_SHARD,
+    check_sequence_name,
     commit_sequences,
     finish_shard,
     load_existing,
@@ -355,6 +356,8 @@ def run_ingest(
     pool = _RayPool(ray_address, workers, root) if ray_address else _LocalPool(workers)
     try:
         plans = source.plan()  # validates the whole input before anything is written
+        for plan in plans:  # any source (a bench, an API caller): no name leaves the store
+            check_sequence_name(plan.name)
         root.ensure_root()  # only now: input refused by the plan leaves no folder behind
         existing = load_existing(root)
         todo = []
@@ -381,28 +384,66 @@ def run_ingest(
     return report
 
 
-def _prepare(root: Location, plan: SequencePlan, fps: int) -> bool:
-    """Write the sequence's plan file; True when an interrupted run's shards can be reused."""
+PLAN_FIELDS = {"source_key": str, "frames_per_shard": int, "num_frames": int}
+"""A plan file's fields (``STORE/.ingest/NAME.json``) and their types."""
+
+
+def _prepare(root: Location, plan: SequencePlan, fps: int, notes: list[str]) -> bool:
+    """Write the sequence's plan file; True when an interrupted run's shards can be reused.
+
+    A plan file that is not one an ingest wrote (not JSON, cut short, other fields) is no
+    resume state: the sequence starts afresh, as for a plan of another source or other
+    options, its unlisted shards written again, and ``notes`` (the report) says so, naming the
+    file. Nothing is lost: every shard is made again from the source."""
     plan_rel = f"{PLAN_DIR}/{plan.name}.json"
     record = {"source_key": plan.source_key, "frames_per_shard": fps, "num_frames": plan.num_frames}
     old = root.read_bytes(plan_rel)
-    if old is not None and _json_or_none(old) == record:
-        return True
+    if old is not None:
+        state, damage = _plan_state(old)
+        if state == record:
+            return True
+        if damage:
+            notes.append(
+                f"{_named(root, plan_rel)}: {damage}: not a resume state this ingest wrote, so "
+                f"sequence {plan.name} was ingested afresh (no shard of an earlier run reused)"
+            )
     # Shards in this folder belong to no manifest (or to the sequence being replaced, which
     # stays listed until its commit, so the old store stays readable meanwhile).
     listed = {s.path for s in load_existing(root).shards if s.sequence == plan.name}
     for rel in root.list(f"{SHARD_DIR}/{plan.name}"):
         if rel not in listed:
             root.delete(rel)
-    root.put_bytes(plan_rel, json.dumps(record).encode())
+    try:
+        root.put_bytes(plan_rel, json.dumps(record).encode())
+    except OSError as exc:
+        if not root.local:
+            raise  # object storage: its own errors say what failed
+        raise IngestError(
+            f"{_named(root, plan_rel)}: cannot write the resume state ({exc.strerror or exc}); "
+            "remove whatever is in its place (a folder?) and rerun"
+        ) from None
     return False
 
 
-def _json_or_none(data: bytes):
+def _named(root: Location, rel: str) -> str:
+    """``rel`` of the store as messages name it (its URI's query left out)."""
+    return f"{str(root).partition('?')[0].rstrip('/')}/{rel}"
+
+
+def _plan_state(data: bytes) -> tuple[dict | None, str | None]:
+    """(the plan a plan file holds, None) or (None, what is wrong with it: damage)."""
     try:
-        return json.loads(data)
-    except ValueError:  # a plan file cut short: not this plan
-        return None
+        state = json.loads(data)
+    except ValueError as exc:  # UnicodeDecodeError included: binary bytes
+        return None, f"not JSON ({exc}; {len(data)} bytes: damaged or cut short)"
+    if not isinstance(state, dict):
+        return None, f"a JSON {type(state).__name__}, not an object"
+    if set(state) != set(PLAN_FIELDS):
+        return None, f"fields {sorted(state)}, expected {sorted(PLAN_FIELDS)}"
+    for key, kind in PLAN_FIELDS.items():
+        if not isinstance(state[key], kind) or isinstance(state[key], bool):
+            return None, f"{key!r} is {repr(state[key])[:40]}, expected {kind.__name__}"
+    return state, None
 
 
 def _ingest_sequences(source, root: Location, plans, fps: int, pool, bar, report, on_done) -> None:
@@ -413,7 +454,7 @@ def _ingest_sequences(source, root: Location, plans, fps: int, pool, bar, report
     outstanding = {p.name: 0 for p in plans}
     missing = []
     for plan in plans:
-        reusable = _prepare(root, plan, fps)
+        reusable = _prepare(root, plan, fps, report.notes)
         present = root.list(f"{SHARD_DIR}/{plan.name}") if reusable else {}
         for c in chunks[plan.name]:
             info = _reusable_shard(root, c, plan.name) if c.path in present else None

@@ -21,8 +21,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from core.errors import StoreError
+from core.out_path import check_out
 from core.store.codec import encode_image
-from core.store.writer import DEFAULT_FRAMES_PER_SHARD, empty_rows
+from core.store.writer import DEFAULT_FRAMES_PER_SHARD, check_sequence_name, empty_rows
 from ingest.engine import IngestReport, SequencePlan, run_ingest
 from ingest.errors import IngestError
 from ingest.kitti import (
@@ -85,6 +87,8 @@ class KittiSource:
         missing = [n for n in names if n not in available]
         if missing:
             raise IngestError(f"{self.root}: no sequence(s) {missing}; found {available}")
+        for n in names:  # a folder name becomes the store's shards/NAME/ and .ingest/NAME.json
+            _check_folder_name(self.root, n)
         plans = []
         for n in names:  # opened afresh each run (the folder may have changed since the last)
             _OPENED[(str(self.root), n, self.camera)] = seq = self._open(n)
@@ -173,6 +177,15 @@ class KittiSource:
         return _passthrough(self.encoding, self.resize)
 
 
+def _check_folder_name(root: Path, name: str) -> None:
+    """A sequence folder's name is the store's sequence name: refused, before anything is
+    written, when the store could not hold it."""
+    try:
+        check_sequence_name(name)
+    except StoreError as exc:
+        raise IngestError(f"{root / 'sequences' / name}: {exc}; rename the folder") from None
+
+
 def _passthrough(encoding: str, resize) -> bool:
     """PNG frames kept at their size are stored byte for byte (decoded only to prove them)."""
     return encoding == "png" and resize is None
@@ -255,9 +268,13 @@ def ingest_kitti(
     """Ingest sequences of a KITTI odometry folder into the store at ``out``.
 
     Every requested sequence is validated (frame, time and pose counts, the calibration)
-    before anything is written. ``fov_deg``: see the module docstring. Interrupted runs
-    resume; see :mod:`ingest.engine`.
+    before anything is written, as are the sequence names and ``out`` (not a file, not the
+    KITTI folder or inside it: the next run would find the store among its sequences).
+    ``fov_deg``: see the module docstring. Interrupted runs resume; see :mod:`ingest.engine`.
     """
+    for name in sequences or ():
+        check_sequence_name(name)
+    check_out(out, "--out", [src])
     source = KittiSource(Path(src), sequences, camera, resize, encoding, fov_deg)
     return run_ingest(
         source,

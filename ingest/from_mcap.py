@@ -32,8 +32,9 @@ import cv2
 import numpy as np
 
 from core.camera import Pinhole
+from core.out_path import check_out
 from core.store.codec import encode_image
-from core.store.writer import DEFAULT_FRAMES_PER_SHARD, empty_rows
+from core.store.writer import DEFAULT_FRAMES_PER_SHARD, check_sequence_name, empty_rows
 from ingest.engine import IngestReport, SequencePlan, run_ingest
 from ingest.errors import IngestError
 from ingest.mcap.poses import poses_from_file
@@ -98,6 +99,8 @@ class McapSource:
             raise IngestError("--sequence names one sequence; give one log, or drop --sequence")
         recs = [find_recording(p, self.kinds, self.command) for p in self.paths]
         names = [self.sequence or sequence_name_for(Path(r.stem)) for r in recs]
+        for name in names:  # each becomes the store's shards/NAME/ and .ingest/NAME.json
+            check_sequence_name(name)
         dupes = sorted({n for n in names if names.count(n) > 1})
         if dupes:
             raise IngestError(f"several logs would become sequence(s) {dupes}; rename the files")
@@ -297,9 +300,20 @@ def ingest_mcap(
     ray_address: str | None = None,
 ) -> IngestReport:
     """Ingest MCAP camera logs (``.mcap`` files, rosbag2 folders of MCAP splits) into the store
-    at ``out`` (one sequence per log)."""
+    at ``out`` (one sequence per log). ``sequence`` and ``out`` are checked before anything
+    is read or written (:func:`check_target`)."""
+    check_target(logs, out, sequence)
     source = McapSource([Path(p) for p in logs], options or McapOptions(), sequence)
     return _run(source, out, frames_per_shard, overwrite, progress, workers, ray_address)
+
+
+def check_target(logs: list[str | Path], out: str | Path, sequence: str | None) -> None:
+    """The user's sequence name (it names the store's files: ``shards/NAME/``,
+    ``.ingest/NAME.json``) and ``out`` (not a file, not one of the logs or inside a rosbag2
+    folder given as one), refused before the engine writes the resume state."""
+    if sequence is not None:
+        check_sequence_name(sequence)
+    check_out(out, "--out", logs)
 
 
 def _run(
@@ -329,6 +343,7 @@ def ingest_rosbag(bags: list[str | Path], out: str | Path, options: McapOptions 
     """Ingest ROS recordings (ROS 1 ``.bag`` files, rosbag2 folders of sqlite3 or MCAP storage,
     ``.mcap`` files) into the store at ``out``: :func:`ingest_mcap`'s reading, options, engine
     keywords and output, one sequence per recording."""
+    check_target(bags, out, sequence)
     source = McapSource(
         [Path(p) for p in bags], options or McapOptions(), sequence, kinds=KINDS,
         command="ingest rosbag",

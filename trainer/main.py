@@ -101,8 +101,12 @@ def train(cfg, local: bool = False, progress: bool = True, verbose: bool = False
     from core.store import ClipStore
     from trainer.config import check_against_store
 
+    check_names_and_run_dir(cfg)  # before anything is written: nothing is left behind
     # A wrong store path or sequence name fails here, in one line, not in a Ray worker.
     check_against_store(cfg, ClipStore.open(cfg.data.store))
+    from trainer.runlog import check_run_dir
+
+    check_run_dir(cfg.run_dir)  # a damaged metrics.jsonl: one line here, not a worker failure
     if local:
         from trainer.launch import write_run_config
         from trainer.loop import LocalContext, run
@@ -122,6 +126,33 @@ def train(cfg, local: bool = False, progress: bool = True, verbose: bool = False
     where = ckpt.join(cfg.run_dir, ckpt.name(best.path)) if best else "none"
     print(f"trainer: done; last checkpoint {where}")
     return 0
+
+
+def check_names_and_run_dir(cfg) -> None:
+    """Every sequence name of the config by the store's rule (they name files: the eval
+    service's ``RUN_DIR/eval/epoch_NNNN/NAME.txt``), and ``run_dir``: not a file, not the store
+    or inside it; a URI's last part names the run (Ray's run name), so it must be one."""
+    from core.errors import StoreError
+    from core.out_path import OutPathError, check_out
+    from core.store.slices import parse_sequence
+    from core.store.writer import check_sequence_name
+    from trainer import checkpoint as ckpt
+    from trainer.config import SPLITS
+
+    for field_name, get in SPLITS:
+        for spec in get(cfg):
+            try:
+                name = parse_sequence(spec).name
+            except StoreError:
+                continue  # a malformed slice: check_against_store names the field and the form
+            check_sequence_name(name, f"config field {field_name}: sequence name")
+    run_dir = cfg.run_dir
+    if ckpt.is_uri(run_dir) and ckpt.name(run_dir) in ("", ".", ".."):
+        raise OutPathError(
+            f"run_dir {run_dir}: names no run folder; give one below the bucket, e.g. "
+            "s3://bucket/runs/NAME"
+        )
+    check_out(run_dir, "run_dir", [cfg.data.store, cfg.init_from])
 
 
 if __name__ == "__main__":

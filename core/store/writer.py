@@ -47,12 +47,23 @@ from core.store.manifest import IndexInfo, Manifest, SequenceMeta, ShardInfo, wr
 DEFAULT_FRAMES_PER_SHARD = 64
 
 
-def check_sequence_name(name: str) -> None:
-    if not isinstance(name, str) or not SEQUENCE_NAME.match(name):
+def check_sequence_name(name: str, what: str = "sequence name") -> str:
+    """``name`` itself when it may name a sequence, else a :class:`StoreError` naming it.
+
+    The one rule for every name a user gives that becomes part of a path: a sequence's
+    ``shards/NAME/`` and ``index/NAME/`` folders and ``.ingest/NAME.json`` resume state, a
+    trajectory ``NAME.txt``, a nightly run's or store's folder. 1-128 portable characters
+    starting with a letter or digit, so no ``..``, no separator, no absolute path. Commands
+    call it on their names before they write anything; ``what`` says which name it is in the
+    message (``"config field data.val_sequences: sequence name"``, ``"nightly.toml:
+    runs[0].name"``)."""
+    # fullmatch: SEQUENCE_NAME's "$" also matches before a final newline ("a\n")
+    if not isinstance(name, str) or not SEQUENCE_NAME.fullmatch(name):
         raise StoreError(
-            f"sequence name {name!r} is not allowed: use 1-128 characters from A-Z a-z 0-9 . _ - "
+            f"{what} {name!r} is not allowed: use 1-128 characters from A-Z a-z 0-9 . _ - "
             "starting with a letter or digit"
         )
+    return name
 
 
 def write_shard(

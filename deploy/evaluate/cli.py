@@ -89,9 +89,26 @@ def _add_checkpoint(sub) -> None:
     p.set_defaults(run=_run_checkpoint)
 
 
+def _check_names(specs: list[str] | None, what: str = "sequence name") -> None:
+    """Sequence names (or slices) name the trajectory files (``OUT/NAME.txt``, a report's
+    figures): each by the store's rule, before anything is written."""
+    from core.store.slices import parse_sequence
+    from core.store.writer import check_sequence_name
+
+    for spec in specs or ():
+        check_sequence_name(parse_sequence(spec).name, what)
+
+
 def _run_checkpoint(args) -> int:
+    from core.out_path import check_out
+    from core.store import ClipStore
     from deploy.evaluate.checkpoint import evaluate_checkpoint
 
+    _check_names(args.sequences)
+    check_out(args.out, "--out", [args.checkpoint])
+    store = ClipStore.open(args.store)
+    for spec in args.sequences or ():
+        store.num_frames(spec)  # a name the store lacks fails here, before --out is made
     scores = evaluate_checkpoint(
         args.checkpoint, args.store, args.sequences, args.out, args.align, args.state
     )
@@ -131,8 +148,11 @@ def _add_serve(sub) -> None:
 
 
 def _run_serve(args) -> int:
+    from core.out_path import check_out
     from deploy.evaluate.service import serve
 
+    _check_names(args.sequences)
+    check_out(args.db, "--db", kind="file")
     serve(args.run_dir, args.db, args.store, args.sequences, args.interval, args.once)
     return 0
 
@@ -155,6 +175,7 @@ def _add_nightly(sub) -> None:
 def _run_nightly(args) -> int:
     from deploy.evaluate.nightly import EXIT_REGRESSION, run_nightly
 
+    _check_nightly(args.config)
     r = run_nightly(args.config)
     # t_rel with its scale view, r_rel, and the metrics registered beyond the KITTI ones (ATE
     # is in the night's summary.md)
@@ -169,6 +190,23 @@ def _run_nightly(args) -> int:
     for line in r.regressions:
         print(f"evaluate nightly: regression: {line}", file=sys.stderr)
     return EXIT_REGRESSION if r.regressions else 0
+
+
+def _check_nightly(path: Path) -> None:
+    """The nightly config's names (each run's and store's name is a folder of the night:
+    OUT/NIGHT/RUN/STORE/; the sequences name its files) and its ``out`` and ``db``, checked
+    before the night writes anything."""
+    from core.out_path import check_out
+    from core.store.writer import check_sequence_name
+    from deploy.evaluate.nightly import NightlyConfig
+
+    cfg = NightlyConfig.load(path)
+    for key, tables in (("runs", cfg.runs), ("stores", cfg.stores)):
+        for i, table in enumerate(tables):
+            check_sequence_name(table["name"], f"{path}: {key}[{i}].name")
+            _check_names(table.get("sequences"), f"{path}: {key}[{i}].sequences: sequence name")
+    check_out(cfg.out, f"{path}: out")
+    check_out(cfg.db, f"{path}: db", kind="file")
 
 
 def _add_report(sub) -> None:
@@ -191,8 +229,12 @@ def _add_report(sub) -> None:
 
 
 def _run_report(args) -> int:
+    from core.out_path import check_out
     from deploy.evaluate.report import write_report
 
+    _check_names(args.sequences)
+    check_out(args.out, "--out")
+    check_out(args.db, "--db", kind="file")
     path = write_report(args.run_dir, args.db, args.store, args.sequences, args.out)
     print(f"wrote {path}")
     return 0
