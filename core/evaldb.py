@@ -28,7 +28,15 @@ checkpoints were scored before the scale view existed; reports show "-"; version
 ``validation`` in older rows, which is what they were; version 3: the ``nightly`` table, which
 ``evaluate nightly`` created on its own before, and the scale columns of an older one) in one
 transaction, so two services opening it at once migrate it once. A database of a newer version
-opens as it is.
+is refused (:class:`EvalDBError`): its tables may mean what this code does not know, and a row
+written by it could be wrong there.
+
+A damaged database is a named error, never an ``sqlite3`` traceback (:class:`EvalDBError`, a
+:class:`~core.errors.PoseConvGRUError`: the commands print it in one line and exit 1): a file
+that is not SQLite (or is corrupt), one of a newer schema, one holding tables of another
+program, one that cannot be opened or written, and one whose write lock another process holds
+for longer than the busy timeout (:data:`BUSY_TIMEOUT_S`; :class:`EvalDBLockedError`). Nothing
+is written to a database refused: it stays as it was, for its owner to look at.
 
 Exactly once: a scorer *claims* a checkpoint with ``INSERT OR IGNORE`` on its primary key; SQLite
 serialises writers, so of two racing scorers one insert wins and the other sees ``rowcount``
@@ -39,6 +47,8 @@ the ``done`` status are written in one transaction.
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import json
 import os
 import socket
@@ -47,6 +57,7 @@ import time
 from pathlib import Path
 
 from core import metric_registry
+from core.errors import PoseConvGRUError
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS checkpoints (
@@ -93,6 +104,121 @@ KEYS = {
 """The columns of each table that are not metrics (every other one is a registered metric's)."""
 
 METRIC_TABLES = ("scores", "nightly")
+
+BUSY_TIMEOUT_S = 30.0
+"""How long (s) a connection waits for another's write lock before it gives up with
+:class:`EvalDBLockedError`: long enough to ride out a racing writer (a scorer's transaction takes
+milliseconds). ``EvalDB(timeout_s=...)`` overrides it."""
+
+
+class EvalDBError(PoseConvGRUError):
+    """The eval database cannot be used: not an SQLite file or a damaged one, of a newer
+    schema, another program's, not openable or not writable; the message names the file and
+    says what to do."""
+
+
+class EvalDBLockedError(EvalDBError):
+    """Another process held the eval database's write lock for longer than the busy timeout."""
+
+
+def _named(exc: sqlite3.Error, path: Path, timeout_s: float) -> EvalDBError | None:
+    """The :class:`EvalDBError` an ``sqlite3`` error of the database at ``path`` means, or None
+    for one that is a bug here (a wrong statement, a closed connection: left a traceback)."""
+    said = str(exc)
+    low = said.lower()
+    if isinstance(exc, sqlite3.OperationalError) and ("locked" in low or "busy" in low):
+        return EvalDBLockedError(
+            f"{path}: the eval database is locked: another process held its write lock for over "
+            f"{timeout_s:g} s ({said}); rerun when that one is done (`fuser {path}` names it)"
+        )
+    if type(exc) is sqlite3.DatabaseError or "malformed" in low or "not a database" in low:
+        return EvalDBError(
+            f"{path}: not an SQLite database, or a damaged one ({said}); if it is the eval "
+            "database, move it aside and rerun: `evaluate serve` starts a new one and scores the "
+            f"run's checkpoints again (`sqlite3 {path} .recover` may save the old rows)"
+        )
+    if not isinstance(exc, sqlite3.OperationalError):
+        return None
+    if "unable to open" in low:
+        return EvalDBError(
+            f"{path}: cannot be opened as a database file ({said}): is it a folder, or in one "
+            "this user cannot write? Give --db a file path"
+        )
+    if "readonly" in low or "read-only" in low:
+        return EvalDBError(
+            f"{path}: the eval database is read-only ({said}); give --db a file this user can "
+            "write, or make it writable (its folder too: SQLite writes its journal there)"
+        )
+    if "disk i/o" in low or "disk is full" in low:
+        return EvalDBError(f"{path}: {said}: free space on its disk (or check it), then rerun")
+    return None
+
+
+@contextlib.contextmanager
+def _errors_named(path: Path, timeout_s: float):
+    """``sqlite3`` errors of the database at ``path`` raised as what they mean (:func:`_named`)."""
+    try:
+        yield
+    except sqlite3.Error as exc:
+        err = _named(exc, path, timeout_s)
+        if err is None:
+            raise
+        raise err from None
+
+
+def _sqlite_errors(method):
+    """``method`` of :class:`EvalDB` with its ``sqlite3`` errors named (:func:`_named`)."""
+
+    @functools.wraps(method)
+    def named(self, *args, **kwargs):
+        with _errors_named(self.path, self.timeout_s):
+            return method(self, *args, **kwargs)
+
+    return named
+
+
+BASE_COLUMNS = {
+    "checkpoints": ("run", "epoch", "sha256", "path", "status", "worker", "claimed_at",
+                    "finished_at", "error"),
+    "scores": tuple(c for c in KEYS["scores"] if c != "split"),
+    "nightly": KEYS["nightly"],
+}  # fmt: skip
+"""The columns each table has had since its first version: a table of one of these names
+without them is another program's."""
+
+
+def refuse_foreign(con: sqlite3.Connection, path: Path) -> None:
+    """:class:`EvalDBError` unless the database is empty or an eval database this code can
+    write: of :data:`SCHEMA_VERSION` or older, with this module's tables (and their columns)
+    and no foreign table of the same name. Reads only: call it before anything is written."""
+    (found,) = con.execute("PRAGMA user_version").fetchone()
+    if found > SCHEMA_VERSION:
+        raise EvalDBError(
+            f"{path}: eval database schema version {found}, newer than this code's "
+            f"{SCHEMA_VERSION} (a newer version of the project wrote it); run that version, or "
+            "give --db another file"
+        )
+    tables = {
+        name
+        for (name,) in con.execute(
+            "SELECT name FROM sqlite_master WHERE type = 'table' AND name NOT LIKE 'sqlite_%'"
+        )
+    }
+    ours = tables & set(BASE_COLUMNS)
+    if found < 0 or (tables and not ours):
+        held = f"table(s) {', '.join(sorted(tables))}" if tables else "no table"
+        raise EvalDBError(
+            f"{path}: not an eval database (it holds {held}, none of "
+            f"{', '.join(BASE_COLUMNS)}; schema version {found}); give --db the eval database, "
+            "or a new file"
+        )
+    for table in sorted(ours):
+        lacks = [c for c in BASE_COLUMNS[table] if c not in set(columns(con, table))]
+        if lacks:
+            raise EvalDBError(
+                f"{path}: not an eval database: its table {table} lacks column(s) "
+                f"{', '.join(lacks)}; give --db the eval database, or a new file"
+            )
 
 
 def columns(con: sqlite3.Connection, table: str) -> list[str]:
@@ -164,23 +290,46 @@ def _dead_here(worker: str) -> bool:
 
 
 class EvalDB:
-    def __init__(self, path: str | Path, lease_s: float = 3600.0):
+    """The eval database at ``path`` (created with its tables when there is none; an older one
+    migrated). ``lease_s``: after how long another scorer's claim may be taken over;
+    ``timeout_s``: how long to wait for another process's write lock (default
+    :data:`BUSY_TIMEOUT_S`). Every method raises :class:`EvalDBError` for a database it cannot
+    use (see the module docstring)."""
+
+    def __init__(self, path: str | Path, lease_s: float = 3600.0, timeout_s: float | None = None):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self.lease_s = lease_s
-        # autocommit off by default in sqlite3; a 30 s busy timeout rides out a racing writer
-        self.con = sqlite3.connect(self.path, timeout=30.0, isolation_level=None)
+        self.timeout_s = BUSY_TIMEOUT_S if timeout_s is None else float(timeout_s)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise EvalDBError(
+                f"{self.path}: cannot make its folder ({exc.strerror or exc}); give --db a file "
+                "in a folder this user can write"
+            ) from None
+        # autocommit off by default in sqlite3; the busy timeout rides out a racing writer
+        with _errors_named(self.path, self.timeout_s):  # a folder there, a missing permission
+            self.con = sqlite3.connect(self.path, timeout=self.timeout_s, isolation_level=None)
+        try:
+            self._open()
+        except BaseException:
+            self.con.close()
+            raise
+
+    @_sqlite_errors
+    def _open(self) -> None:
+        refuse_foreign(self.con, self.path)  # before anything is written to it
         self._wal()
         # One transaction: a service killed while creating a fresh database leaves either no
         # tables or all of them, never a ``checkpoints`` without its ``scores`` (fault sweep).
         self.con.executescript(f"BEGIN IMMEDIATE;{SCHEMA}COMMIT;")
         migrate(self.con)
 
-    def _wal(self, within_s: float = 30.0) -> None:
+    def _wal(self) -> None:
         # Switching a new database to WAL takes an exclusive lock that SQLite's busy timeout
         # does not wait for: two services opening the same fresh file at once saw "database
         # is locked" (CI). Retry for as long as the busy timeout would have waited.
-        deadline = time.monotonic() + within_s
+        deadline = time.monotonic() + self.timeout_s
         while True:
             try:
                 self.con.execute("PRAGMA journal_mode=WAL")
@@ -193,6 +342,7 @@ class EvalDB:
     def close(self) -> None:
         self.con.close()
 
+    @_sqlite_errors
     def claim(self, run: str, epoch: int, sha256: str, path: str) -> bool:
         """True when this scorer now owns the checkpoint (new, or an expired claim)."""
         now, me = time.time(), worker_id()
@@ -226,6 +376,7 @@ class EvalDB:
         )
         return cur.rowcount == 1
 
+    @_sqlite_errors
     def record(self, run: str, epoch: int, sha256: str, rows: list[dict]) -> None:
         """The scores of a claimed checkpoint, and its ``done`` status, in one transaction.
         ``rows``: per sequence, ``SequenceScore.as_dict()`` (``sequence``, ``segments``,
@@ -248,6 +399,7 @@ class EvalDB:
                 (now, run, epoch, sha256),
             )
 
+    @_sqlite_errors
     def fail(self, run: str, epoch: int, sha256: str, error: str) -> None:
         self.con.execute(
             "UPDATE checkpoints SET status = 'failed', finished_at = ?, error = ? WHERE run = ? "
@@ -255,10 +407,12 @@ class EvalDB:
             (time.time(), error, run, epoch, sha256),
         )
 
+    @_sqlite_errors
     def checkpoints(self, run: str | None = None) -> list[dict]:
         cols = ("run", "epoch", "sha256", "path", "status", "worker", "error")
         return self._select("checkpoints", cols, ("run", run), "run, epoch")
 
+    @_sqlite_errors
     def scores(self, run: str | None = None) -> list[dict]:
         """Every score row (without the metrics JSON), by run, epoch and sequence: the table's
         keys and registered metrics, in the table's column order."""
@@ -286,17 +440,20 @@ class EvalDB:
 
     # -- nightly (``deploy/evaluate/nightly.py``) -------------------------------------------
 
+    @_sqlite_errors
     def previous_night(self, night: str) -> str | None:
         """The latest night before ``night`` (names sort in time order), or None."""
         return self.con.execute(
             "SELECT MAX(night) FROM nightly WHERE night < ?", (night,)
         ).fetchone()[0]
 
+    @_sqlite_errors
     def nightly_keys(self) -> list[str]:
         """The keys a night's row has, in the table's column order (without ``time``, which
         :meth:`record_night` stamps)."""
         return self._row_columns("nightly", skip=("time",))
 
+    @_sqlite_errors
     def night_value(self, night: str, run: str, store: str, sequence: str, metric: str):
         """``metric`` of (run, store, sequence) on ``night``; None without a row or value."""
         got = self.con.execute(
@@ -306,6 +463,7 @@ class EvalDB:
         ).fetchone()
         return got[0] if got else None
 
+    @_sqlite_errors
     def best_night_value(self, run: str, store: str, sequence: str, metric: str):
         """The best ``metric`` of (run, store, sequence) over every recorded night (the lowest,
         or the highest for a metric where higher is better); None without one."""
@@ -316,6 +474,7 @@ class EvalDB:
             (run, store, sequence),
         ).fetchone()[0]
 
+    @_sqlite_errors
     def record_night(self, rows: list[dict]) -> None:
         """A night's rows (each with the :meth:`nightly_keys`; a metric it lacks is NULL), in
         one transaction; an earlier row of the same night, run, store and sequence is
@@ -330,12 +489,14 @@ class EvalDB:
                     tuple(time.time() if c == "time" else row.get(c) for c in cols),
                 )
 
+    @_sqlite_errors
     def nightly_rows(self, night: str | None = None) -> list[dict]:
         """The recorded nights' rows (``night``: that one's only), by night, run, store and
         sequence."""
         cols = self._row_columns("nightly")
         return self._select("nightly", cols, ("night", night), "night, run, store, sequence")
 
+    @_sqlite_errors
     def retention(self, run: str) -> tuple[dict[int, float], set[int]]:
         """What checkpoint retention needs (``trainer.checkpoint.prune``): the mean t_rel of
         every scored epoch, and the epochs this database is finished with (done or failed)."""
@@ -356,6 +517,7 @@ class EvalDB:
         }
         return scores, settled
 
+    @_sqlite_errors
     def best_epoch(self, run: str) -> tuple[int, float] | None:
         """(epoch, mean t_rel over its validation sequences) of the run's best scored checkpoint
         (generalisation scores never select). On the

@@ -33,6 +33,7 @@ import torch
 
 from core.errors import PoseConvGRUError
 from core.store.location import filesystem_from_uri
+from core.store.retry import scheme_of
 
 FORMAT = 1
 STATE = "state.pt"
@@ -50,6 +51,13 @@ class IncompleteCheckpointError(CheckpointError):
     """state.pt is missing, or its size or sha256 does not (yet) match meta.json: a checkpoint
     still being copied looks like this (Ray may copy meta.json first), and so does a damaged
     one; a reader that can wait tries again before calling it damaged."""
+
+
+class DamagedMetaError(CheckpointError):
+    """meta.json is there but not one this project wrote: not JSON (damaged, cut short), not
+    an object, or a field missing or of another type. Written last and whole (renamed into
+    place, or one object-store upload), it is never seen half-written from this project's own
+    writers; Ray Train's copy into a local storage path may be, for a moment."""
 
 
 def dir_name(epoch: int) -> str:
@@ -113,7 +121,7 @@ def describe(location: Location) -> str:
     """The location as messages name it (a pair as ``type://path``: ``s3://bucket/…``)."""
     if isinstance(location, tuple):
         fs, path = location
-        return f"{fs.type_name}://{path}"
+        return f"{scheme_of(fs)}://{path}"
     return str(location)
 
 
@@ -255,27 +263,83 @@ def upload(local_dir: str | Path, directory: Location) -> None:
         )
 
 
+META_FIELDS = {"epoch": int, "step": int, "sha256": str, "bytes": int}
+"""What every reader of a meta.json takes from it (besides ``format`` and the optional
+``metrics`` object), with its type; :func:`read_meta` refuses one without them."""
+
+DAMAGED_ADVICE = (
+    "the checkpoint cannot be verified: use another epoch's (a resumed run skips this one and "
+    "trains its epoch again)"
+)
+
+
 def read_meta(directory: Location) -> dict:
+    """The checkpoint's meta.json; :class:`CheckpointError` when there is none (incomplete),
+    :class:`DamagedMetaError` when it is not one this project wrote (not JSON, cut short, a
+    field missing or of another type), naming the file and the field."""
     fs, root = resolve(directory)
     where = describe(directory)
+    meta_at = describe(join(directory, META))
     try:
         with fs.open_input_stream(f"{root}/{META}") as f:
-            meta = json.loads(f.read())
+            data = f.read()
     except FileNotFoundError:
         raise CheckpointError(
             f"{where}: no {META}: the checkpoint is incomplete (written by a run that crashed?)"
         ) from None
-    except (OSError, ValueError) as exc:
+    except OSError as exc:
         # Object stores may report a missing key as a plain OSError.
         if fs.get_file_info(f"{root}/{META}").type == pafs.FileType.NotFound:
             raise CheckpointError(
                 f"{where}: no {META}: the checkpoint is incomplete (written by a run that crashed?)"
             ) from None
-        raise CheckpointError(f"{describe(join(directory, META))}: unreadable ({exc})") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        got = meta.get("format") if isinstance(meta, dict) else None
-        raise CheckpointError(f"{where}: checkpoint format {got!r}, expected {FORMAT}")
+        raise CheckpointError(f"{meta_at}: unreadable ({exc})") from None
+    try:
+        meta = json.loads(data)
+    except ValueError as exc:  # UnicodeDecodeError included: binary bytes
+        raise DamagedMetaError(
+            f"{meta_at}: not JSON ({exc}; {len(data)} bytes): damaged or cut short; "
+            f"{DAMAGED_ADVICE}"
+        ) from None
+    if not isinstance(meta, dict):
+        raise DamagedMetaError(
+            f"{meta_at}: a JSON {type(meta).__name__}, not an object: not a {META} this project "
+            f"wrote; {DAMAGED_ADVICE}"
+        )
+    if "format" in meta and meta["format"] != FORMAT:  # another layout: its fields may differ
+        raise CheckpointError(
+            f"{where}: checkpoint format {meta.get('format')!r}, expected {FORMAT}"
+        )
+    _check_fields(meta, meta_at)
     return meta
+
+
+def _check_fields(meta: dict, meta_at: str) -> None:
+    """:class:`DamagedMetaError` for a field of :data:`META_FIELDS` that ``meta`` lacks or
+    holds as another type (or out of range), or a ``metrics`` that is not an object."""
+    missing = [k for k in ("format", *META_FIELDS) if k not in meta]
+    if missing:
+        raise DamagedMetaError(
+            f"{meta_at}: no {', '.join(map(repr, missing))} (it has {', '.join(map(repr, meta))})"
+            f": damaged, or not a {META} this project wrote; {DAMAGED_ADVICE}"
+        )
+    for key, kind in META_FIELDS.items():
+        v = meta[key]
+        ok = isinstance(v, kind) and not isinstance(v, bool)
+        if ok and kind is int:
+            ok = v >= 0
+        if ok and key == "sha256":
+            ok = len(v) == 64 and all(c in "0123456789abcdef" for c in v)
+        if not ok:
+            want = "64 hex digits" if key == "sha256" else "an integer >= 0"
+            raise DamagedMetaError(
+                f"{meta_at}: {key!r} is {repr(v)[:40]}, expected {want}; {DAMAGED_ADVICE}"
+            )
+    if not isinstance(meta.get("metrics", {}), dict):
+        raise DamagedMetaError(
+            f"{meta_at}: 'metrics' is {repr(meta['metrics'])[:40]}, expected an object; "
+            f"{DAMAGED_ADVICE}"
+        )
 
 
 def load(directory: Location, map_location: str | torch.device = "cpu") -> dict[str, Any]:

@@ -21,7 +21,6 @@
 from __future__ import annotations
 
 import html
-import json
 import shutil
 import tempfile
 from pathlib import Path
@@ -37,6 +36,7 @@ from core.trajectory_io import read_kitti_poses
 from deploy.evaluate.baselines import BASELINES, baseline_trajectory
 from trainer import checkpoint as ckpt
 from trainer.config import config_from_dict
+from trainer.runlog import read_records
 
 LABELS = {"validation": "validation", "generalisation": "generalisation test"}
 """How the page names each split the eval service scores: generalisation sequences are a world
@@ -70,12 +70,16 @@ def write_report(
     remote = ckpt.is_uri(run_dir)
     local = Path(tempfile.mkdtemp(prefix="report-")) if remote else Path(run_dir)
     out = Path(out or (Path(f"report-{ckpt.name(run_dir)}") if remote else local / "report"))
-    out.mkdir(parents=True, exist_ok=True)
     run = ckpt.name(run_dir)
+    # The state files first: a damaged database or log is refused before anything is written.
     db = EvalDB(db_path)
-    rows = db.scores(run)
-    best = db.best_epoch(run)
-    db.close()
+    try:
+        rows = db.scores(run)
+        best = db.best_epoch(run)
+    finally:
+        db.close()
+    history = _history(run_dir, local, remote)
+    out.mkdir(parents=True, exist_ok=True)
     newest = ckpt.newest_valid(run_dir, log=lambda s: None)
     if newest is None:
         raise ckpt.CheckpointError(f"{run_dir}: no valid checkpoint to report on")
@@ -127,9 +131,7 @@ def write_report(
             test_rows += _figures(
                 out, "test", sc.sequence, st, st.poses(sc.sequence), model, cfg, figures
             )
-    if remote:
-        ckpt.download(ckpt.join(run_dir, "metrics.jsonl"), local / "metrics.jsonl")
-    curves = _loss_png(out / "loss.png", local / "metrics.jsonl")
+    curves = _loss_png(out / "loss.png", history)
     val_curve = _validation_png(out / "validation.png", rows)
     page = _html(
         run, rows, best, baseline_rows, figures, curves, on_disk, test_rows, test_missing, val_curve
@@ -209,12 +211,23 @@ def _errors_png(path: Path, name: str, results: dict[str, metrics.KittiResult]) 
     return path.name
 
 
-def _loss_png(path: Path, metrics_path: Path) -> str | None:
+def _history(run_dir, local: Path, remote: bool) -> list[dict]:
+    """The records of the run's metrics.jsonl ([] without one; fetched into ``local`` from a
+    URI): a damaged line is :class:`trainer.runlog.RunLogError` naming the run's file and the
+    line; a last line cut short (a run being written, or killed while writing) is left out."""
+    metrics_path = local / "metrics.jsonl"
+    if remote:
+        ckpt.download(ckpt.join(run_dir, "metrics.jsonl"), metrics_path)
     if not metrics_path.is_file():
-        return None
+        return []
+    where = ckpt.describe(ckpt.join(run_dir, "metrics.jsonl")) if remote else None
+    return read_records(metrics_path, where)[0]
+
+
+def _loss_png(path: Path, history: list[dict]) -> str | None:
+    """The loss curves of the run's "epoch" records (None without one)."""
     epochs = {}
-    for line in metrics_path.read_text().splitlines():
-        r = json.loads(line)
+    for r in history:
         if r.get("kind") == "epoch":
             epochs[r["epoch"]] = r  # a resumed run rewrites an epoch: the last one counts
     if not epochs:

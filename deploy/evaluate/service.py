@@ -38,6 +38,7 @@ class ServeReport:
     failed: list[int] = field(default_factory=list)
     skipped: int = 0
     best: tuple[int, float] | None = None
+    damaged: list[str] = field(default_factory=list)  # checkpoints whose meta.json is damaged
 
 
 def score_checkpoint(
@@ -108,14 +109,25 @@ def score_once(
     sequences: list[str] | None = None,
     out_root: str | Path | None = None,
     log=print,
+    noted: set[str] | None = None,
 ) -> ServeReport:
-    """One pass over the run's complete checkpoints (``run_dir``: a path or URI)."""
+    """One pass over the run's complete checkpoints (``run_dir``: a path or URI). A checkpoint
+    whose meta.json is damaged is named in a line (once per checkpoint over the passes that
+    share ``noted``) and skipped: without a readable meta.json it has no content hash to be
+    recorded under, and is looked at again next pass (a copy in progress reads whole then)."""
     run_dir = _run_dir(run_dir)
     run = ckpt.name(run_dir)
     report = ServeReport()
+    noted = set() if noted is None else noted
     for d in reversed(ckpt.listed(run_dir)):  # oldest first
         try:
             ckpt.read_meta(d)
+        except ckpt.DamagedMetaError as exc:
+            report.damaged.append(ckpt.name(d))
+            if ckpt.describe(d) not in noted:
+                noted.add(ckpt.describe(d))
+                log(f"evaluate serve: {run} {ckpt.name(d)}: skipped: {exc}")
+            continue
         except ckpt.CheckpointError:
             continue  # still being written (no meta.json yet) or not ours
         if not ckpt.exists(ckpt.join(d, ckpt.STATE)):
@@ -211,12 +223,14 @@ def serve(
     """Score new checkpoints every ``interval_s`` until interrupted (``once``: one pass)."""
     db = EvalDB(db_path)
     total = ServeReport()
+    noted: set[str] = set()  # damaged checkpoints already named: one line each, not per pass
     try:
         while True:
-            r = score_once(run_dir, db, store, sequences, log=log)
+            r = score_once(run_dir, db, store, sequences, log=log, noted=noted)
             total.scored += r.scored
             total.failed += r.failed
             total.skipped += r.skipped
+            total.damaged = r.damaged
             total.best = r.best
             if once:
                 return total
