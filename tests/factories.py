@@ -12,6 +12,22 @@ from core.store.codec import encode_image
 from ingest.kitti import write_sequence
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+"""Real data shared between checkouts (KITTI ground truth, sample MCAP files): ``../shared/data``
+beside the checkout, the one place every test looks. Tests reach it through :func:`shared`."""
+
+
+def shared(relative: str) -> Path:
+    """``SHARED_DATA / relative``, or skip the calling test with a message naming the folder it
+    looked in (a checkout without ``../shared/data`` skips these tests, it does not fail them)."""
+    import pytest
+
+    path = SHARED_DATA / relative
+    if not path.exists():
+        pytest.skip(
+            f"shared data {relative} is missing: looked for {path} (../shared/data beside the "
+            "checkout; see its SOURCES.md files)"
+        )
+    return path
 
 
 def make_poses(n: int, seed: int = 0, speed: float = 1.0) -> np.ndarray:

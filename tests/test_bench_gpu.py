@@ -5,6 +5,7 @@ modes, the summary lines, the JSON, a failing mode, a SIGTERM, DDP over gloo. Th
 from __future__ import annotations
 
 import json
+import math
 import re
 import signal
 import subprocess
@@ -69,8 +70,9 @@ def test_modes_summary_json_and_a_failing_mode(tmp_path):
     assert list(rows) == modes
     assert "injected failure" in rows.pop("bf16-cl-compile")["error"]
     for name, r in rows.items():
-        assert r["pairs_s"] > 0 and "error" not in r
-        assert r["step_s"] > 0 and r["tflops"] > 0 and r["mfu"] is None  # no CPU peak
+        assert 0 < r["pairs_s"] < math.inf and "error" not in r
+        assert 0 < r["step_s"] < math.inf and 0 < r["tflops"] < math.inf
+        assert r["mfu"] is None  # no CPU peak
         assert s[f"gpu_{name.replace('-', '_')}_pairs_s"][0] == pytest.approx(
             r["pairs_s"], abs=0.01
         )
@@ -134,7 +136,7 @@ def test_peaks_and_modes():
     assert train_gpu.peaks_for("Some GPU")[1] == {}
     m = train_gpu.Mode.parse("bf16-cl-compile")
     assert (m.precision, m.channels_last, m.compile) == ("bf16", True, True)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="unknown mode 'fp16': a precision"):
         train_gpu.Mode.parse("fp16")
     cpu = torch.device("cpu")
     assert train_gpu.peak_table(cpu, "bf16=100,fp32=10")[1] == {"bf16": 100.0, "fp32": 10.0}

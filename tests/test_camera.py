@@ -210,7 +210,7 @@ def test_model_camera_must_be_centred_and_valid():
         ModelConfigError, match=r"'cx' is 600.0 px.*\(image_width - 1\) / 2 = 639.5"
     ):
         ModelConfig(cx=600.0)
-    with pytest.raises(ModelConfigError, match="'cy'"):
+    with pytest.raises(ModelConfigError, match=r"'cy' is 36.0 px.*\(image_height - 1\) / 2 = 35.5"):  # fmt: skip
         ModelConfig(image_width=128, image_height=72, cy=36.0)
     with pytest.raises(ModelConfigError, match="'fx' must be > 0"):
         ModelConfig(fx=-1.0)

@@ -109,9 +109,9 @@ def test_sequences_without_poses(tmp_path):
 
 
 def test_bad_spec():
-    with pytest.raises(StoreError, match="clip_length"):
+    with pytest.raises(StoreError, match="clip spec field clip_length is 1; it must be >= 2"):
         ClipSpec(clip_length=1)
-    with pytest.raises(StoreError, match="hflip_prob"):
+    with pytest.raises(StoreError, match=r"field hflip_prob is 2.0; it must be in \[0, 1\]"):
         ClipSpec(hflip_prob=2.0)
 
 

@@ -1,6 +1,7 @@
 """``evaluate serve``: every checkpoint scored exactly once, across restarts and racing services."""
 
 import json
+import math
 import subprocess
 import sys
 
@@ -30,12 +31,12 @@ def test_scores_each_checkpoint_once_and_marks_the_best(tmp_path):
     db = EvalDB(tmp_path / "eval.sqlite")
     rows = db.scores("run")
     assert [(r["epoch"], r["sequence"]) for r in rows] == [(0, "v"), (1, "v"), (2, "v")]
-    assert all(r["segments"] > 0 and r["t_rel"] > 0 for r in rows)
+    assert all(r["segments"] > 0 and 0 < r["t_rel"] < math.inf for r in rows)  # NaN, inf fail
     best = db.best_epoch("run")
     assert best[0] == min(rows, key=lambda r: r["t_rel"])["epoch"]
     assert any("best epoch" in s for s in said)
     assert any(" v t_rel " in s and "% (scale-aligned " in s and "scale fit x" in s for s in said)
-    assert all(r["t_rel_scale_aligned"] > 0 and r["scale_fit"] is not None for r in rows)
+    assert all(0 < r["t_rel_scale_aligned"] < math.inf and 0 < r["scale_fit"] < math.inf for r in rows)  # fmt: skip
     assert (rundir / "eval" / "epoch_0002" / "v.txt").is_file()
 
 

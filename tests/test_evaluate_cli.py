@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 import pytest
-from factories import SHARED_DATA, make_poses
+from factories import make_poses, shared
 
 from core.trajectory_io import write_kitti_poses, write_tum
 from deploy.evaluate.cli import main
@@ -64,9 +64,7 @@ def test_bad_inputs_say_which_file(tmp_path, capsys):
 
 
 def test_published_result_from_the_command_line(capsys):
-    folder = SHARED_DATA / "kitti_poses"
-    if not folder.is_dir():
-        pytest.skip(f"{folder} missing: the shared KITTI ground truth is not beside the project")
+    folder = shared("kitti_poses")
     est = folder / "example_predictions" / "example_1" / "10.txt"
     assert main(["poses", "--gt", str(folder / "10.txt"), "--est", str(est), "--json"]) == 0
     row = json.loads(capsys.readouterr().out)

@@ -112,7 +112,11 @@ def test_register_refuses_a_clash_or_a_bad_entry(toy):
     with pytest.raises(ValueError, match="'toy' is registered already"):
         formats.register(toy)
     assert formats.register(toy, replace=True) is toy
-    for name, file in (("to y", "model.x"), ("x", "sub/model.x"), ("x", "model.json")):
-        with pytest.raises(ValueError):
+    for name, file, what in (
+        ("to y", "model.x", "letters, digits, '-' and '_' only"),
+        ("x", "sub/model.x", "must be a plain, non-.json name"),
+        ("x", "model.json", "must be a plain, non-.json name"),
+    ):
+        with pytest.raises(ValueError, match=what):
             formats.register(formats.ExportFormat(name, file, write_npz, run_npz))
     assert formats.names() == ("torchscript", "onnx", "toy")

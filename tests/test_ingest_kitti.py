@@ -88,7 +88,7 @@ def test_failure_leaves_an_existing_store_as_it_was(tmp_path):
     ingest_kitti(src, tmp_path / "store", sequences=["00"], progress=False, frames_per_shard=2)
     before = (tmp_path / "store" / "manifest.json").read_bytes()
     (src / "sequences/01/image_2/000004.png").write_bytes(b"")
-    with pytest.raises(IngestError, match="000004.png"):
+    with pytest.raises(IngestError, match=r"01/image_2/000004.png: not a decodable image \(empty"):
         ingest_kitti(src, tmp_path / "store", sequences=["01"], progress=False, frames_per_shard=2)
     assert (tmp_path / "store" / "manifest.json").read_bytes() == before
     assert ClipStore.open(tmp_path / "store", verify=True).sequences == ["00"]

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from factories import SHARED_DATA, make_poses
+from factories import make_poses, shared
 
 from core.store import ClipStore
 from ingest.cli import main
@@ -157,16 +157,15 @@ def test_an_empty_or_foreign_file_is_not_an_mcap(tmp_path, capsys, content):
     assert not (tmp_path / "s" / "manifest.json").exists()
 
 
-def test_real_logs_without_cameras(capsys):
-    folder = SHARED_DATA / "mcap"
-    if not folder.is_dir():
-        pytest.skip(f"{folder} missing: the shared MCAP samples are not beside the project")
+def test_real_logs_without_cameras(capsys, tmp_path):
+    folder = shared("mcap")
     for log in sorted(folder.glob("*.mcap")):
         assert main(["mcap", str(log), "--list-topics"]) == 0
         out = capsys.readouterr().out
         assert str(log) in out
         with pytest.raises(IngestError, match="no camera topic"):
-            ingest_mcap([log], "/tmp/never-written", progress=False)
+            ingest_mcap([log], tmp_path / "never-written", progress=False)
+        assert not (tmp_path / "never-written").exists()
     assert "/odom" in (
         main(["mcap", str(folder / "evo_nav2_turtlebot.mcap"), "--list-topics"])
         or capsys.readouterr().out

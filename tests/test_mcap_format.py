@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from factories import shared
 from scipy.spatial.transform import Rotation
 
 from core.geometry import interpolate_poses
@@ -26,7 +27,6 @@ from ingest.mcap.decode import _BAYER_CODES
 from ingest.mcap.poses import R_BODY_OPTICAL
 from ingest.mcap.writer import bayer_mosaic
 
-DATA = Path("/work/shared/data/mcap")
 T0 = 1_700_000_000_000_000_000  # a realistic epoch in ns, to exercise precision
 DT = 50_000_000  # 20 Hz
 
@@ -301,11 +301,10 @@ def test_topic_selection(tmp_path):
 
 
 def sample_files() -> list[Path]:
-    if not DATA.is_dir():
-        pytest.skip(f"sample MCAP folder {DATA} is missing (see /work/shared/data/mcap/SOURCES.md)")
-    files = sorted(DATA.glob("*.mcap"))
+    folder = shared("mcap")
+    files = sorted(folder.glob("*.mcap"))
     if not files:
-        pytest.skip(f"no .mcap files in {DATA}")
+        pytest.skip(f"no .mcap files in {folder}")
     return files
 
 
@@ -328,9 +327,7 @@ def test_sample_files_list_topics_and_have_no_camera():
 
 
 def test_nav2_odom_is_a_pose_topic():
-    path = DATA / "evo_nav2_turtlebot.mcap"
-    if not path.exists():
-        pytest.skip(f"{path} is missing")
+    path = shared("mcap/evo_nav2_turtlebot.mcap")
     topics = {t.topic: t for t in list_topics(path)}
     assert topics["/odom"].role == "pose" and topics["/odom"].message_count == 2639
     assert topics["/tf"].role == "tf" and topics["/tf_static"].role == "tf"

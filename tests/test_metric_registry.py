@@ -55,7 +55,7 @@ def test_registering_refuses_what_would_break_a_table():
     for bad in ("Toy", "1toy", "toy-error", "toy error", ""):
         with pytest.raises(ValueError, match="lower-case letters"):
             Metric(name=bad, unit="m", compute=compute)
-    with pytest.raises(ValueError, match="better"):
+    with pytest.raises(ValueError, match="better='smaller', expected"):
         Metric(name="toy", unit="m", compute=compute, better="smaller")
     for name in ("segments", "split", "scale"):  # a column or JSON key that is not a metric
         with pytest.raises(ValueError, match="taken"):

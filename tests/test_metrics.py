@@ -2,9 +2,10 @@
 
 import numpy as np
 import pytest
-from factories import SHARED_DATA
+from factories import SHARED_DATA, shared
 
 from core import metrics
+from core.errors import GeometryError
 from core.geometry import pose6_to_matrix
 from core.trajectory_io import read_kitti_poses, read_kitti_poses_indexed
 
@@ -58,9 +59,9 @@ def test_missing_frames_and_errors():
     seg = metrics.kitti_segments(gt, est)
     assert len(seg) and seg.first.min() >= 10
     assert metrics.kitti_metrics(gt, est).ate == 0
-    with pytest.raises(Exception, match="one pose per"):
+    with pytest.raises(GeometryError, match=r"estimate has shape \(10, 4, 4\) but the ground truth \(400, 4, 4\): one pose per ground-truth frame"):  # fmt: skip
         metrics.kitti_segments(gt, est[:10])
-    with pytest.raises(Exception, match="alignment"):
+    with pytest.raises(GeometryError, match=r"alignment 'affine': expected one of \('none', 'scale'"):  # fmt: skip
         metrics.align(gt, est, "affine")
     short = metrics.kitti_metrics(straight(50), straight(50))
     assert short.segments == 0 and np.isnan(short.t_rel)
@@ -95,8 +96,7 @@ ORACLE = [  # file, sequence, align, t_rel %, r_rel deg/100m, ATE m (kitti_poses
 
 
 def _need_shared():
-    if not KITTI.is_dir():
-        pytest.skip(f"{KITTI} missing: the shared KITTI ground truth is not beside the project")
+    shared("kitti_poses")
 
 
 @pytest.mark.parametrize(("name", "seq", "how", "t_rel", "r_rel", "ate"), ORACLE)

@@ -323,25 +323,25 @@ def test_config_defaults_and_roundtrip():
 
 
 def test_from_dict_unknown_key():
-    with pytest.raises(ModelConfigError, match="hidden_size"):
+    with pytest.raises(ModelConfigError, match=r"unknown model config key\(s\) \['hidden_size'\]; known keys"):  # fmt: skip
         ModelConfig.from_dict({"hidden_size": 3, "width": 0.5})
 
 
 @pytest.mark.parametrize(
-    ("kw", "field"),
+    ("kw", "message"),
     [
-        ({"variant": "DeepVO"}, "variant"),
-        ({"width": 0}, "width"),
-        ({"width": -1.0}, "width"),
-        ({"dropout": 1.0}, "dropout"),
-        ({"dropout": -0.1}, "dropout"),
-        ({"gru_layers": 0}, "gru_layers"),
-        ({"gru_hidden": 0}, "gru_hidden"),
-        ({"image_height": 384.0}, "image_height"),
+        ({"variant": "DeepVO"}, r"'variant' is 'DeepVO'; expected one of \('PoseConvGRU'"),
+        ({"width": 0}, "'width' must be > 0, got 0.0"),
+        ({"width": -1.0}, "'width' must be > 0, got -1.0"),
+        ({"dropout": 1.0}, r"'dropout' must be in \[0, 1\), got 1.0"),
+        ({"dropout": -0.1}, r"'dropout' must be in \[0, 1\), got -0.1"),
+        ({"gru_layers": 0}, "'gru_layers' must be >= 1, got 0"),
+        ({"gru_hidden": 0}, "'gru_hidden' must be >= 1, got 0"),
+        ({"image_height": 384.0}, "'image_height' must be an integer, got 384.0"),
     ],
 )
-def test_bad_config_names_field(kw, field):
-    with pytest.raises(ModelConfigError, match=field):
+def test_bad_config_names_field(kw, message):
+    with pytest.raises(ModelConfigError, match=f"^model config field {message}"):
         ModelConfig(**kw)
 
 

@@ -1,5 +1,7 @@
 """``evaluate nightly``: two nights end to end; the second sees the first; a regression fails."""
 
+import math
+
 import torch
 from factories import make_store
 from trainer_setup import tiny_config
@@ -28,7 +30,7 @@ def test_two_nights_and_a_regression(tmp_path, capsys):
     md = (tmp_path / "nightly" / second.night / "summary.md").read_text()
     assert "| t_rel % | t_rel % (scale-aligned) | scale fit |" in md
     (row,) = second.rows
-    assert row["t_rel_scale_aligned"] > 0 and row["scale_fit"] > 0  # the model moves
+    assert 0 < row["t_rel_scale_aligned"] < math.inf and 0 < row["scale_fit"] < math.inf  # it moves
     assert f"{row['t_rel_scale_aligned']:.3f} | {row['scale_fit']:.3f}" in md
     page = (tmp_path / "nightly" / second.night / "tiny" / "report" / "report.html").read_text()
     assert (

@@ -11,6 +11,7 @@ import time
 import pytest
 from factories import make_kitti
 
+from core.errors import StoreError
 from core.store import ClipStore
 from ingest.cli import main
 from ingest.from_kitti import ingest_kitti
@@ -61,7 +62,7 @@ def test_kill_9_then_rerun_to_s3_gives_the_same_store(s3, tmp_path):
     done_before = len(_keys(s3, "s/shards/00/"))
     assert 5 <= done_before < 120, "the kill came too late to test anything"
     assert "s/manifest.json" not in _keys(s3, "s/")
-    with pytest.raises(Exception, match="incomplete"):
+    with pytest.raises(StoreError, match="no manifest.json: the store is incomplete"):
         ClipStore.open(s3.uri("s"))
     rerun = subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=env)
     assert rerun.returncode == 0, rerun.stderr

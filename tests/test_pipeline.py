@@ -54,6 +54,8 @@ def test_synth_ingest_train(tmp_path):
         "--run-dir", str(rundir), "--epochs", "2",
         "--set", "model.image_width=96", "--set", "model.image_height=72", "--set", "model.width=0.0625",
         "--set", 'data.train_sequences=["00"]', "--set", 'data.val_sequences=["01"]', "--set", "data.num_workers=0",
+        # the demo config's eval.db is demo-out/eval.sqlite, relative: in the checkout
+        "--set", f"eval.db={json.dumps(str(tmp_path / 'eval.sqlite'))}",
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     rows = [json.loads(line) for line in (rundir / "metrics.jsonl").read_text().splitlines()]
@@ -61,7 +63,7 @@ def test_synth_ingest_train(tmp_path):
     assert (rundir / "epoch_0001" / "meta.json").is_file()
 
 
-def test_ingest_help_lists_commands():
+def test_ingest_help_lists_commands(tmp_path):
     r = run("-m", "ingest.cli", "--help")
     assert (
         r.returncode == 0
@@ -69,5 +71,6 @@ def test_ingest_help_lists_commands():
         and "synth" in r.stdout
         and "examples:" in r.stdout
     )
-    r = run("-m", "ingest.cli", "synth", "--out", "/tmp/x", "--size", "10x10", "-q")
+    r = run("-m", "ingest.cli", "synth", "--out", str(tmp_path / "x"), "--size", "10x10", "-q")
     assert r.returncode == 1 and r.stderr.startswith("ingest synth: error:")
+    assert not (tmp_path / "x").exists()

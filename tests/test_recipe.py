@@ -5,6 +5,7 @@ weight averaging and the learning-rate schedule (all resumable), the shipped two
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from factories import make_store
 from trainer_setup import records, tiny_config, tiny_store
 
 from core import geometry
+from core.errors import ClipRangeError, StoreError
 from core.evaldb import EvalDB
 from core.store import ClipDataset, ClipSpec, ClipStore
 from core.store.clips import target_stats
@@ -98,15 +100,20 @@ def test_prune_leaves_incomplete_checkpoints_and_deletes_meta_first(tmp_path):
 
 
 def test_slice_names_parse_and_overlap():
-    assert parse_sequence("08[3430:4071]") == parse_sequence("08[3430:4071]")
+    r = parse_sequence("08[3430:4071]")
+    assert (r.name, r.start, r.stop, r.whole) == ("08", 3430, 4071, False)
     r = parse_sequence("08[3430:]")
     assert (r.name, r.start, r.stop) == ("08", 3430, None)
     assert str(parse_sequence("08[:10]")) == "08[0:10]" and parse_sequence("08").whole
     assert file_stem("08[3430:4071]") == "08_3430-4071" and file_stem("05") == "05"
     assert overlapping(["08"], ["08[3430:4071]"]) == [("08", "08[3430:4071]")]
     assert overlapping(["08[0:3430]"], ["08[3430:4071]"]) == []
-    for bad in ("08[5:5]", "08[a:b]", "08[3:"):
-        with pytest.raises(Exception, match="08"):
+    for bad, what in (
+        ("08[5:5]", r"the slice is empty \(stop <= start\)"),
+        ("08[a:b]", r"expected NAME or NAME\[START:STOP\]"),
+        ("08[3:", r"expected NAME or NAME\[START:STOP\]"),
+    ):
+        with pytest.raises(StoreError, match=f"^sequence {re.escape(repr(bad))}: {what}"):
             parse_sequence(bad)
 
 
@@ -146,7 +153,7 @@ def test_a_validation_slice_shares_no_pair_with_the_training_slice(tmp_path):
     assert seen_train and seen_val and not seen_train & seen_val
     assert store.num_frames("08[40:60]") == 20 and store.frame_ids("08[40:60]")[0] == 40
     np.testing.assert_array_equal(store.image("08[40:60]", 0), store.image("08", 40))
-    with pytest.raises(Exception, match="has 60 frames"):
+    with pytest.raises(ClipRangeError, match=r"slice 08\[50:70\] asks for positions 50\.\.69, but sequence 08 has 60 frames \(0\.\.59\)"):  # fmt: skip
         store.num_frames("08[50:70]")
 
 
@@ -234,7 +241,9 @@ def test_stage_two_config_loads_stage_one_encoder(tmp_path):
     small = [f"data.store={json.dumps(str(store))}", 'data.train_sequences=["a", "b"]',
              'data.val_sequences=["v"]', "data.test_sequences=[]", "data.clip_length=3",
              "data.clip_stride=2", "data.num_workers=0", "model.width=0.0625",
-             "model.image_width=72", "model.image_height=72", "epochs=1"]  # fmt: skip
+             "model.image_width=72", "model.image_height=72", "epochs=1",
+             # the shipped configs' eval.db is runs/eval.sqlite, relative: in the checkout
+             f"eval.db={json.dumps(str(tmp_path / 'eval.sqlite'))}"]  # fmt: skip
     one = load_config(ROOT / "configs" / "paper-onlycnn.toml",
                       [*small, f"run_dir={json.dumps(str(tmp_path / 'one'))}"])  # fmt: skip
     assert one.model.variant == "onlyCNN"

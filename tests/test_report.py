@@ -9,6 +9,7 @@ from trainer_setup import tiny_config
 
 from deploy.evaluate.cli import main
 from deploy.evaluate.service import serve
+from trainer.config import ConfigError
 from trainer.loop import LocalContext, run
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -141,5 +142,5 @@ def test_the_generalisation_split_is_scored_labelled_and_never_selects(tmp_path)
     per_epoch = [r for r in _rows(page) if r and r[1] == "generalisation test"]
     assert [r[2] for r in per_epoch] == ["g", "g"]
     assert any(r and r[1] == "g (generalisation test)" for r in _rows(page))  # its baselines
-    with pytest.raises(Exception, match="generalisation sequence"):
+    with pytest.raises(ConfigError, match="generalisation sequence a shares frames with a; give"):
         tiny_config(store, rundir, 'data.generalisation_sequences=["a"]')

@@ -328,14 +328,14 @@ def test_unknown_distortion_model(tmp_path):
 def test_damaged_bags(bag, tmp_path):
     import shutil
 
-    from mcap.exceptions import McapError
+    from mcap.stream_reader import CRCValidationError
 
     def copy(name):
         return shutil.copytree(bag.path, tmp_path / name)
 
     no_meta = copy("no_meta")
     rb.drop_metadata(no_meta)
-    with pytest.raises((ReaderError, FileNotFoundError), match="metadata"):
+    with pytest.raises(FileNotFoundError, match="^Expected metadata file .* does not exist"):
         Reader(no_meta)
 
     no_split = copy("no_split")
@@ -347,7 +347,7 @@ def test_damaged_bags(bag, tmp_path):
     path, _ = rb.corrupt_split(bad, 1)
     with open(path, "rb") as f:  # silently garbled without CRC checks...
         assert sum(1 for _ in make_reader(f).iter_messages()) > 0
-    with open(path, "rb") as f, pytest.raises((ValueError, McapError)):
+    with open(path, "rb") as f, pytest.raises(CRCValidationError, match="crc validation failed"):
         list(make_reader(f, validate_crcs=True).iter_messages())
     with Reader(bad) as reader, pytest.raises(ReaderError, match="checksum"):  # ...not here
         list(reader.messages())

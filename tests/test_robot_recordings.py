@@ -15,6 +15,7 @@ import pytest
 pytest.importorskip("rosbags", reason="rosbags is a dependency (ingest rosbag)")
 
 import robot_bags  # noqa: E402
+from factories import shared  # noqa: E402
 from test_deploy import tiny_checkpoint  # noqa: E402
 
 from core.store import ClipStore  # noqa: E402
@@ -144,11 +145,7 @@ def test_list_topics_prints_the_topics_and_the_tf_tree(bags, capsys):
 
 
 def test_list_topics_on_real_tf_data(capsys):
-    path = (
-        Path(__file__).resolve().parents[2] / "shared" / "data" / "mcap" / "evo_nav2_turtlebot.mcap"
-    )
-    if not path.is_file():
-        pytest.skip(f"{path} is missing (see shared/data/mcap/SOURCES.md)")
+    path = shared("mcap/evo_nav2_turtlebot.mcap")
     rc, text = _ingest(["mcap", str(path), "--list-topics"], capsys)
     assert rc == 0
     assert (

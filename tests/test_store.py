@@ -133,7 +133,7 @@ def test_add_sequence_to_existing_store(tmp_path):
 def test_failed_write_leaves_previous_store(tmp_path):
     make_store(tmp_path, {"a": 5})
     before = (tmp_path / "manifest.json").read_text()
-    with pytest.raises(RuntimeError):
+    with pytest.raises(RuntimeError, match="^crash mid-sequence$"):  # ours, not the writer's
         with StoreWriter(tmp_path, frames_per_shard=2) as w:
             w.begin_sequence("b", SequenceMeta())
             for k in range(5):
@@ -173,7 +173,7 @@ def test_damaged_shard(tmp_path):
     data[len(data) // 2] ^= 0xFF
     shard.write_bytes(bytes(data))
     ClipStore.open(tmp_path)  # same size: only a full verify sees it
-    with pytest.raises(ChecksumError, match=shard.name):
+    with pytest.raises(ChecksumError, match=f"sha256 mismatch in 1 shard\\(s\\): shards/a/{shard.name}"):  # fmt: skip
         ClipStore.open(tmp_path, verify=True)
     shard.write_bytes(bytes(data[:-10]))
     with pytest.raises(ChecksumError, match="bytes, manifest says"):

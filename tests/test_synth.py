@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
+from factories import SHARED_DATA, shared
 
 from core.trajectory_io import read_kitti_poses
 from ingest.errors import IngestError
@@ -23,13 +23,11 @@ from ingest.synth.generate import _setup
 from ingest.synth.randomise import HELDOUT, TRAIN, draw_look
 from ingest.synth.road import CAMERA_HEIGHT
 
-SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 KITTI_04 = SHARED_DATA / "kitti_poses" / "04.txt"
 
 
 def _needs_kitti() -> None:
-    if not KITTI_04.is_file():
-        pytest.skip(f"{KITTI_04} is missing (KITTI ground-truth poses live in /work/shared/data)")
+    shared("kitti_poses/04.txt")
 
 
 @pytest.fixture(scope="module")
@@ -76,9 +74,9 @@ def test_generated_motion_is_deterministic():
 
 
 def test_motion_rejects_bad_arguments():
-    with pytest.raises(IngestError):
+    with pytest.raises(IngestError, match="num_frames must be >= 1, got 0"):
         generate_motion(0, seed=0)
-    with pytest.raises(IngestError):
+    with pytest.raises(IngestError, match="rate_hz must be positive, got 0.0"):
         generate_motion(10, seed=0, rate_hz=0.0)
 
 
@@ -89,7 +87,9 @@ def test_pose_file_is_rebased_and_subsampled():
     want = np.linalg.inv(raw[10])[None] @ raw[10:25:3]
     np.testing.assert_allclose(got, want, atol=1e-12)
     np.testing.assert_allclose(got[0], np.eye(4), atol=1e-12)
-    with pytest.raises(IngestError, match="04.txt"):
+    with pytest.raises(
+        IngestError, match=r"04.txt: holds 271 poses; 271 frames from 1 .* need 272"
+    ):
         load_pose_file(KITTI_04, num_frames=len(raw), start=1)
 
 
@@ -157,7 +157,7 @@ def test_renderer_handles_any_size_and_rejects_tiny(moving):
     poses, world, _ = moving
     for w, h in ((16, 16), (64, 32), (97, 41)):
         assert Renderer(world, w, h).render(poses[5]).shape == (h, w, 3)
-    with pytest.raises(IngestError):
+    with pytest.raises(IngestError, match="image size 8x64 is too small"):
         Renderer(world, 8, 64)
 
 
@@ -223,10 +223,10 @@ def test_sequence_from_a_kitti_pose_file(tmp_path):
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        (dict(num_frames=1), "num_frames"),
+        (dict(num_frames=1), "num_frames must be at least 2, got 1"),
         (dict(num_frames=5, width=8), "too small"),
         (dict(num_frames=5, height=15), "too small"),
-        (dict(), "num_frames"),
+        (dict(), "give num_frames or a pose_file"),
     ],
 )
 def test_sequence_rejects_bad_arguments(tmp_path, kwargs, match):
@@ -237,9 +237,9 @@ def test_sequence_rejects_bad_arguments(tmp_path, kwargs, match):
 def test_sequence_rejects_a_short_pose_file(tmp_path):
     _needs_kitti()
     n = len(read_kitti_poses(KITTI_04))
-    with pytest.raises(IngestError, match="04.txt"):
+    with pytest.raises(IngestError, match=rf"04.txt: holds {n} poses; {n} frames from 5 .* need {n + 5}"):  # fmt: skip
         generate_sequence(tmp_path, "04", num_frames=n, start=5, pose_file=KITTI_04)
-    with pytest.raises(IngestError, match="04.txt"):
+    with pytest.raises(IngestError, match=r"04.txt: start must be >= 0 and stride >= 1 \(got 0, 0\)"):  # fmt: skip
         generate_sequence(tmp_path, "04", num_frames=10, stride=0, pose_file=KITTI_04)
 
 

@@ -9,7 +9,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from factories import SHARED_DATA
+from factories import SHARED_DATA, shared
 from scipy.spatial.transform import Rotation
 
 from ingest.errors import IngestError
@@ -455,8 +455,7 @@ def test_no_path_unknown_frames_and_several_roots():
 def turtlebot():
     """The recording's TF tree (all of /tf and /tf_static through transforms_of), its /tf
     samples, and /odom as (stamps, T_odom_base (N, 4, 4), frame_id, child_frame_id)."""
-    if not TURTLEBOT.is_file():
-        pytest.skip(f"{TURTLEBOT} missing: the shared MCAP samples are not beside the project")
+    shared("mcap/evo_nav2_turtlebot.mcap")
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory
 

@@ -39,9 +39,9 @@ def test_overrides_and_errors(tmp_path):
         None, ["optim.lr=3e-4", "model.variant=onlyCNN-cons", "scaling.num_workers=4"]
     )
     assert cfg.optim.lr == 3e-4 and cfg.model.consistency and cfg.model.architecture == "onlyCNN"
-    with pytest.raises(ConfigError, match="optim"):
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) in \[optim\]: 'nope'; known: amsgrad"):
         load_config(None, ["optim.nope=1"])
-    with pytest.raises(ConfigError, match="epochs"):
+    with pytest.raises(ConfigError, match="config field epochs must be int, got 'ten'"):
         load_config(None, ["epochs=ten"])
 
 
@@ -213,9 +213,9 @@ def test_unknown_keys_suggest_and_sequences_are_checked_against_the_store(tmp_pa
             r"data.hflip_prob is 1.5; it must be in \[0, 1\] \(a probability\)",
         ),
         ("optim.batch_size=0", r"optim.batch_size is 0; it must be >= 1"),
-        ("data.clip_length=1", "data.clip_length is 1"),
-        ("optim.lr=-1e-4", "optim.lr"),
-        ("scaling.cpus_per_worker=0", "scaling.cpus_per_worker"),
+        ("data.clip_length=1", r"data.clip_length is 1; it must be >= 2 \(frames a clip"),
+        ("optim.lr=-1e-4", r"optim.lr is -0.0001; it must be >= 1e-12 \(a learning rate\)"),
+        ("scaling.cpus_per_worker=0", r"scaling.cpus_per_worker is 0.0; it must be >= 0.001"),
     ],
 )
 def test_values_out_of_range_are_refused(override, message):

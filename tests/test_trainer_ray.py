@@ -2,6 +2,7 @@
 (``ray job submit`` against a ``ray start --head`` cluster: test_trainer_job.py.)"""
 
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -157,7 +158,7 @@ def test_each_epoch_is_scored_during_training(ray_local, tmp_path):
     assert result.error is None
     rows = EvalDB(db).scores("run")
     assert [(r["epoch"], r["sequence"]) for r in rows] == [(0, "v"), (1, "v")]
-    assert all(r["t_rel"] > 0 for r in rows)
+    assert all(0 < r["t_rel"] < math.inf for r in rows)  # NaN and inf fail
     # A service started afterwards finds nothing left to score.
     assert serve(tmp_path / "run", db, once=True, log=lambda s: None).scored == []
 

@@ -4,7 +4,7 @@ import io
 
 import numpy as np
 import pytest
-from factories import SHARED_DATA, make_poses
+from factories import make_poses, shared
 
 from core.errors import PoseFileError
 from core.trajectory_io import read_kitti_poses, read_tum, write_kitti_poses, write_tum
@@ -76,9 +76,7 @@ def test_tum_malformed(row, message):
 
 
 def test_reads_real_kitti_ground_truth():
-    path = SHARED_DATA / "kitti_poses" / "04.txt"
-    if not path.is_file():
-        pytest.skip(f"{path} missing: the shared KITTI ground truth is not beside the project")
+    path = shared("kitti_poses/04.txt")
     poses = read_kitti_poses(path)
     assert poses.shape == (271, 4, 4)
     np.testing.assert_allclose(poses[0], np.eye(4), atol=1e-6)
