@@ -143,6 +143,13 @@ class ScalingConfig:
     """Custom Ray resources each worker also needs: ``{trainer_slot = 1}`` places at most one
     worker on each node started with ``ray start --resources '{"trainer_slot": 1}'`` (one rank
     per node, or ranks kept off the head)."""
+    placement_timeout_s: float = 600.0
+    """Seconds to wait for the cluster to place the workers (every worker's resources at
+    once) before the run fails with a one-line error saying what it asks and what the cluster
+    has; the wait is reported once a minute (``trainer.placement``). 0 waits for ever (an
+    autoscaling cluster, or nodes still to join). An ask larger than the whole cluster is said
+    before training and waited for too, as nodes may join; a private Ray instance cannot grow,
+    so there it fails at once. Not a training setting: it changes no result."""
 
 
 @dataclass
@@ -284,6 +291,7 @@ RANGES = (
     ("epochs", 0, None, "epochs"),
     ("scaling.num_workers", 1, None, "Ray Train workers"),
     ("scaling.cpus_per_worker", 1e-3, None, "CPUs"),
+    ("scaling.placement_timeout_s", 0.0, None, "seconds (0: wait for ever)"),
     ("checkpoint.keep", 0, None, "checkpoints (0: all)"),
     ("checkpoint.max_failures", 0, None, "worker-group failures"),
     ("eval.cpus", 0.0, None, "CPUs"),

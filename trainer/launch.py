@@ -18,6 +18,15 @@ unless ``verbose`` (``python -m trainer.main -v``): ``ray.init(logging_level=...
 driver, ``RunConfig(logging_config=LoggingConfig(log_level=...))`` for Ray Train's
 ``ray.train.*`` loggers in the controller and the workers, and the workers' file-named
 loggers by :func:`trainer.loop.train_loop_per_worker`.
+
+Placement (``trainer.placement``): before ``fit()`` the workers' ask is checked against the
+cluster (an ask its nodes cannot hold is said, and fails at once, in one line, where the cluster
+cannot grow: a private instance); while ``fit()`` runs, a thread
+follows the worker group's placement group, says what is asked and what the cluster has once a
+minute while it waits, and after ``scaling.placement_timeout_s`` stops the run with
+:class:`trainer.placement.PlacementError`. Ray Train's own start timeout
+(``RAY_TRAIN_WORKER_GROUP_START_TIMEOUT_S``, 60 s, then a traceback and a retry for ever) is
+set above ours.
 """
 
 from __future__ import annotations
@@ -36,7 +45,10 @@ from trainer.config import ConfigError, TrainConfig, config_to_dict, save_config
 # Passed on to every Ray worker: how to reach object storage (AWS_ENDPOINT_URL, credentials,
 # region; pyarrow reads them on each node). Not the shard cache's folder: that is each node's
 # own (POSECONVGRU_CACHE in the environment `ray start` ran in, or the default).
-STORAGE_ENV = ("AWS_",)
+# POSECONVGRU_STORAGE_*: the storage settings of the project's own (POSECONVGRU_STORAGE_RETRY_S,
+# how long a transient object-storage error is retried), which every worker's reads and writes
+# must honour as the driver's do.
+STORAGE_ENV = ("AWS_", "POSECONVGRU_STORAGE_")
 
 # Measured on Ray 2.61 (FIELD-NOTES): worker prints once, no preemption watcher, a faster
 # health check, no usage stats; several seconds less per fit().
@@ -65,8 +77,15 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None, verbo
     per-worker function (tests wrap :func:`trainer.loop.train_loop_per_worker` to look inside
     the ranks or install a step hook). ``verbose``: Ray's own INFO lines too (the controller's
     resource requests, worker group, validation tasks); else its warnings and errors only."""
+    from trainer import placement
+
     for k, v in RAY_ENV.items():
         os.environ.setdefault(k, v)  # read when Ray is imported: before it
+    # Ray Train's start timeout above ours (trainer.placement): the driver's value reaches the
+    # controller (Ray Train passes this variable on from the driver's environment).
+    os.environ[placement.RAY_START_TIMEOUT_ENV] = (
+        f"{placement.ray_start_timeout_s(cfg.scaling.placement_timeout_s):g}"
+    )
     from core.store import ClipStore
     from trainer.config import check_against_store
     from trainer.retention import apply_retention
@@ -76,14 +95,18 @@ def fit(cfg: TrainConfig, progress: bool = True, log=print, train_fn=None, verbo
     write_run_config(cfg)
     level = "INFO" if verbose else "WARNING"
     _start_ray(_worker_env(cfg), level)
-    _check_cpus(cfg)
+    cluster = _check_placement(cfg, log)
     trainer = _trainer(cfg, run_dir, train_fn, _validation(cfg, run_dir), level)
     s = cfg.scaling
+    ask = placement.ask_of(s)
     log(
-        f"trainer: {s.num_workers} Ray Train worker(s) ({'GPU, nccl' if s.use_gpu else 'CPU, gloo'}); "
-        f"run directory {run_dir}"
+        f"trainer: {s.num_workers} Ray Train worker(s) ({'GPU, nccl' if s.use_gpu else 'CPU, gloo'}): "
+        f"{ask.describe()}, of the cluster's {cluster.describe(ask)}; run directory {run_dir}"
     )
-    result = _fit_following(trainer, run_dir, progress)
+    watch = placement.PlacementWatch(
+        ask, s.placement_timeout_s, functools.partial(_stop, trainer), log
+    )
+    result = _fit_following(trainer, run_dir, progress, watch)
     # Every scoring task has finished now: epochs kept only while pending can go.
     apply_retention(cfg, log=log)
     return result
@@ -139,19 +162,39 @@ def _start_ray(env: dict, level: str) -> None:
         )
 
 
-def _check_cpus(cfg: TrainConfig) -> None:
-    """A private instance cannot grow: Ray Train would wait for the CPUs forever."""
+def _check_placement(cfg: TrainConfig, log):
+    """Before ``fit()``: an ask the cluster's nodes cannot hold is said here, or fails in one
+    line where the cluster cannot grow (``trainer.placement.check_fits``). A private instance
+    cannot grow: too few CPUs is a config error naming the field to lower. Returns the cluster
+    as it was (``trainer.placement.Cluster``)."""
     import ray
 
+    from trainer import placement
+
     s = cfg.scaling
+    private = not os.environ.get("RAY_ADDRESS")
     need = s.num_workers * s.cpus_per_worker
     have = ray.cluster_resources().get("CPU", 0.0)
-    if not os.environ.get("RAY_ADDRESS") and need > have:
+    if private and need > have:
         raise ConfigError(
             f"{s.num_workers} worker(s) x scaling.cpus_per_worker = {s.cpus_per_worker} need "
             f"{need:g} CPUs; this machine's Ray instance has {have:g}: lower --workers or "
             f"set scaling.cpus_per_worker (e.g. --set scaling.cpus_per_worker={have / s.num_workers:g})"
         )
+    ask, cluster = placement.ask_of(s), placement.cluster_now()
+    said = placement.check_fits(ask, cluster, s.placement_timeout_s, private)
+    if said:
+        log(said)
+    return cluster
+
+
+def _stop(trainer, pg_ids: list[str]) -> bool:
+    """The placement watch's ``stop_run``: kill the run's controller (it blocks in the
+    placement group's wait, so nothing gentler reaches it); ``fit()`` then raises, and
+    :func:`_fit_following` removes the waiting placement groups ``pg_ids`` and raises the
+    watch's PlacementError. False where there is no handle to the controller (``fit()`` off
+    the main thread)."""
+    return trainer.kill_controller()
 
 
 def _validation(cfg: TrainConfig, run_dir):
@@ -181,13 +224,14 @@ def _validation(cfg: TrainConfig, run_dir):
 def _trainer(cfg: TrainConfig, run_dir, train_fn, validation, level: str):
     """The ``TorchTrainer`` of the run: ``[scaling]``, ``[checkpoint]``, Ray's log level."""
     from ray.train import CheckpointConfig, FailureConfig, LoggingConfig, RunConfig, ScalingConfig
-    from ray.train.torch import TorchTrainer
 
     from trainer import checkpoint as ckpt
+    from trainer import placement
     from trainer.loop import train_loop_per_worker
 
     s = cfg.scaling
-    return TorchTrainer(
+    # A TorchTrainer that keeps its controller's handle: the placement watch stops it.
+    return placement.watched_trainer_class()(
         train_fn or train_loop_per_worker,
         train_loop_config={
             "config": config_to_dict(cfg),
@@ -196,11 +240,8 @@ def _trainer(cfg: TrainConfig, run_dir, train_fn, validation, level: str):
         scaling_config=ScalingConfig(
             num_workers=s.num_workers,
             use_gpu=s.use_gpu,
-            resources_per_worker={
-                "CPU": s.cpus_per_worker,
-                **({"GPU": 1} if s.use_gpu else {}),
-                **s.resources_per_worker,
-            },
+            # The one definition of the ask: the placement check and watch say this one.
+            resources_per_worker=placement.resources_per_worker(s),
         ),
         run_config=RunConfig(
             name=ckpt.name(run_dir),
@@ -215,16 +256,32 @@ def _trainer(cfg: TrainConfig, run_dir, train_fn, validation, level: str):
     )
 
 
-def _fit_following(trainer, run_dir, progress: bool):
-    """``trainer.fit()`` while a thread follows metrics.jsonl for the progress bar."""
+def _fit_following(trainer, run_dir, progress: bool, watch):
+    """``trainer.fit()`` while a thread follows metrics.jsonl for the progress bar and
+    ``watch`` (a ``trainer.placement.PlacementWatch``) the worker group's placement; a run the
+    watch stopped raises its PlacementError (one line: Ray's ActorDiedError of the killed
+    controller says nothing the user can act on)."""
+    from trainer.placement import PlacementError
+
     stop = threading.Event()
     bar = threading.Thread(target=_follow, args=(run_dir, stop, progress), daemon=True)
     bar.start()
     try:
-        return trainer.fit()
+        with watch:
+            result = trainer.fit()
+    except Exception:
+        if watch.gave_up:
+            # The controller is dead now: its waiting placement group can go (left, Ray would
+            # grant it later and hold its CPUs until the instance ends).
+            trainer.remove_waiting(watch.waiting)
+            raise PlacementError(watch.gave_up) from None
+        raise
     finally:
         stop.set()
         bar.join(timeout=2)
+    if watch.gave_up:
+        raise PlacementError(watch.gave_up)
+    return result
 
 
 def write_run_config(cfg: TrainConfig) -> None:
