@@ -8,6 +8,7 @@ the network file goes up first, the manifest last.
 
 from __future__ import annotations
 
+import atexit
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -64,7 +65,9 @@ def local_package(uri: str) -> Path:
             f"{uri}: neither a model package (no {MANIFEST}) nor a checkpoint directory (no "
             "meta.json); give the --out of `deploy export` or a RUN_DIR/epoch_NNNN"
         )
-    local = Path(tempfile.mkdtemp(prefix="deploy-model-")) / loc.root.rsplit("/", 1)[-1]
+    tmp = tempfile.mkdtemp(prefix="deploy-model-")
+    atexit.register(shutil.rmtree, tmp, True)  # the model is loaded by then; ~MBs otherwise left
+    local = Path(tmp) / loc.root.rsplit("/", 1)[-1]
     local.mkdir()
     pafs.copy_files(loc.root, str(local), source_filesystem=loc.fs)
     return local

@@ -45,5 +45,7 @@ def tiny_config(store: Path, run_dir: Path, *extra: str) -> TrainConfig:
 
 
 def records(run_dir: Path, kind: str) -> list[dict]:
-    lines = (Path(run_dir) / "metrics.jsonl").read_text().splitlines()
-    return [r for r in map(json.loads, lines) if r["kind"] == kind]
+    from trainer.runlog import read_records  # skips a line a kill cut short and was blanked
+
+    recs, _ = read_records(Path(run_dir) / "metrics.jsonl")
+    return [r for r in recs if r["kind"] == kind]

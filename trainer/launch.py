@@ -5,7 +5,8 @@ set) it joins the cluster. ``ScalingConfig`` comes from the config's ``[scaling]
 on CPU workers, NCCL with ``use_gpu``), ``FailureConfig(max_failures)`` and
 ``CheckpointConfig(num_to_keep)`` from ``[checkpoint]``. Ray persists each epoch's checkpoint at
 ``RUN_DIR/epoch_NNNN`` (``RunConfig(storage_path=RUN_DIR's parent, name=RUN_DIR's name)``);
-RUN_DIR may be a ``pyarrow.fs`` URI (``s3://bucket/runs/gru``), which Ray's storage takes as is.
+RUN_DIR may be a ``pyarrow.fs`` URI (``s3://bucket/runs/gru``): Ray's storage gets our retrying
+filesystem for it (``_storage``).
 While ``fit()`` runs, a thread follows RUN_DIR/metrics.jsonl for the progress bar (rank 0
 uploads it after every epoch where RUN_DIR is a URI, so the bar moves per epoch there).
 
@@ -221,6 +222,20 @@ def _validation(cfg: TrainConfig, run_dir):
     )
 
 
+def _storage(run_dir) -> dict:
+    """Where Ray persists the checkpoints: RUN_DIR's parent; a URI on our own filesystem, so
+    that Ray's uploads and downloads ride out an outage as every other read and write does
+    (``core.store.retry``), not Ray's own client, which gives up at the first refused
+    connection."""
+    from trainer import checkpoint as ckpt
+
+    parent = ckpt.parent(run_dir)
+    if not ckpt.is_uri(parent) or str(parent).startswith("file://"):
+        return {"storage_path": str(parent)}
+    fs, path = ckpt.resolve(parent)
+    return {"storage_path": path, "storage_filesystem": fs}
+
+
 def _trainer(cfg: TrainConfig, run_dir, train_fn, validation, level: str):
     """The ``TorchTrainer`` of the run: ``[scaling]``, ``[checkpoint]``, Ray's log level."""
     from ray.train import CheckpointConfig, FailureConfig, LoggingConfig, RunConfig, ScalingConfig
@@ -245,7 +260,7 @@ def _trainer(cfg: TrainConfig, run_dir, train_fn, validation, level: str):
         ),
         run_config=RunConfig(
             name=ckpt.name(run_dir),
-            storage_path=str(ckpt.parent(run_dir)),
+            **_storage(run_dir),
             failure_config=FailureConfig(max_failures=cfg.checkpoint.max_failures),
             # Retention is ours (trainer.retention.apply_retention): newest N *and* the best.
             checkpoint_config=CheckpointConfig(num_to_keep=None),
@@ -334,7 +349,12 @@ def _follow(run_dir, stop: threading.Event, enabled: bool) -> None:
         complete = chunk[: chunk.rfind(b"\n") + 1]
         offset += len(complete)
         for line in complete.decode("utf-8").splitlines():
-            rec = json.loads(line)
+            try:  # a line a killed rank 0 cut short is blanked on resume (trainer/runlog.py)
+                rec = json.loads(line)
+            except ValueError:
+                continue
+            if not isinstance(rec, dict) or "kind" not in rec:
+                continue
             if rec["kind"] == "start":
                 total = rec["epochs"] * rec["steps_per_epoch"]
                 done = rec["start_epoch"] * rec["steps_per_epoch"]
