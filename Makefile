@@ -3,7 +3,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 export PYTHONUNBUFFERED := 1
 
-.PHONY: demo seeds long test test-fast lint format bench clean venv
+.PHONY: demo seeds long test test-fast lint format bench bench-docs clean venv
 
 venv: $(VENV)/.installed
 
@@ -41,6 +41,9 @@ bench: venv  ## benchmarks (by hand; they print ratios against a baseline run al
 	$(BIN)/python bench/train.py
 	$(BIN)/python bench/metrics.py
 	$(BIN)/python bench/synth.py
+
+bench-docs: venv  ## README's and docs/benchmarks.md's figures from the benches' saved summary lines
+	$(BIN)/python scripts/bench_docs.py
 
 clean:
 	rm -rf demo-out seeds-out long-out bench-out .pytest_cache .ruff_cache

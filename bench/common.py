@@ -12,6 +12,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 OUT = ROOT / "bench-out"
+SHARED_DATA = ROOT.parent / "shared" / "data"
+"""The project's shared data beside the checkout (``../shared/data``), found as the tests find
+it (tests/factories.py): real KITTI ground truth, MCAP samples. Benches that need it say so and
+skip when it is missing."""
 
 from core.text import table  # noqa: E402, F401  (after the path insert; benches import it from here)
 
@@ -63,17 +67,75 @@ def median(values: list[float]) -> float:
     return statistics.median(values)
 
 
-def synthetic_mcap(kitti_root: Path, repeats: int = 1) -> Path:
+SUMMARY_DIR = OUT / "summary"
+"""Where each bench saves its summary lines (``NAME.txt``); ``make bench-docs``
+(scripts/bench_docs.py) copies them to bench/results/ and writes the docs' figures from them."""
+
+
+def save_summary(name: str, lines: list[str]) -> Path:
+    """Print a bench's summary lines (its last lines, one per target: ``bench: NAME ratio=R
+    target=T pass|FAIL``) and save them to ``bench-out/summary/{name}.txt`` after a header
+    naming the command, the date (UTC) and the machine. ``name``: the bench file's stem for a
+    full run (what the docs' headline shows), with a suffix for a partial one (``infer_rss``)."""
+    import datetime
+    import shlex
+
+    for line in lines:
+        print(line)
+    argv = [Path(sys.argv[0]).resolve().relative_to(ROOT).as_posix(), *sys.argv[1:]]
+    header = [
+        f"# command: python {shlex.join(argv)}",
+        f"# date: {datetime.datetime.now(datetime.UTC):%Y-%m-%d %H:%M} UTC",
+        f"# machine: {machine()}",
+    ]
+    SUMMARY_DIR.mkdir(parents=True, exist_ok=True)
+    path = SUMMARY_DIR / f"{name}.txt"
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("\n".join(header + list(lines)) + "\n")
+    tmp.replace(path)  # a bench killed while saving leaves the previous file whole
+    return path
+
+
+def machine() -> str:
+    """One line: CPUs and their model, and torch's version and threads when torch is loaded
+    (a figure at 1 thread and one at 2 are different figures)."""
+    model = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = f" ({line.split(':', 1)[1].strip()})"
+                break
+    except OSError:
+        pass
+    parts = [f"{os.cpu_count()} CPUs{model}"]
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        parts.append(f"torch {torch.__version__}, {torch.get_num_threads()} torch threads")
+    if os.environ.get("OMP_NUM_THREADS"):
+        parts.append(f"OMP_NUM_THREADS={os.environ['OMP_NUM_THREADS']}")
+    one, _, fifteen = os.getloadavg()  # others' work on the same CPUs moves every figure
+    parts.append(f"load {one:.1f} (1 min), {fifteen:.1f} (15 min) at the end")
+    return ", ".join(parts)
+
+
+def synthetic_mcap(kitti_root: Path, repeats: int = 1, calibrated: bool = False) -> Path:
     """Every sequence of a synthetic KITTI folder, one after the other (``repeats`` times), as
     one MCAP log (foxglove JPEG CompressedImage + PoseInFrame, zstd chunks; cached). Each
-    sequence's trajectory continues from where the previous one ended, times run on at 10 Hz."""
+    sequence's trajectory continues from where the previous one ended, times run on at 10 Hz.
+
+    ``calibrated``: with one CameraCalibration message, the first sequence's ``calib.txt`` P2
+    (fx, fy, cx, cy): ``deploy infer`` needs a camera to resample from (the randomised worlds
+    draw one camera per sequence, so the later sequences' poses are estimated through a
+    slightly wrong camera: a speed bench's log, not an accuracy one)."""
     import cv2
     import numpy as np
 
     from core.trajectory_io import read_kitti_poses
+    from ingest.kitti import read_calib
     from ingest.mcap.writer import write_camera_log
 
-    log = OUT / f"{kitti_root.name}_all{'' if repeats == 1 else f'_x{repeats}'}.mcap"
+    tag = ("" if repeats == 1 else f"_x{repeats}") + ("_calib" if calibrated else "")
+    log = OUT / f"{kitti_root.name}_all{tag}.mcap"
     if not log.exists():
         frames, poses = [], []
         for seq in sorted((kitti_root / "sequences").iterdir()) * repeats:
@@ -83,9 +145,20 @@ def synthetic_mcap(kitti_root: Path, repeats: int = 1) -> Path:
             base = poses[-1] if poses else np.eye(4)
             poses += list(base @ np.linalg.inv(P[0]) @ P)
         t = np.arange(len(frames), dtype=np.int64) * 100_000_000
+        intrinsics = None
+        if calibrated:
+            first = sorted((kitti_root / "sequences").iterdir())[0]
+            P2 = read_calib(first / "calib.txt")["P2"]
+            intrinsics = (P2[0, 0], P2[1, 1], P2[0, 2], P2[1, 2])
         tmp = log.with_suffix(".tmp")
         write_camera_log(
-            tmp, frames, t, poses=np.stack(poses), encoding="protobuf", image_format="jpeg"
+            tmp,
+            frames,
+            t,
+            poses=np.stack(poses),
+            encoding="protobuf",
+            image_format="jpeg",
+            intrinsics=intrinsics,
         )
         tmp.rename(log)
     return log

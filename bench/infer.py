@@ -11,6 +11,13 @@ in alternating rounds, per runtime (eager PyTorch from the checkpoint, TorchScri
   estimated per second of wall time: the same unit as bare.
 
 The ratio infer / bare is the share of the network's speed the pipeline keeps (target >= 0.8).
+Beside it, what the ratio is made of: **loop** = the call's frame loop alone
+(``InferResult.seconds``: decode, resample, step, compose), its pairs/s and loop / bare;
+**fixed s** = the rest of the call (opening the model and the log, the KITTI / TUM / summary
+files, the metrics), which a longer log amortises; **decode / step** = the decode thread's work
+a frame (read, JPEG decode, resample, timed alone) over the bare step: the work that shares the
+cores with the network. The MCAP log carries a calibration (the first sequence's), as ``deploy
+infer`` needs one to resample from.
 ``--only rss``: peak resident memory of a ``deploy infer`` process (ONNX, demo size, with
 ``--mcap-out``) over a 2100-frame and a 6300-frame log: bounded memory means the two match.
 With a CUDA GPU, ``--gpu`` adds the bare eager forward at 1280x384 in fp32, bf16 + channels-last
@@ -78,8 +85,8 @@ def _models(width, w, h) -> dict[str, object]:
 
 def _log(w: int, h: int, frames: int | None):
     if frames is None:  # the ingest benchmark's cached 3 x 700 frames back to back, demo size
-        return synthetic_mcap(synthetic_kitti(700, 3, w, h))
-    return synthetic_mcap(synthetic_kitti(frames, 1, w, h))
+        return synthetic_mcap(synthetic_kitti(700, 3, w, h), calibrated=True)
+    return synthetic_mcap(synthetic_kitti(frames, 1, w, h), calibrated=True)
 
 
 def _decoded(log, size) -> list[np.ndarray]:
@@ -93,6 +100,22 @@ def _decoded(log, size) -> list[np.ndarray]:
         for f in open_source(log).frames()
         if f.rgb is not None
     ]
+
+
+def decode_ms(log, camera) -> float:
+    """ms a frame of what ``deploy infer``'s decode thread does, alone on this thread: read the
+    log's frames (MCAP chunks, JPEG decode) and resample each into the model's camera. In the
+    call it runs beside the network, on the same cores."""
+    from core.camera import canonical_frame
+    from deploy.sources import open_source
+
+    src = open_source(log)
+    t, n = time.perf_counter(), 0
+    for f in src.frames():
+        if f.rgb is not None:
+            canonical_frame(f.rgb, src.intrinsics, camera, "bench")
+            n += 1
+    return (time.perf_counter() - t) / n * 1e3
 
 
 def bare_fps(runner, frames: list[np.ndarray], reset_every: int) -> float:
@@ -123,7 +146,11 @@ def bench_size(label: str, rounds: int) -> list[list[str]]:
     opened = {rt: open_model(models[rt]) for rt in RUNTIMES}
     bare: dict[str, list[float]] = {rt: [] for rt in RUNTIMES}
     piped: dict[str, list[float]] = {rt: [] for rt in RUNTIMES}
+    loop: dict[str, list[float]] = {rt: [] for rt in RUNTIMES}
+    fixed: dict[str, list[float]] = {rt: [] for rt in RUNTIMES}
+    dec: list[float] = []
     for r in range(rounds):
+        dec.append(decode_ms(log, opened["eager"].camera))
         for rt in RUNTIMES if r % 2 == 0 else RUNTIMES[::-1]:
             o = opened[rt]
             bare[rt].append(bare_fps(o.runner, decoded, o.reset_every))
@@ -132,15 +159,26 @@ def bench_size(label: str, rounds: int) -> list[list[str]]:
                 models[rt], log, OUT / f"infer_out_{rt}", progress=False, log=lambda s: None
             )
             # the whole call (open, decode, step, compose, KITTI/TUM/summary writing, metrics),
-            # in frame pairs estimated, as the bare loop counts
-            piped[rt].append((res.estimated - 1) / (time.perf_counter() - t))
+            # in frame pairs estimated, as the bare loop counts; and apart, its frame loop
+            # (res.seconds: decode, resample, step, compose) and what is left: the call's fixed
+            # costs (opening the model and the log, the files, the metrics), which a longer
+            # log amortises and the frame loop does not
+            wall = time.perf_counter() - t
+            piped[rt].append((res.estimated - 1) / wall)
+            loop[rt].append((res.estimated - 1) / res.seconds)
+            fixed[rt].append(wall - res.seconds)
         print(f"  round {r + 1}/{rounds} done")
     rows = [["size", "runtime", "bare pairs/s", "infer pairs/s", "infer/bare", "vs eager bare"]]
+    rows[0] += ["loop pairs/s", "loop/bare", "fixed s", "decode / step"]
     eager_bare = median(bare["eager"])
+    d = median(dec)
     for rt in RUNTIMES:
-        b, p = median(bare[rt]), median(piped[rt])
+        b, p, lp = median(bare[rt]), median(piped[rt]), median(loop[rt])
         rows.append([label, rt, f"{b:.1f}", f"{p:.1f}", f"{p / b:.2f}", f"{p / eager_bare:.2f}"])
-    print(f"  ({len(decoded)} frames, {rounds} round(s), {torch.get_num_threads()} torch threads)")
+        # decode / step: the decode thread's work a frame over the bare network's step
+        rows[-1] += [f"{lp:.1f}", f"{lp / b:.2f}", f"{median(fixed[rt]):.2f}", f"{d * b / 1e3:.2f}"]
+    print(f"  ({len(decoded)} frames, {rounds} round(s), {torch.get_num_threads()} torch threads; "
+          f"decode + resample alone {d:.2f} ms a frame)")  # fmt: skip
     return rows
 
 
@@ -151,7 +189,7 @@ def bench_rss() -> list[list[str]]:
     kitti = synthetic_kitti(700, 3, w, h)
     rows = [["log", "frames", "peak RSS MiB", "seconds"]]
     for repeats in (1, 3):
-        log = synthetic_mcap(kitti, repeats)
+        log = synthetic_mcap(kitti, repeats, calibrated=True)
         out = OUT / f"infer_rss_{repeats}"
         cmd = [sys.executable, "-m", "deploy.cli", "infer", str(models["onnx"]), str(log)]
         cmd += ["--out", str(out), "--mcap-out", "-q"]
@@ -227,7 +265,7 @@ def main() -> None:
                 part = bench_size(label, args.rounds)
                 rows += part if not rows else part[1:]
         print(table(rows))
-        for size, rt, _, _, ratio, _ in rows[1:]:
+        for size, rt, _, _, ratio, *_ in rows[1:]:
             name = f"infer_{size.split()[0]}_{rt}"
             ok = float(ratio) >= 0.8
             summary.append(f"bench: {name} ratio={ratio} target=0.80 {'pass' if ok else 'FAIL'}")
@@ -243,8 +281,8 @@ def main() -> None:
         if not torch.cuda.is_available():
             raise SystemExit("no CUDA GPU here")
         print(table(bench_gpu()))
-    for line in summary:  # last lines, one per target, for scripts
-        print(line)
+    if summary:  # last lines, one per target; saved for scripts/bench_docs.py
+        common.save_summary("infer" if args.only is None else f"infer_{args.only}", summary)
 
 
 if __name__ == "__main__":

@@ -99,15 +99,20 @@ def main() -> None:
         print(common.table(bench_rss(src, n)))
     # The targets (docs/ingest.md): re-encoding ingest >= 0.9x the bare loop with one worker,
     # and >= 1.7x one worker with two. Passthrough rows are an extra, stricter comparison.
+    summary = []
     for case, _, _, ratio, _, scale in rows[1:]:
         if "re-encode" not in case and "-> png" not in case:
             continue
         name = case.split(" (")[0].replace(" -> ", "_to_").replace(" ", "_")
         for what, value, target in (("1w_vs_bare", ratio, 0.9), ("2w_vs_1w", scale, 1.7)):
             ok = float(value) >= target
-            print(
+            summary.append(
                 f"bench: ingest_{name}_{what} ratio={value} target={target} {'pass' if ok else 'FAIL'}"
             )
+    full = args.only is None and args.mcap_repeats == 1
+    common.save_summary(
+        "ingest_speed" if full else f"ingest_speed_{args.only or 'repeats'}", summary
+    )
 
 
 def bench_rss(src, n: int) -> list[list[str]]:

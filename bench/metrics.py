@@ -1,7 +1,8 @@
 """The KITTI odometry metric (``core.metrics``) against a per-segment Python loop of the devkit.
 
 Both sides score the same estimate against real KITTI ground truth (sequences 00..10 from
-``/work/shared/data/kitti_poses``; skipped with a message when the folder is missing). The
+``../shared/data/kitti_poses`` beside the checkout, ``common.SHARED_DATA``, the folder the tests
+read; skipped with a message when it is missing). The
 estimate is the ground truth with seeded noise composed into every relative pose (a rotation of
 ~0.002 rad per axis, a translation of ~2 % of the step), recomposed from the first frame.
 
@@ -25,17 +26,17 @@ from __future__ import annotations
 import argparse
 import math
 import time
-from pathlib import Path
 
 import common  # noqa: F401  (puts the project on sys.path)
 import numpy as np
-from common import median, table
+from common import SHARED_DATA, median, save_summary, table
 
 from core.geometry import compose, pose6_to_matrix, relative_poses
 from core.metrics import FRAME_PERIOD_S, LENGTHS, STEP, kitti_metrics, kitti_segments
 from core.trajectory_io import read_kitti_poses
 
-POSES = Path("/work/shared/data/kitti_poses")
+POSES = SHARED_DATA / "kitti_poses"
+DEFAULT_SEQUENCES = [f"{i:02d}" for i in range(11)]
 TARGET = 20.0
 RTOL = 1e-9
 ROT_NOISE = 0.002  # rad, per axis
@@ -149,11 +150,14 @@ def main() -> None:
     )
     p.add_argument("--rounds", type=int, default=5, help="rounds of the library")
     p.add_argument("--ref-rounds", type=int, default=5, help="of those, rounds of the reference")
-    p.add_argument("--sequences", nargs="+", default=[f"{i:02d}" for i in range(11)])
+    p.add_argument("--sequences", nargs="+", default=DEFAULT_SEQUENCES)
     args = p.parse_args()
     ref_rounds = max(1, min(args.ref_rounds, args.rounds))
     if not POSES.is_dir():
-        print(f"bench: metrics skipped: no KITTI ground truth at {POSES} (NN.txt pose files)")
+        print(
+            f"bench: metrics skipped: no KITTI ground truth at {POSES} (NN.txt pose files; the "
+            "project's shared data, ../shared/data beside the checkout)"
+        )
         return
     data = {}
     for name in args.sequences:
@@ -214,7 +218,9 @@ def main() -> None:
     identical = not problems
     print("values identical" if identical else f"values DIFFER on {len(problems)} check(s) above")
     ok = identical and ratio >= TARGET
-    print(f"bench: metrics ratio={ratio:.1f} target={TARGET:g} {'pass' if ok else 'FAIL'}")
+    line = f"bench: metrics ratio={ratio:.1f} target={TARGET:g} {'pass' if ok else 'FAIL'}"
+    whole = args.sequences == DEFAULT_SEQUENCES and len(data) == len(DEFAULT_SEQUENCES)
+    save_summary("metrics" if whole else "metrics_partial", [line])
 
 
 if __name__ == "__main__":

@@ -330,14 +330,15 @@ def main() -> None:
     # The row checks' share of the store side's time, measured directly: the "checksums off"
     # row above differs from the store by less than the rounds' noise (a few %).
     checks = 1 - crc_s / s
-    print(f"bench: store_row_checks ratio={checks:.3f} target=0.98 "
-          f"{'pass' if checks >= 0.98 else 'FAIL'}")  # fmt: skip
-    print(f"bench: store_read ratio={read_ratio:.2f} target=0.90 "
-          f"{'pass' if read_ratio >= 0.9 else 'FAIL'}")  # fmt: skip
-    print(
-        f"bench: store_rss_3x ratio={growth:.2f} target=1.10 {'pass' if growth <= 1.1 else 'FAIL'}"
-    )
+    summary = [
+        f"bench: store_row_checks ratio={checks:.3f} target=0.98 "
+        f"{'pass' if checks >= 0.98 else 'FAIL'}",
+        f"bench: store_read ratio={read_ratio:.2f} target=0.90 "
+        f"{'pass' if read_ratio >= 0.9 else 'FAIL'}",
+        f"bench: store_rss_3x ratio={growth:.2f} target=1.10 {'pass' if growth <= 1.1 else 'FAIL'}",
+    ]
     if args.no_s3:
+        common.save_summary("store_no_s3", summary)
         return
     rows, encoded = s3_epochs(store_dir, store)
     print(f"\nobject storage (moto S3 server on 127.0.0.1 via a counting proxy), store "
@@ -357,9 +358,10 @@ def main() -> None:
         "the clips read."
     )
     worst = max(r[4] / (r[1] if r[6] is None else r[2]) for r in rows)
-    print(
+    summary.append(
         f"bench: store_s3_fetch ratio={worst:.3f} target=1.20 {'pass' if worst <= 1.2 else 'FAIL'}"
     )
+    common.save_summary("store", summary)
 
 
 if __name__ == "__main__":

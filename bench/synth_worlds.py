@@ -48,8 +48,8 @@ def main() -> None:
         ms = np.median(times[w]) * 1e3
         print(f"{w:8s} {ms:6.1f} ms/frame (median of {len(times[w])}), x{ms / base:.2f} classic")
     worst = max(np.median(times[w]) * 1e3 for w in WORLDS[1:]) / base
-    print(f"bench: synth_world_cost ratio={worst:.2f} target=1.50 "
-          f"{'pass' if worst <= 1.5 else 'FAIL'}")  # fmt: skip
+    line = f"bench: synth_world_cost ratio={worst:.2f} target=1.50 {'pass' if worst <= 1.5 else 'FAIL'}"
+    common.save_summary("synth_worlds", [line])
 
 
 if __name__ == "__main__":

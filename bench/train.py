@@ -59,6 +59,7 @@ from common import (
     forward_flops,
     gemm_flops,
     median,
+    save_summary,
     synthetic_kitti,
     table,
 )
@@ -233,8 +234,11 @@ def layouts(st: Path, rounds: int) -> None:
     print()
     print(table(rows))
     ratio = median([x["pairs_s"] for x in res[list(LAYOUTS)[1]]]) / base
-    print(f"bench: train_demo_layout_speedup ratio={ratio:.2f} target=1.50 "
-          f"{'pass' if ratio >= 1.5 else 'FAIL'}")  # fmt: skip
+    line = (
+        f"bench: train_demo_layout_speedup ratio={ratio:.2f} target=1.50 "
+        f"{'pass' if ratio >= 1.5 else 'FAIL'}"
+    )
+    save_summary("train_layouts", [line])
 
 
 OPTIONS = {
@@ -422,14 +426,17 @@ def ceiling(a) -> None:
           f"640x192 (2 clips x 3 frames): fp32 {w32:.1f}, bf16 {w16:.1f} pairs/s; medians of "
           f"{a.rounds} alternating rounds (bare), {len(steady)} epoch(s) (trainer)")  # fmt: skip
     ratio = train_ps / b32
-    print(f"bench: train_vs_bare_fp32 ratio={ratio:.2f} target=1.5 "
-          f"{'pass' if ratio >= 1.5 else 'FAIL'}")  # fmt: skip
     r16 = w16 / w32
-    print(
-        f"bench: train_bf16_vs_fp32 ratio={r16:.2f} target=2.0 {'pass' if r16 >= 2.0 else 'FAIL'}"
-    )
-    print(
-        f"bench: train_data_wait ratio={wait:.3f} target=0.05 {'pass' if wait < 0.05 else 'FAIL'}"
+    save_summary(
+        "train",
+        [
+            f"bench: train_vs_bare_fp32 ratio={ratio:.2f} target=1.5 "
+            f"{'pass' if ratio >= 1.5 else 'FAIL'}",
+            f"bench: train_bf16_vs_fp32 ratio={r16:.2f} target=2.0 "
+            f"{'pass' if r16 >= 2.0 else 'FAIL'}",
+            f"bench: train_data_wait ratio={wait:.3f} target=0.05 "
+            f"{'pass' if wait < 0.05 else 'FAIL'}",
+        ],
     )
 
 
@@ -529,10 +536,14 @@ def main() -> None:
           f"medians of {a.rounds} round(s) for plain/local, 1 for Ray")  # fmt: skip
     overhead = med("local", "step_s") / base_step
     wait = max(med(n, "wait") for n in res)
-    print(f"bench: train_local_step_vs_plain ratio={overhead:.2f} target=1.10 "
-          f"{'pass' if overhead <= 1.10 else 'FAIL'}")  # fmt: skip
-    print(
-        f"bench: train_data_wait ratio={wait:.3f} target=0.05 {'pass' if wait < 0.05 else 'FAIL'}"
+    save_summary(
+        "train_plain",
+        [
+            f"bench: train_local_step_vs_plain ratio={overhead:.2f} target=1.10 "
+            f"{'pass' if overhead <= 1.10 else 'FAIL'}",
+            f"bench: train_data_wait ratio={wait:.3f} target=0.05 "
+            f"{'pass' if wait < 0.05 else 'FAIL'}",
+        ],
     )
 
 

@@ -297,7 +297,7 @@ def _store_whole_if_listed(d: Path) -> None:
 
 def test_ingest_kitti_killed_at_random_points():
     def setup(d):
-        make_kitti(d / "src", {"00": 60, "01": 50}, width=96, height=48)
+        make_kitti(d / "src", {"00": 60, "01": 50}, width=256, height=128)  # ms-long writes
 
     sweep(
         "ingest kitti",
@@ -325,7 +325,9 @@ def test_ingest_kitti_killed_at_random_points():
 def test_ingest_mcap_killed_at_random_points(workers):
     def setup(d):
         d.mkdir(parents=True)
-        _camera_log(d / "log.mcap", 120, (96, 48), seed=2, chunk_size=30_000)
+        _camera_log(
+            d / "log.mcap", 120, (320, 160), seed=2, chunk_size=300_000
+        )  # shards that take ms to write
 
     sweep(
         f"ingest mcap ({workers} worker{'s' if workers > 1 else ''})",
