@@ -183,8 +183,8 @@ def sweep(
         d = base / f"trial{k}"
         setup(d)
         # At the start of one of the reference's writes, drawn at random (seeded) from its
-        # first three quarters: a faster run's polls may miss a short write or two.
-        at = 1 + int(rng.uniform(0, 0.75) * reference["writes"])
+        # first half: a faster run's polls may miss short writes (CI saw a trial end first).
+        at = 1 + int(rng.uniform(0, 0.5) * reference["writes"])
         trial = _watch(command(d), d, reference["staged"], at, in_progress, skip)
         killed += trial["killed"]
         mid_write += trial["mid_write"]
