@@ -135,7 +135,9 @@ def _watch(
         for kind in (True, False):
             counts[kind] += _writes(before, now, kind)
         writes = counts[bool(staged)]
-        if kill_at and writes >= kill_at:
+        # A command whose work is database transactions: from the k-th write on, the first
+        # poll that finds a unit of work open (a claimed checkpoint), not a WAL page written.
+        if kill_at and writes >= kill_at and (in_progress is None or in_progress(cwd)):
             os.killpg(p.pid, signal.SIGKILL)
             p.wait()  # no orphan writes on beside the rerun
             left = _files(cwd, skip)
