@@ -18,12 +18,13 @@ filesystem and the bytes served from the cache (``bench/store.py`` prints the ra
 
 from __future__ import annotations
 
-import io
 import os
 import threading
 from pathlib import Path
 
 import pyarrow.fs as pafs
+
+from core.store.retry import RangedReader
 
 DEFAULT_CACHE_BYTES = 20 * 2**30
 CACHE_ENV = "POSECONVGRU_CACHE"
@@ -150,7 +151,7 @@ class ShardCache:
             self._size = total
 
 
-class RangeFile(io.RawIOBase):
+class RangeFile(RangedReader):
     """A read-only, seekable view of one remote file whose reads are ranged GETs, through
     ``cache`` under ``key`` (the shard's sha256). ``size`` comes from the manifest, so opening
     it sends no request at all; the first read opens the remote file (one HEAD request: pyarrow's
@@ -164,42 +165,9 @@ class RangeFile(io.RawIOBase):
         key: str,
         cache: ShardCache | None,
     ):
-        super().__init__()
-        self.fs, self.path, self._size, self.key, self.cache = fs, path, size, key, cache
-        self._pos = 0
+        super().__init__(size)
+        self.fs, self.path, self.key, self.cache = fs, path, key, cache
         self._remote = None
-
-    def readable(self) -> bool:
-        return True
-
-    def seekable(self) -> bool:
-        return True
-
-    def size(self) -> int:
-        return self._size
-
-    def tell(self) -> int:
-        return self._pos
-
-    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
-        base = {io.SEEK_SET: 0, io.SEEK_CUR: self._pos, io.SEEK_END: self._size}[whence]
-        self._pos = max(0, base + offset)
-        return self._pos
-
-    def read(self, n: int = -1) -> bytes:
-        if n is None or n < 0:
-            n = self._size - self._pos
-        n = max(0, min(n, self._size - self._pos))
-        if n == 0:
-            return b""
-        data = self._read_at(self._pos, n)
-        self._pos += len(data)
-        return data
-
-    def readinto(self, b) -> int:
-        data = self.read(len(b))
-        b[: len(data)] = data
-        return len(data)
 
     def _read_at(self, offset: int, n: int) -> bytes:
         if self.cache is not None:

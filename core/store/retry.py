@@ -229,14 +229,17 @@ class RetryingHandler(pafs.FileSystemHandler):
         raise OSError(f"{self.uri(path)}: object storage cannot append to a file")
 
 
-class _Reader(io.RawIOBase):
-    """A remote file read by ranged reads at an offset, each retried."""
+class RangedReader(io.RawIOBase):
+    """A read-only, seekable file of ``size`` bytes whose reads are ``_read_at(offset, n)``:
+    the position bookkeeping of every remote file view (this module's, and the shard reader's
+    :class:`core.store.remote.RangeFile`)."""
 
-    def __init__(self, uri: str, remote):
+    def __init__(self, size: int):
         super().__init__()
-        self.uri, self.remote = uri, remote
-        self._size = remote.size()
-        self._pos = 0
+        self._size, self._pos = size, 0
+
+    def _read_at(self, offset: int, n: int) -> bytes:
+        raise NotImplementedError
 
     def readable(self) -> bool:
         return True
@@ -261,8 +264,7 @@ class _Reader(io.RawIOBase):
         n = max(0, min(n, self._size - self._pos))
         if n == 0:
             return b""
-        data = call(self.uri, self.remote.read_at, n, self._pos)
-        data = data if isinstance(data, bytes) else data.to_pybytes()
+        data = self._read_at(self._pos, n)
         self._pos += len(data)
         return data
 
@@ -270,6 +272,18 @@ class _Reader(io.RawIOBase):
         data = self.read(len(b))
         b[: len(data)] = data
         return len(data)
+
+
+class _Reader(RangedReader):
+    """A remote file read by ranged reads at an offset, each retried."""
+
+    def __init__(self, uri: str, remote):
+        super().__init__(remote.size())
+        self.uri, self.remote = uri, remote
+
+    def _read_at(self, offset: int, n: int) -> bytes:
+        data = call(self.uri, self.remote.read_at, n, offset)
+        return data if isinstance(data, bytes) else data.to_pybytes()
 
     def close(self) -> None:
         if not self.closed:
