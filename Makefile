@@ -21,7 +21,7 @@ long: venv  ## the long CPU recipe (configs/cpu-long.toml, <= 2 h on 2 cores) in
 	PATH=$(abspath $(BIN)):$$PATH bash scripts/long.sh
 
 test: venv  ## the whole suite, slow end-to-end tests included (what CI runs)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=25
 
 test-fast: venv  ## skip the tests marked slow
 	$(BIN)/python -m pytest -q -m "not slow"

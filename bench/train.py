@@ -282,10 +282,12 @@ def options(st: Path, batch: int) -> None:
 # The machine's ceiling, the network's bare steps and the trainer, side by side
 
 
-def bare_step(cfg, precision: str, steps: int = 12, batch=None) -> dict:
+def bare_step(cfg, precision: str, steps: int = 12, batch=None, compile: bool = False) -> dict:
     """The network's own training step with a synthetic in-memory batch (no data path, no
     metrics, no EMA): forward, fp32 loss, backward, foreach clip, the trainer's optimizer. In
-    ``precision`` as the trainer runs it ("bf16": autocast + channels-last)."""
+    ``precision`` as the trainer runs it ("bf16": autocast + channels-last), compiled as
+    ``runtime.compile = true`` compiles it (inductor, static shapes; the first two steps,
+    where it compiles, are not timed)."""
     from core.loss import pose_loss
     from core.model import build_model
     from trainer.schedule import make_optimizer
@@ -297,13 +299,14 @@ def bare_step(cfg, precision: str, steps: int = 12, batch=None) -> dict:
     if precision == "bf16":
         model = model.to(memory_format=torch.channels_last)
     opt = make_optimizer(model, cfg.optim)
+    net = torch.compile(model, dynamic=False) if compile else model
     x = torch.rand(b, t, 3, m.image_height, m.image_width) - 0.5
     y = torch.randn(b, t - 1, 6) * 0.1
     times = []
     for _ in range(steps + 2):
         s0 = time.perf_counter()
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
-            pred, _ = model(x)
+            pred, _ = net(x)
         loss = pose_loss(pred, y, cfg.optim.beta)[0]
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -349,8 +352,20 @@ def frame_costs(st: Path, cfg, n: int = 60) -> tuple[float, float]:
     return 1e3 * median(dec), 1e3 * median(res)
 
 
-DEMO_RECIPE = ["data.num_workers=0", "data.cache_mb=2048", 'runtime.precision="auto"']
-"""configs/cpu-demo.toml's data path and precision, on top of DEMO."""
+DEMO_RECIPE = [
+    "data.num_workers=0",
+    "data.cache_mb=2048",
+    'runtime.precision="auto"',
+    'runtime.compile="auto"',
+]
+"""configs/cpu-demo.toml's data path, precision and compile, on top of DEMO."""
+
+BARE = (("fp32", False), ("bf16", False), ("bf16", True))
+"""The bare steps: (precision, compiled); the first is the baseline every ratio divides by."""
+
+
+def _bare_name(p: str, compiled: bool) -> str:
+    return p + (" + compile" if compiled else "")
 
 
 def ceiling(a) -> None:
@@ -369,18 +384,20 @@ def ceiling(a) -> None:
     print(f"store {st} ({a.sequences} x {a.frames} frames at {w}x{h}, resampled to 320x96); "
           f"{torch.get_num_threads()} torch threads; bf16 units: {units or 'none'}")  # fmt: skip
     cfg = config(st, OUT / "train_run", a.batch, [*DEMO_RECIPE, f"epochs={a.epochs}"])
-    bare: dict[str, list[dict]] = {"fp32": [], "bf16": []}
+    bare: dict[str, list[dict]] = {_bare_name(*k): [] for k in BARE}
     for r in range(a.rounds):
-        for p in ("fp32", "bf16") if r % 2 == 0 else ("bf16", "fp32"):
-            bare[p].append(bare_step(cfg, p))
-        print(f"  round {r + 1}/{a.rounds}: bare fp32 {bare['fp32'][-1]['pairs_s']:.1f}, bf16 "
-              f"{bare['bf16'][-1]['pairs_s']:.1f} pairs/s", flush=True)  # fmt: skip
+        for p, c in BARE if r % 2 == 0 else BARE[::-1]:
+            bare[_bare_name(p, c)].append(bare_step(cfg, p, compile=c))
+        print(f"  round {r + 1}/{a.rounds}: bare " + ", ".join(
+            f"{k} {v[-1]['pairs_s']:.1f}" for k, v in bare.items()) + " pairs/s", flush=True)  # fmt: skip
     decode_ms, resample_ms = frame_costs(st, cfg)
     epochs = trainer_epochs(cfg)
     steady = epochs[1:] or epochs
     train_ps = median([e["pairs_per_s"] for e in steady])
     wait = median([e["data_wait_fraction"] for e in steady])
     trained_in = prec.resolve("auto", torch.device("cpu"))[0]
+    if prec.resolve_compile("auto", torch.device("cpu"))[0]:
+        trained_in += " + compile"
     # an encoder-bound width (the paper's channels at half width, 640x192), bare steps only
     wide = config(st, OUT / "train_run", 2, ["model.width=0.5", "model.image_width=640",
                                              "model.image_height=192", "data.clip_length=3"])  # fmt: skip
@@ -400,7 +417,7 @@ def ceiling(a) -> None:
         "own layers fp32": ceiling_flops(shapes),
         "own layers bf16": ceiling_flops(shapes, bf16=True),
     }
-    b32, b16 = (median([x["pairs_s"] for x in bare[p]]) for p in ("fp32", "bf16"))
+    b32, b16, b16c = (median([x["pairs_s"] for x in bare[_bare_name(*k)]]) for k in BARE)
     w32, w16 = (median([x["pairs_s"] for x in wide_res[p]]) for p in ("fp32", "bf16"))
     rows = [["row", "pairs/s", "vs bare fp32", "GFLOP/s", *[f"of {k}" for k in peaks]]]
 
@@ -411,6 +428,7 @@ def ceiling(a) -> None:
 
     row("bare step fp32 (no data)", b32)
     row("bare step bf16 + channels-last", b16)
+    row("bare step bf16 + channels-last + compile", b16c)
     row(f"trainer --local, first epoch ({trained_in})", epochs[0]["pairs_per_s"])
     row(f"trainer --local, epochs 2+ ({trained_in})", train_ps)
     print()
@@ -420,7 +438,7 @@ def ceiling(a) -> None:
     print(f"data path: decode {decode_ms:.2f} ms + resample {resample_ms:.2f} ms a frame "
           f"({w}x{h} -> {cfg.model.image_width}x{cfg.model.image_height}): "
           f"{frames_step * (decode_ms + resample_ms):.0f} ms of work a step without the cache, "
-          f"against a bare fp32 step of {1e3 * median([x['step_s'] for x in bare['fp32']]):.0f} ms")  # fmt: skip
+          f"against a bare fp32 step of {1e3 * b * (T - 1) / b32:.0f} ms")  # fmt: skip
     print(f"model: {per_pair / 1e6:.1f} MFLOP per pair forward (x3 with backward); data wait "
           f"first epoch {epochs[0]['data_wait_fraction']:.1%}, epochs 2+ {wait:.1%}; width 0.5 at "
           f"640x192 (2 clips x 3 frames): fp32 {w32:.1f}, bf16 {w16:.1f} pairs/s; medians of "
@@ -441,15 +459,16 @@ def ceiling(a) -> None:
 
 
 def profile_steps(a) -> None:
-    """torch.profiler's top ops (self CPU time) of the bare demo-width step in each precision."""
+    """torch.profiler's top ops (self CPU time) of the bare demo-width step in each precision,
+    and compiled in bf16."""
     from torch.profiler import ProfilerActivity, profile
 
     cfg = config(store(a.sequences, a.frames), OUT / "train_run", a.batch, DEMO_RECIPE)
-    for p in ("fp32", "bf16"):
-        bare_step(cfg, p, steps=3)  # warm up
+    for p, c in BARE:
+        bare_step(cfg, p, steps=3, compile=c)  # warm up (and compile)
         with profile(activities=[ProfilerActivity.CPU]) as prof:
-            bare_step(cfg, p, steps=5)
-        print(f"\n{p}:")
+            bare_step(cfg, p, steps=5, compile=c)
+        print(f"\n{_bare_name(p, c)}:")
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12))
 
 

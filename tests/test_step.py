@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from trainer_setup import tiny_config, tiny_store
+from trainer_setup import records, tiny_config, tiny_store
 
 from core.loss import pose_loss
 from core.model import ModelConfig, build_model
@@ -116,3 +116,51 @@ def test_a_cached_frame_is_never_flipped_in_place(tmp_path):
     cache = FrameCache(1 << 20)
     img = cache.get(("a", 0), lambda name, pos: np.zeros((4, 4, 3), np.uint8))
     assert not img.flags.writeable
+
+
+def test_compile_auto_compiles_on_a_cpu_with_a_cxx_compiler(monkeypatch):
+    monkeypatch.setattr(precision, "cxx_compiler", lambda: "/usr/bin/g++")
+    assert precision.resolve_compile("auto", CPU) == (
+        True,
+        "auto: inductor builds its CPU kernels with /usr/bin/g++",
+    )
+    assert precision.resolve_compile("auto", torch.device("cuda"))[0] is False
+    assert precision.resolve_compile(False, CPU)[0] is False
+    monkeypatch.setattr(precision, "cxx_compiler", lambda: None)
+    on, why = precision.resolve_compile("auto", CPU)
+    assert on is False and "no C++ compiler" in why
+    assert precision.resolve_compile(True, CPU)[0] is True  # asked for: inductor says why not
+    for value, want in (("true", True), ("false", False), ('"auto"', "auto")):
+        assert load_config(None, [f"runtime.compile={value}"]).runtime.compile == want
+    with pytest.raises(ConfigError, match="runtime.compile is 'yes'; expected true, false"):
+        load_config(None, ['runtime.compile="yes"'])
+    with pytest.raises(ConfigError, match="runtime.compile must be bool"):
+        load_config(None, ["runtime.compile=1"])
+
+
+@pytest.mark.slow
+def test_a_compiled_run_trains_as_the_eager_one_and_saves_the_bare_model(tmp_path):
+    """runtime.compile = true (inductor) is the same arithmetic as eager in fp32: the same
+    losses step by step to float tolerance, and checkpoints of the bare network (no
+    ``_orig_mod.`` keys) that load into an uncompiled model. 38 clips, 2 a step: one shape, so
+    inductor compiles once (~1 min cold on 2 cores; its cache makes later runs seconds)."""
+    if precision.cxx_compiler() is None:
+        pytest.skip("no C++ compiler on PATH: inductor cannot build CPU kernels here")
+    store = tiny_store(tmp_path / "store")
+    losses = {}
+    for name, on in (("eager", "false"), ("compiled", "true")):
+        cfg = tiny_config(
+            store, tmp_path / name, "epochs=1", "optim.batch_size=2", f"runtime.compile={on}"
+        )
+        lines = []
+        run(cfg, LocalContext(cfg.run_dir), log=lines.append)
+        assert any(f"compile {'on' if on == 'true' else 'off'}" in x for x in lines), lines
+        losses[name] = [r["loss"] for r in records(tmp_path / name, "step")]
+        state = ckpt.load(tmp_path / name / ckpt.dir_name(0))
+        assert state["config"]["runtime"]["compile"] is (on == "true")
+        keys = set(state["model"])
+        assert not any(k.startswith("_orig_mod") for k in keys)
+    assert len(losses["compiled"]) == len(losses["eager"]) == 19
+    np.testing.assert_allclose(losses["compiled"], losses["eager"], rtol=2e-3)
+    model = build_model(ModelConfig.from_dict(state["config"]["model"]))
+    model.load_state_dict(state["model"])

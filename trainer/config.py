@@ -24,7 +24,7 @@ from core.store import augment
 from core.store.augment import Range
 from core.store.clips import ClipSpec, spec_problem
 from core.store.slices import overlapping
-from trainer.precision import PRECISIONS
+from trainer.precision import COMPILE, PRECISIONS
 
 # The paper's split: train 00 01 02 08 09, test 03 04 05 06 07 10.
 PAPER_TEST = ["03", "04", "05", "06", "07", "10"]
@@ -194,8 +194,14 @@ class RuntimeConfig:
     channels_last: bool = False
     """Keep conv weights and activations in channels-last memory layout (implied by bf16 on a
     CPU)."""
-    compile: bool = False
-    """``torch.compile`` the model."""
+    compile: bool | str = False
+    """``torch.compile`` the training network (inductor): true, false or "auto" (on where
+    inductor can build its kernels: a CPU run with a C++ compiler on PATH; off on a GPU). It
+    fuses the ConvGRU's gate arithmetic and the bf16 casts between the convolutions: 1.2-1.3x
+    the eager bf16 step on the demo's network here (docs/benchmarks.md). Costs 30-60 s of
+    compiling in the first step on 2 cores (cached under /tmp/torchinductor_$USER afterwards)
+    and again once for the last, shorter batch of an epoch. The run writes what it resolved
+    (true / false) into its config."""
     log_every: int = 10
     """Steps between per-step records in metrics.jsonl and TensorBoard."""
     threads: int = 0
@@ -249,7 +255,10 @@ def _coerce(value: Any, typ: Any, name: str) -> Any:
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in typing.get_args(typ):
             return None
-        typ = next(t for t in typing.get_args(typ) if t is not type(None))
+        options = [t for t in typing.get_args(typ) if t is not type(None)]
+        if type(value) in options:  # bool | str: true, false or "auto"
+            return value
+        typ = options[0]
     if typ is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
     if typ in (int, float, str, bool) and (type(value) is not typ):
@@ -337,6 +346,11 @@ def config_from_dict(values: dict) -> TrainConfig:
     if cfg.runtime.precision not in PRECISIONS:
         raise ConfigError(
             f"config field runtime.precision is {cfg.runtime.precision!r}; expected one of {PRECISIONS}"
+        )
+    if cfg.runtime.compile not in COMPILE:
+        raise ConfigError(
+            f"config field runtime.compile is {cfg.runtime.compile!r}; expected true, false or "
+            '"auto"'
         )
     d = cfg.data
     try:

@@ -21,7 +21,9 @@ def wrap(model: torch.nn.Module, cfg: TrainConfig, device: torch.device, world: 
             model, device_ids=[device.index] if device.type == "cuda" else None
         )
     if cfg.runtime.compile:
-        net = torch.compile(net)
+        # Static shapes: the batch is the same every step but an epoch's last; one more graph
+        # for that one is cheaper than a dynamic-shape graph every step.
+        net = torch.compile(net, dynamic=False)
     return net
 
 

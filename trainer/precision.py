@@ -1,4 +1,5 @@
-"""Which number format a run trains in: ``runtime.precision`` = "auto" | "fp32" | "bf16".
+"""Which number format a run trains in (``runtime.precision`` = "auto" | "fp32" | "bf16") and
+whether its network is compiled (``runtime.compile`` = true | false | "auto").
 
 bf16 pays on a CPU whose matrix instructions take bfloat16 directly: Intel AMX (``amx_bf16``
 tiles) or AVX-512 BF16 (``avx512_bf16``, also on AMD Zen 4 and later). There the convolutions
@@ -14,9 +15,13 @@ casts a copy for each convolution), and the loss, the metrics and pose compositi
 
 from __future__ import annotations
 
+import os
+import shutil
+
 import torch
 
 PRECISIONS = ("auto", "fp32", "bf16")
+COMPILE = (True, False, "auto")
 
 
 def cpu_bf16_units() -> str | None:
@@ -44,3 +49,29 @@ def resolve(requested: str, device: torch.device, legacy_bf16: bool = False) -> 
     if units is None:
         return "fp32", "auto: this CPU reports neither amx_bf16 nor avx512_bf16"
     return "bf16", f"auto: this CPU reports {units}"
+
+
+def cxx_compiler() -> str | None:
+    """The C++ compiler inductor's CPU backend would build its kernels with ($CXX, else the
+    first of g++, clang++, c++ on PATH), or None."""
+    for name in (os.environ.get("CXX"), "g++", "clang++", "c++"):
+        found = name and shutil.which(name)
+        if found:
+            return found
+    return None
+
+
+def resolve_compile(requested: bool | str, device: torch.device) -> tuple[bool, str]:
+    """(whether to ``torch.compile`` the training network; why, for the log). "auto" compiles
+    on a CPU where inductor finds a C++ compiler; on a GPU it leaves the network eager
+    (inductor there needs Triton, not measured by this project: set true to use it)."""
+    if requested not in COMPILE:
+        raise ValueError(f"runtime.compile must be true, false or 'auto', got {requested!r}")
+    if requested != "auto":
+        return bool(requested), f"runtime.compile = {str(requested).lower()}"
+    if device.type != "cpu":
+        return False, "auto on a GPU: eager (set runtime.compile = true to compile)"
+    cxx = cxx_compiler()
+    if cxx is None:
+        return False, "auto: no C++ compiler on PATH for inductor (install g++ or set CXX)"
+    return True, f"auto: inductor builds its CPU kernels with {cxx}"

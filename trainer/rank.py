@@ -96,6 +96,8 @@ def _model(cfg: TrainConfig, device: torch.device, say):
     cfg.runtime.precision, why = precision.resolve(cfg.runtime.precision, device, cfg.runtime.bf16)
     cfg.runtime.bf16 = False
     say(f"trainer: precision {cfg.runtime.precision} ({why})")
+    cfg.runtime.compile, why = precision.resolve_compile(cfg.runtime.compile, device)
+    say(f"trainer: compile {'on' if cfg.runtime.compile else 'off'} ({why})")
     model = build_model(cfg.model).to(device)
     if cfg.runtime.channels_last or (cfg.runtime.precision == "bf16" and device.type == "cpu"):
         model = model.to(memory_format=torch.channels_last)
