@@ -125,6 +125,9 @@ def test_compile_auto_compiles_on_a_cpu_with_a_cxx_compiler(monkeypatch):
         "auto: inductor builds its CPU kernels with /usr/bin/g++",
     )
     assert precision.resolve_compile("auto", torch.device("cuda"))[0] is False
+    on, why = precision.resolve_compile("auto", CPU, world=2)
+    assert on is False and "2 DDP ranks" in why
+    assert precision.resolve_compile(True, CPU, world=2)[0] is True
     assert precision.resolve_compile(False, CPU)[0] is False
     monkeypatch.setattr(precision, "cxx_compiler", lambda: None)
     on, why = precision.resolve_compile("auto", CPU)

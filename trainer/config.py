@@ -195,8 +195,9 @@ class RuntimeConfig:
     """Keep conv weights and activations in channels-last memory layout (implied by bf16 on a
     CPU)."""
     compile: bool | str = False
-    """``torch.compile`` the training network (inductor): true, false or "auto" (on where
-    inductor can build its kernels: a CPU run with a C++ compiler on PATH; off on a GPU). It
+    """``torch.compile`` the training network (inductor): true, false or "auto" (on for a
+    single-rank CPU run with a C++ compiler on PATH for inductor; off on a GPU and under DDP:
+    ``trainer.precision.resolve_compile``). It
     fuses the ConvGRU's gate arithmetic and the bf16 casts between the convolutions: 1.2-1.3x
     the eager bf16 step on the demo's network here (docs/benchmarks.md). Costs 30-60 s of
     compiling in the first step on 2 cores (cached under /tmp/torchinductor_$USER afterwards)

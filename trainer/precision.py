@@ -61,16 +61,22 @@ def cxx_compiler() -> str | None:
     return None
 
 
-def resolve_compile(requested: bool | str, device: torch.device) -> tuple[bool, str]:
+def resolve_compile(
+    requested: bool | str, device: torch.device, world: int = 1
+) -> tuple[bool, str]:
     """(whether to ``torch.compile`` the training network; why, for the log). "auto" compiles
-    on a CPU where inductor finds a C++ compiler; on a GPU it leaves the network eager
-    (inductor there needs Triton, not measured by this project: set true to use it)."""
+    a single-rank run on a CPU where inductor finds a C++ compiler. It leaves the network
+    eager on a GPU (inductor there needs Triton, not measured by this project) and under DDP
+    (``world`` > 1: DDP splits the graph at its gradient buckets; with 2 ranks x 1 CPU here
+    the compiled step ran no faster and compiling took ~3 min): set true to compile anyway."""
     if requested not in COMPILE:
         raise ValueError(f"runtime.compile must be true, false or 'auto', got {requested!r}")
     if requested != "auto":
         return bool(requested), f"runtime.compile = {str(requested).lower()}"
     if device.type != "cpu":
         return False, "auto on a GPU: eager (set runtime.compile = true to compile)"
+    if world > 1:
+        return False, f"auto with {world} DDP ranks: eager (set runtime.compile = true to compile)"
     cxx = cxx_compiler()
     if cxx is None:
         return False, "auto: no C++ compiler on PATH for inductor (install g++ or set CXX)"

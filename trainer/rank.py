@@ -89,14 +89,14 @@ def _device(cfg: TrainConfig, ctx) -> torch.device:
     return torch.device("cpu")
 
 
-def _model(cfg: TrainConfig, device: torch.device, say):
+def _model(cfg: TrainConfig, device: torch.device, world: int, say):
     """(model, optimizer, weight average or None) in the precision this machine trains in:
     "auto" becomes it, written into the config (config.toml and every checkpoint say it;
     validation and the eval service read the same)."""
     cfg.runtime.precision, why = precision.resolve(cfg.runtime.precision, device, cfg.runtime.bf16)
     cfg.runtime.bf16 = False
     say(f"trainer: precision {cfg.runtime.precision} ({why})")
-    cfg.runtime.compile, why = precision.resolve_compile(cfg.runtime.compile, device)
+    cfg.runtime.compile, why = precision.resolve_compile(cfg.runtime.compile, device, world)
     say(f"trainer: compile {'on' if cfg.runtime.compile else 'off'} ({why})")
     model = build_model(cfg.model).to(device)
     if cfg.runtime.channels_last or (cfg.runtime.precision == "bf16" and device.type == "cpu"):
@@ -117,7 +117,7 @@ def set_up(cfg: TrainConfig, ctx, log=print) -> Rank:
         torch.set_num_threads(cfg.runtime.threads)
     torch.manual_seed(cfg.seed)  # same initial weights on every rank (DDP broadcasts anyway)
     train_ds, val_ds = data.open_datasets(cfg, ctx.world_size, say)
-    model, opt, ema = _model(cfg, device, say)
+    model, opt, ema = _model(cfg, device, ctx.world_size, say)
     return Rank(
         cfg, ctx, say, run_dir, work, device, threads_before, train_ds, val_ds, model, opt, ema
     )
