@@ -197,9 +197,8 @@ class RuntimeConfig:
     compile: bool | str = False
     """``torch.compile`` the training network (inductor): true, false or "auto" (on for a
     single-rank CPU run with a C++ compiler on PATH for inductor; off on a GPU and under DDP:
-    ``trainer.precision.resolve_compile``). It
-    fuses the ConvGRU's gate arithmetic and the bf16 casts between the convolutions: 1.2-1.3x
-    the eager bf16 step on the demo's network here (docs/benchmarks.md). Costs 30-60 s of
+    ``trainer.precision.resolve_compile``). It fuses the ConvGRU's gate arithmetic and the
+    bf16 casts between the convolutions (docs/benchmarks.md, "Training"). Costs 30-60 s of
     compiling in the first step on 2 cores (cached under /tmp/torchinductor_$USER afterwards)
     and again once for the last, shorter batch of an epoch. The run writes what it resolved
     (true / false) into its config."""
