@@ -356,7 +356,7 @@ DEMO_RECIPE = [
     "data.num_workers=0",
     "data.cache_mb=2048",
     'runtime.precision="auto"',
-    'runtime.compile="auto"',
+    "runtime.compile=false",
 ]
 """configs/cpu-demo.toml's data path, precision and compile, on top of DEMO."""
 
@@ -396,8 +396,12 @@ def ceiling(a) -> None:
     train_ps = median([e["pairs_per_s"] for e in steady])
     wait = median([e["data_wait_fraction"] for e in steady])
     trained_in = prec.resolve("auto", torch.device("cpu"))[0]
+    # the same recipe compiled (configs/cpu-long.toml's runtime.compile = "auto")
+    compiled = None
     if prec.resolve_compile("auto", torch.device("cpu"))[0]:
-        trained_in += " + compile"
+        ccfg = config(st, OUT / "train_run", a.batch,
+                      [*DEMO_RECIPE, f"epochs={a.epochs}", "runtime.compile=true"])  # fmt: skip
+        compiled = trainer_epochs(ccfg)
     # an encoder-bound width (the paper's channels at half width, 640x192), bare steps only
     wide = config(st, OUT / "train_run", 2, ["model.width=0.5", "model.image_width=640",
                                              "model.image_height=192", "data.clip_length=3"])  # fmt: skip
@@ -431,6 +435,10 @@ def ceiling(a) -> None:
     row("bare step bf16 + channels-last + compile", b16c)
     row(f"trainer --local, first epoch ({trained_in})", epochs[0]["pairs_per_s"])
     row(f"trainer --local, epochs 2+ ({trained_in})", train_ps)
+    if compiled:
+        row(f"trainer --local + compile, first epoch ({trained_in})", compiled[0]["pairs_per_s"])
+        row(f"trainer --local + compile, epochs 2+ ({trained_in})",
+            median([e["pairs_per_s"] for e in compiled[1:] or compiled]))  # fmt: skip
     print()
     print(table(rows))
     print("\n" + "  ".join(f"{k}: {v / 1e9:.0f} GFLOP/s" for k, v in peaks.items()))
