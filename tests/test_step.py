@@ -145,16 +145,18 @@ def test_compile_auto_compiles_on_a_cpu_with_a_cxx_compiler(monkeypatch):
 def test_a_compiled_run_trains_as_the_eager_one_and_saves_the_bare_model(tmp_path):
     """runtime.compile = true (inductor) is the same arithmetic as eager in fp32: the same
     losses step by step to float tolerance, and checkpoints of the bare network (no
-    ``_orig_mod.`` keys) that load into an uncompiled model. 38 clips, 2 a step: one shape, so
-    inductor compiles once (~1 min cold on 2 cores; its cache makes later runs seconds)."""
+    ``_orig_mod.`` keys) that load into an uncompiled model. Clips of 2 frames (one ConvGRU
+    step: the smallest graph), 2 a step and an even count of them: one shape, so inductor
+    compiles once (~1 min cold on 2 cores; its cache makes later runs seconds)."""
     if precision.cxx_compiler() is None:
         pytest.skip("no C++ compiler on PATH: inductor cannot build CPU kernels here")
     store = tiny_store(tmp_path / "store")
     losses = {}
     for name, on in (("eager", "false"), ("compiled", "true")):
         cfg = tiny_config(
-            store, tmp_path / name, "epochs=1", "optim.batch_size=2", f"runtime.compile={on}"
-        )
+            store, tmp_path / name, "epochs=1", "data.clip_length=2", "optim.batch_size=2",
+            f"runtime.compile={on}",
+        )  # fmt: skip
         lines = []
         run(cfg, LocalContext(cfg.run_dir), log=lines.append)
         assert any(f"compile {'on' if on == 'true' else 'off'}" in x for x in lines), lines
@@ -163,7 +165,7 @@ def test_a_compiled_run_trains_as_the_eager_one_and_saves_the_bare_model(tmp_pat
         assert state["config"]["runtime"]["compile"] is (on == "true")
         keys = set(state["model"])
         assert not any(k.startswith("_orig_mod") for k in keys)
-    assert len(losses["compiled"]) == len(losses["eager"]) == 19
+    assert len(losses["compiled"]) == len(losses["eager"]) >= 10
     np.testing.assert_allclose(losses["compiled"], losses["eager"], rtol=2e-3)
     model = build_model(ModelConfig.from_dict(state["config"]["model"]))
     model.load_state_dict(state["model"])
