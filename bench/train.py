@@ -396,7 +396,7 @@ def ceiling(a) -> None:
     train_ps = median([e["pairs_per_s"] for e in steady])
     wait = median([e["data_wait_fraction"] for e in steady])
     trained_in = prec.resolve("auto", torch.device("cpu"))[0]
-    # the same recipe compiled (configs/cpu-long.toml's runtime.compile = "auto")
+    # the same recipe compiled (runtime.compile = true: what "auto" picks on this CPU)
     compiled = None
     if prec.resolve_compile("auto", torch.device("cpu"))[0]:
         ccfg = config(st, OUT / "train_run", a.batch,

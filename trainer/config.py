@@ -198,9 +198,9 @@ class RuntimeConfig:
     """``torch.compile`` the training network (inductor): true, false or "auto" (on for a
     single-rank CPU run with a C++ compiler on PATH for inductor; off on a GPU and under DDP:
     ``trainer.precision.resolve_compile``). It fuses the ConvGRU's gate arithmetic and the
-    bf16 casts between the convolutions (docs/benchmarks.md, "Training"). Costs 30-60 s of
-    compiling in the first step on 2 cores (cached under /tmp/torchinductor_$USER afterwards)
-    and again once for the last, shorter batch of an epoch. The run writes what it resolved
+    bf16 casts between the convolutions (docs/benchmarks.md, "Training"). Costs minutes of
+    compiling cold on 2 cores (~150 s of the demo's first epoch: its first step, and once more
+    for the epoch's shorter last batch), seconds once cached under /tmp/torchinductor_$USER. The run writes what it resolved
     (true / false) into its config."""
     log_every: int = 10
     """Steps between per-step records in metrics.jsonl and TensorBoard."""

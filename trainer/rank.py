@@ -91,8 +91,9 @@ def _device(cfg: TrainConfig, ctx) -> torch.device:
 
 def _model(cfg: TrainConfig, device: torch.device, world: int, say):
     """(model, optimizer, weight average or None) in the precision this machine trains in:
-    "auto" becomes it, written into the config (config.toml and every checkpoint say it;
-    validation and the eval service read the same)."""
+    "auto" becomes it, and ``runtime.compile`` true or false (:func:`trainer.ddp.wrap` compiles),
+    written into the config (config.toml and every checkpoint say them; validation and the
+    eval service read the same)."""
     cfg.runtime.precision, why = precision.resolve(cfg.runtime.precision, device, cfg.runtime.bf16)
     cfg.runtime.bf16 = False
     say(f"trainer: precision {cfg.runtime.precision} ({why})")
