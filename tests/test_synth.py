@@ -694,3 +694,50 @@ def test_every_drive_of_many_seeds_is_generated_in_bounded_time():
             poses = SynthJob("x", 200, 64, 32, seed, world=world).poses()
             assert poses.shape == (200, 4, 4) and np.isfinite(poses).all()
     assert time.monotonic() - t0 < 60
+
+
+def test_roadside_setback_and_density_are_drawn_for_training_and_held_fixed_out_of_it(looks):
+    # Issue 26: the train family draws how far objects stand back and how dense they are, so
+    # object flow is no cue of speed; the held-out family keeps its scenery as it was rendered.
+    train = np.array([[k.object_setback_m, k.object_density] for k in looks["train"]])
+    assert train[:, 0].min() >= 0.0 and train[:, 0].max() <= 45.0
+    assert np.ptp(train[:, 0]) > 0.8 * 45.0
+    assert train[:, 1].min() >= 0.3 and train[:, 1].max() <= 2.0 and np.ptp(train[:, 1]) > 1.2
+    assert all(k.object_setback_m == 0.0 and k.object_density == 1.0 for k in looks["heldout"])
+    # records from before the fields existed load at the values that place objects as then
+    from ingest.synth.randomise import Look
+
+    new = ("object_setback_m", "object_density")
+    old = {k: v for k, v in draw_look(4, "train").to_json().items() if k not in new}
+    assert Look.from_json(old).object_setback_m == 0.0 and Look.from_json(old).object_density == 1.0
+
+
+def test_setback_moves_the_roadside_away_and_density_scales_it():
+    from dataclasses import replace
+
+    poses = np.tile(np.eye(4), (300, 1, 1))
+    poses[:, 2, 3] = np.arange(300) * 1.5  # 450 m straight ahead: the distance to the road is
+    base = replace(draw_look(4, "train"), objects="rural", tunnel=False)  # the setback's
+    # (rural: no parked cars, which keep to the shoulder)
+
+    def roadside(setback, density):
+        w = World.build(poses, seed=4, look=replace(base, object_setback_m=setback,
+                                                     object_density=density))  # fmt: skip
+        lat, _ = w.road.locate(w.scenery.centre[:, 0], w.scenery.centre[:, 2])
+        return np.abs(lat), w.road.half_width + w.road.shoulder
+
+    kerb, edge = roadside(0.0, 1.0)
+    far, _ = roadside(30.0, 1.0)
+    dense, _ = roadside(0.0, 2.0)
+    # every object stands 30 m further off
+    assert np.median(far) > np.median(kerb) + 20.0
+    assert np.mean(kerb < edge + 3.0) > 0.2 and np.mean(far < edge + 8.0) < 0.03
+    assert 1.5 < len(dense) / len(kerb) < 2.6
+    # at 0 m and x1 the scenery is place_scenery's without them, byte for byte (the held-out
+    # family's renders did not change: checked against the previous revision by hand)
+    from ingest.synth.scenery import place_scenery
+
+    w = World.build(poses, seed=4, look=replace(base, object_setback_m=0.0, object_density=1.0))
+    rng = np.random.SeedSequence([4, 0x776F726C64]).spawn(8)[2]
+    again = place_scenery(w.road, np.random.default_rng(rng), 4, "rural", set())
+    assert np.array_equal(again.corners, w.scenery.corners)

@@ -65,6 +65,14 @@ class Family:
     # drives held almost no standstill (3 % of the demo's pairs, 0 % at 80 frames, against 27 %
     # of its 800-frame logs) and a model never saw a standing car: it read 0.75 m a pair there.
     start_at_rest: float = 0.35
+    # How far the roadside stands back and how dense it is (issue 26): with objects always at
+    # the kerb, the flow of near objects told the network its speed, and a world whose objects
+    # stand elsewhere (the held-out family's open highland) read as another speed. Drawn per
+    # sequence from kerbside (0 m) to open fields (45 m more than each kind's own offsets), and
+    # log-uniform in density, the only cue of speed that carries is the ground plane at the
+    # camera's height. The held-out family keeps (0, 0) and (1, 1): its renders are as before.
+    object_setback_m: Range = (0.0, 0.0)  # extra metres off the road edge, every kind but cars
+    object_density: Range = (1.0, 1.0)  # multiple of every kind's density (log-uniform)
 
 
 TRAIN = Family(
@@ -77,6 +85,8 @@ TRAIN = Family(
     roll_deg=(0.0, 1.5),
     focal_scale=(0.8, 1.25),
     principal_offset=0.03,
+    object_setback_m=(0.0, 45.0),
+    object_density=(0.3, 2.0),
 )
 
 HELDOUT = Family(
@@ -130,6 +140,10 @@ class Look:
     object_shadow: float
     starts_at_rest: bool = False  # drawn last: the fields above keep their draws
     look_seed: int | None = None  # with a look pool (draw_look's looks): the seed it came from
+    # drawn after starts_at_rest (the fields above keep their draws); records from before they
+    # existed load at the values that place objects as then
+    object_setback_m: float = 0.0
+    object_density: float = 1.0
 
     def intrinsics(self, width: int, height: int) -> tuple[float, float, float, float]:
         """(fx, fy, cx, cy) in pixels at ``width`` x ``height``: the lens this sequence uses."""
@@ -166,7 +180,8 @@ def family(name: str) -> Family:
 APPEARANCE = ("ground", "road", "objects", "camera_height_m", "pitch_deg", "roll_deg",
               "focal_scale", "principal_offset", "traffic_per_km", "sun_elevation_deg",
               "sun_azimuth_deg", "white_balance", "exposure", "exposure_drift", "fog_m", "noise",
-              "shutter_ms", "vignette", "jpeg_quality", "cloud_shadow", "object_shadow")  # fmt: skip
+              "shutter_ms", "vignette", "jpeg_quality", "cloud_shadow", "object_shadow",
+              "object_setback_m", "object_density")  # fmt: skip
 
 
 def draw_look(seed: int, world: str = "train", looks: int | None = None) -> Look:
@@ -233,4 +248,6 @@ def _draw(seed: int, world: str) -> Look:
         cloud_shadow=u(fam.cloud_shadow),
         object_shadow=u(fam.object_shadow),
         starts_at_rest=bool(rng.uniform() < fam.start_at_rest),
+        object_setback_m=u(fam.object_setback_m),
+        object_density=float(np.exp(rng.uniform(*np.log(fam.object_density)))),
     )

@@ -169,18 +169,27 @@ def place_scenery(
     n_variants: int,
     object_set: str = "classic",
     occupied: set[tuple[int, int]] | None = None,
+    setback_m: float = 0.0,
+    density_scale: float = 1.0,
 ) -> Scenery:
     """Scatter objects of ``object_set`` along both sides of the road, never on the asphalt, on
-    each other or on the 1 m cells in ``occupied`` (a tunnel's walls)."""
+    each other or on the 1 m cells in ``occupied`` (a tunnel's walls).
+
+    ``setback_m``: metres added to every kind's offset beyond the road edge (parked cars keep
+    to the shoulder); ``density_scale``: a multiple of every kind's density. At 0 and 1 (the classic
+    world, the held-out family) the draws and the scenery are as they always were."""
     b = _Builder()
     occupied = set() if occupied is None else set(occupied)
     edge = road.half_width + road.shoulder
     kinds = OBJECT_SETS[object_set]
     # Some worlds are leafier, some more built-up.
     density = rng.uniform(0.7, 1.3, len(kinds)) * np.array(list(kinds.values()))
+    density = density * density_scale
     s_max = road.s[-1]
     for kind, dens in zip(kinds, density, strict=True):
         spacing, lo, hi = KINDS[kind]
+        if kind != "car":
+            lo, hi = lo + setback_m, hi + setback_m
         for side in (-1.0, 1.0):
             s = rng.uniform(0, spacing)
             while s < s_max:

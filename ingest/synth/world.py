@@ -124,7 +124,10 @@ class World:
             )  # fmt: skip
         tunnel = Tunnel.place(road, rng_tun, look.tunnel_m) if look.tunnel else None
         walls, cells = tunnel.build(road, 0) if tunnel else (None, set())
-        scenery = place_scenery(road, rng_obj, N_VARIANTS, look.objects, cells)
+        scenery = place_scenery(
+            road, rng_obj, N_VARIANTS, look.objects, cells, look.object_setback_m,
+            look.object_density,
+        )  # fmt: skip
         palette = _palette_of(rng_pal, look)
         shadows = ShadowMap.cast(
             scenery, road, palette.sun, look.object_shadow, clouds, look.cloud_shadow
