@@ -2,7 +2,7 @@
 # `make long`: the long CPU recipe (configs/cpu-long.toml), at most 2 hours on 2 cores from
 # rendering to the last epoch.
 #   1. render the randomised train-family world: LONG_SEQUENCES short drives (00..), two
-#      validation drives (100, 101), three drives of the held-out world family (900-902: its
+#      validation drives (100, 101, each in a look no training drive has), three drives of the held-out world family (900-902: its
 #      own textures, objects and camera range) and the demo's held-out MCAP log (51, same seed)
 #   2. ingest them into one store
 #   3. train under Ray Train with the eval service scoring validation and the held-out family
@@ -25,7 +25,10 @@ rm -rf "$OUT/run" "$OUT/eval.sqlite" "$OUT/infer" "$OUT/model"
 mkdir -p "$OUT" "$DATA"
 start=$(date +%s)
 train=$(python -c "import json; print(json.dumps([f'{i:02d}' for i in range($SEQS)]))")
-if [ -f "$DATA/store/manifest.json" ] && [ -f "$DATA/store/.long-complete" ]; then
+# what the world was rendered by and with: a world of another generator or other knobs is
+# rendered again, not reused
+world_id="$(cat ingest/synth/*.py | sha256sum | cut -c1-16) $SEQS $FRAMES ${LOOKS:-own}"
+if [ -f "$DATA/store/manifest.json" ] && [ "$(cat "$DATA/store/.long-complete" 2>/dev/null)" = "$world_id" ]; then
   echo "== 1-2/4 reusing the rendered and ingested world in $DATA"
 else
   rm -rf "$DATA/kitti" "$DATA/heldout" "$DATA/logs" "$DATA/store"
@@ -33,8 +36,11 @@ else
   echo "== 1/4 render: $SEQS train-family drives x $FRAMES frames, 2 validation, 3 held-out family, 1 log"
   ingest synth --out "$DATA/kitti" --sequences "$SEQS" --frames "$FRAMES" --size 320x96 \
     --seed 1000 $pool --workers 2
+  # validation: two drives in looks of their own, outside any training pool (never $pool), so
+  # the epoch it chooses is the one that carries to a look never trained on (the config's
+  # data.val_unseen_looks refuses a run whose validation shares a training look)
   ingest synth --out "$DATA/kitti" --sequences 2 --frames 500 --size 320x96 --seed 2000 \
-    --first-name 100 $pool --workers 2 -q
+    --first-name 100 --workers 2 -q
   ingest synth --out "$DATA/heldout" --world heldout --sequences 3 --frames 600 --size 320x96 \
     --seed 900 --first-name 900 --workers 2
   # the demo's held-out log, byte for byte (scripts/demo.sh renders 50 and 51 from seed 50;
@@ -46,7 +52,7 @@ else
   ingest kitti "$DATA/heldout" --out "$DATA/store" -q
   # named d51: the train drives 00..95 hold a "51" of their own
   ingest mcap "$DATA/logs/51.mcap" --out "$DATA/store" --sequence d51 -q
-  touch "$DATA/store/.long-complete"
+  echo "$world_id" > "$DATA/store/.long-complete"
 fi
 echo "   rendered and ingested after $(( $(date +%s) - start )) s"
 

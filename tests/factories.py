@@ -136,11 +136,13 @@ def make_store(
     frame_step: int = 1,
     moving: bool = False,
     intrinsics: tuple[float, float, float, float] | None | str = "kitti",
+    extras: dict[str, dict] | None = None,
 ) -> Path:
     """A store of random frames (``moving``: a sliding texture) and car-like poses; frame ids
     step by ``frame_step``. ``intrinsics`` (fx, fy, cx, cy) at the frame size; the default
     "kitti" is the model's default camera at that size (a model of the same size sees the
-    frames unchanged); None: no calibration."""
+    frames unchanged); None: no calibration. ``extras``: a sequence's ``SequenceMeta.extra``,
+    by name (what a source recorded: ``ingest synth``'s look under "synth")."""
     from core.camera import Pinhole
 
     if intrinsics == "kitti":
@@ -150,8 +152,9 @@ def make_store(
     with StoreWriter(root, frames_per_shard=frames_per_shard) as w:
         for i, (name, n) in enumerate(sequences.items()):
             meta = SequenceMeta(
-                source="test", width=width, height=height, fx=fx, fy=fy, cx=cx, cy=cy
-            )
+                source="test", width=width, height=height, fx=fx, fy=fy, cx=cx, cy=cy,
+                extra=(extras or {}).get(name, {}),
+            )  # fmt: skip
             w.begin_sequence(name, meta)
             traj = make_poses(n, seed=i)
             images = (make_moving_images if moving else make_images)(n, width, height, seed=i)

@@ -221,3 +221,39 @@ def test_unknown_keys_suggest_and_sequences_are_checked_against_the_store(tmp_pa
 def test_values_out_of_range_are_refused(override, message):
     with pytest.raises(ConfigError, match=message):
         load_config(None, [override])
+
+
+def test_validation_in_a_look_training_has_is_refused_or_warned(tmp_path):
+    # Issue 26: selection follows generalisation only if validation's looks were never trained
+    # on. `ingest synth` records each sequence's look; a pool gives many drives one look_seed.
+    from factories import make_store
+
+    from core.store import ClipStore
+    from ingest.synth.randomise import draw_look
+    from trainer.config import check_against_store
+    from trainer.data import check_val_looks, look_of
+
+    def synth(seed, looks=None):
+        return {"synth": {"world": "train", "look": draw_look(seed, "train", looks).to_json()}}
+
+    extras = {"t0": synth(0, 4), "t1": synth(5, 4), "vp": synth(9, 4), "vo": synth(2000)}
+    store = ClipStore.open(make_store(tmp_path / "s", dict.fromkeys([*extras, "real"], 8),
+                                      extras=extras))  # fmt: skip
+    assert look_of(store, "vp") == ("train", 1) == look_of(store, "t1")  # 9 % 4 = 5 % 4
+    assert look_of(store, "vo") == ("train", 2000) and look_of(store, "real") is None
+
+    def cfg(val, strict):
+        return load_config(None, ['data.train_sequences=["t0", "t1"]', f"data.val_sequences={val}",
+                                  f"data.val_unseen_looks={str(strict).lower()}"])  # fmt: skip
+
+    said = []
+    check_val_looks(cfg('["vo", "real"]', True), store, said.append)
+    assert said == ["trainer: validation looks: none of them trained on"]
+    check_against_store(cfg('["vo", "real"]', True), store)
+    with pytest.raises(ConfigError, match=r"data.val_unseen_looks: 1 of 2 validation .*"
+                       r"validation vp and training t1: train look 1"):  # fmt: skip
+        check_against_store(cfg('["vo", "vp"]', True), store)
+    said.clear()
+    check_against_store(cfg('["vo", "vp"]', False), store)  # off: a warning, at training
+    check_val_looks(cfg('["vo", "vp"]', False), store, said.append)
+    assert len(said) == 1 and said[0].startswith("trainer: warning: 1 of 2 validation")

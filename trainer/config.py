@@ -61,6 +61,12 @@ class DataConfig:
     ``ingest synth --world heldout``, another city, another camera). The eval service scores
     them every epoch beside validation and reports show them, labelled as a generalisation
     test; they never choose an epoch or decide retention."""
+    val_unseen_looks: bool = False
+    """Refuse to train when a validation sequence was rendered in a look a training sequence
+    also has (``ingest synth`` records each sequence's look; a pool shares one look over many
+    drives): selection on such validation follows how well the training looks are fitted, not
+    how the model carries to a world it never saw. Off, the trainer only warns. Sequences with
+    no recorded look (real cameras, the classic world) pass either way."""
     clip_length: int = 11
     """T, frames per clip (the paper's example: T = 11, 10 pairs)."""
     clip_stride: int = 10
@@ -427,9 +433,9 @@ SPLITS = (
 
 def check_against_store(cfg: TrainConfig, store) -> None:
     """Every sequence (or slice) the config names is in ``store`` (a ``ClipStore``) and within
-    its frames, and has the camera calibration its frames are resampled from: a ConfigError
-    naming the field and the nearest stored name, or a CameraError naming the sequence,
-    otherwise. Run before any work starts (before Ray: an error no retry can fix must not
+    its frames, and has the camera calibration its frames are resampled from, and (with
+    ``data.val_unseen_looks``) validation shares no look with training: a ConfigError naming
+    the field and the nearest stored name, or a CameraError naming the sequence, otherwise. Run before any work starts (before Ray: an error no retry can fix must not
     reach a worker)."""
     import difflib
 
@@ -449,3 +455,6 @@ def check_against_store(cfg: TrainConfig, store) -> None:
                 hint = f" (did you mean {near[0]!r}?)" if near and near[0] != name else ""
                 raise ConfigError(f"config field {field_name}: {spec!r}{hint}: {exc}") from None
             sequence_camera(store, spec)
+    from trainer.data import check_val_looks  # (trainer.data imports this module)
+
+    check_val_looks(cfg, store)  # data.val_unseen_looks: validation in looks never trained on
