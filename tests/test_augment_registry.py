@@ -86,11 +86,15 @@ def test_the_registry_cuts_the_clips_of_before(store, camera):
 
 
 def test_the_paper_three_are_registered_in_the_order_they_draw():
-    assert [(a.name, a.field, a.phase) for a in augment.registered()] == [
+    assert [(a.name, a.field, a.phase) for a in augment.registered()][:3] == [
         ("skip", "max_skip", augment.POSITIONS),
         ("hflip", "hflip_prob", augment.FRAMES),
         ("tflip", "tflip_prob", augment.POSITIONS),
     ]
+    # then the image augmentations (core.store.augment_image), camera to sensor
+    assert [a.name for a in augment.registered()][3:] == [
+        "downscale", "crop", "blur", "gain", "gamma", "colour", "frame_gain", "noise",
+    ]  # fmt: skip
     spec = ClipSpec()  # every augmentation off: ClipSpec's defaults are the registry's
     assert all(spec.strength(a) == a.default for a in augment.registered())
 

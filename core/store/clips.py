@@ -24,7 +24,10 @@ from torch.utils.data import Dataset, Sampler
 from core import geometry
 from core.camera import CameraError, Pinhole, canonical_frame, resamples_unchanged
 from core.errors import ClipRangeError, StoreError
-from core.store import augment
+from core.store import (
+    augment,
+    augment_image,  # noqa: F401  (registers the image augmentations)
+)
 from core.store.augment import FRAMES, POSITIONS, ClipCut, Range
 from core.store.reader import ClipStore
 
