@@ -39,6 +39,8 @@ motion means another rotation and another speed, and the targets would lie.
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 
@@ -199,15 +201,31 @@ def draw_noise(rng, strength: float, cut: ClipCut) -> tuple[float, int]:
     return (std, int(rng.integers(1 << 24)))  # < 2**24: exact in a float32 batch tensor
 
 
+_BANK = 1 << 20
+"""Standard normal draws the noise of a clip is read from, from an offset its seed gives:
+drawing ~460,000 of them for every 5-frame clip of 320x96 cost 8 ms (a 4-clip batch 25 % of
+the long recipe's step); read from a bank, 0.5 ms. Frames a clip apart never line up with
+the same stretch of it: the offsets are the clip's own."""
+
+
+@functools.cache
+def _noise_bank() -> np.ndarray:
+    return np.random.default_rng(0x6E6F697365).standard_normal(_BANK, dtype=np.float32)  # 'noise'
+
+
 @augmentation("noise_max", draw=draw_noise, valid=Range(0.0, 25.0, "grey levels"), off=(0.0, 0))
 def noise(cut: ClipCut, value) -> None:
-    """Sensor noise: Gaussian, ``std`` 8-bit grey levels, every pixel and channel its own draw
-    (from the clip's drawn seed, so the clip is the same every time it is cut)."""
+    """Sensor noise: Gaussian, ``std`` 8-bit grey levels, every pixel and channel its own value
+    (read from a fixed bank of normal draws at offsets the clip's drawn seed gives, one offset
+    per frame, so the clip is the same every time it is cut)."""
     std, seed = value
     if std <= 0.0:
         return
-    rng = np.random.default_rng(int(seed))
-    out = cut.frames.astype(np.float32)
-    out += rng.standard_normal(out.shape, dtype=np.float32) * np.float32(std)
-    np.clip(np.rint(out, out=out), 0, 255, out=out)
-    cut.frames[...] = out.astype(np.uint8)
+    bank, n = _noise_bank(), cut.frames[0].size
+    offsets = np.random.default_rng(int(seed)).integers(0, _BANK, len(cut.frames))
+    for f, off in zip(cut.frames, offsets, strict=True):
+        idx = (off + np.arange(n)) % _BANK if off + n > _BANK else slice(off, off + n)
+        out = f.astype(np.float32).reshape(-1)
+        out += bank[idx] * np.float32(std)
+        np.clip(np.rint(out, out=out), 0, 255, out=out)
+        f[...] = out.astype(np.uint8).reshape(f.shape)
