@@ -2,17 +2,22 @@
 # `make long`: the long CPU recipe (configs/cpu-long.toml), at most 2 hours on 2 cores from
 # rendering to the last epoch.
 #   1. render the randomised train-family world: LONG_SEQUENCES short drives (00..), two
-#      validation drives (100, 101, each in a look no training drive has), three drives of the held-out world family (900-902: its
-#      own textures, objects and camera range) and the demo's held-out MCAP log (51, same seed)
+#      validation drives (100, 101, each in a look no training drive has), three drives of the
+#      held-out world family (900-902: its own textures, objects and camera range), the demo's
+#      held-out MCAP log (51, same seed) and the demo's held-out-family drive (90, same seed)
 #   2. ingest them into one store
 #   3. train under Ray Train with the eval service scoring validation and the held-out family
 #      every epoch (the generalisation split: never selects)
-#   4. the report; the per-epoch curve; the chosen epoch on the held-out family and on the
-#      demo's held-out log, each beside zero motion, constant velocity and classical VO
+#   4. the report; the per-epoch curve; the chosen epoch on the held-out family, on the demo's
+#      held-out log and on its drive 90, each beside zero motion, constant velocity and
+#      classical VO
 # Knobs: LONG_OUT (long-out), LONG_SEED (0), LONG_THREADS (2), LONG_SEQUENCES (96),
 # LONG_FRAMES (200), LONG_EPOCHS (the config's), LONG_DATA (reuse a rendered world),
 # LONG_LOOKS (a pool of this many looks for the train-family renders: `ingest synth --looks`;
-# unset, every drive draws its own look).
+# unset, every drive draws its own look), LONG_SET (more trainer overrides, space-separated
+# KEY=VALUE with no space inside a value: a lever of docs/training.md's table, e.g.
+# LONG_SET="data.augment.gain_range=0.3 model.width=0.25"), LONG_REUSE=1 (reuse LONG_DATA's
+# world even if another generator rendered it: a lever measured on the world of before).
 set -euo pipefail
 OUT=${LONG_OUT:-long-out}
 DATA=${LONG_DATA:-$OUT}
@@ -28,8 +33,9 @@ train=$(python -c "import json; print(json.dumps([f'{i:02d}' for i in range($SEQ
 # what the world was rendered by and with: a world of another generator or other knobs is
 # rendered again, not reused
 world_id="$(cat ingest/synth/*.py | sha256sum | cut -c1-16) $SEQS $FRAMES ${LOOKS:-own}"
-if [ -f "$DATA/store/manifest.json" ] && [ "$(cat "$DATA/store/.long-complete" 2>/dev/null)" = "$world_id" ]; then
-  echo "== 1-2/4 reusing the rendered and ingested world in $DATA"
+made="$(cat "$DATA/store/.long-complete" 2>/dev/null || true)"
+if [ -f "$DATA/store/manifest.json" ] && { [ "$made" = "$world_id" ] || { [ "${LONG_REUSE:-}" = 1 ] && [ -f "$DATA/store/.long-complete" ]; }; }; then
+  echo "== 1-2/4 reusing the rendered and ingested world in $DATA${LONG_REUSE:+ (LONG_REUSE=1: rendered by ${made:-a generator of before})}"
 else
   rm -rf "$DATA/kitti" "$DATA/heldout" "$DATA/logs" "$DATA/store"
   pool=${LOOKS:+--looks $LOOKS}
@@ -54,6 +60,13 @@ else
   ingest mcap "$DATA/logs/51.mcap" --out "$DATA/store" --sequence d51 -q
   echo "$world_id" > "$DATA/store/.long-complete"
 fi
+# the demo's held-out-family drive 90, byte for byte (scripts/demo.sh: heldout seed 907, 600
+# frames; the held-out family renders as it did before the roadside draws): scored at the end
+if [ ! -f "$DATA/heldout/sequences/90/poses.txt" ] && [ ! -f "$DATA/heldout/poses/90.txt" ]; then
+  ingest synth --out "$DATA/heldout" --world heldout --sequences 1 --frames 600 --size 320x96 \
+    --seed 907 --first-name 90 --workers 2 -q
+  ingest kitti "$DATA/heldout" --out "$DATA/store" --sequences 90 -q
+fi
 echo "   rendered and ingested after $(( $(date +%s) - start )) s"
 
 echo "== 3/4 train (configs/cpu-long.toml, seed $SEED, $THREADS threads)"
@@ -62,7 +75,8 @@ python -m trainer.main --config configs/cpu-long.toml --store "$DATA/store" --ru
   --set "seed=$SEED" --set "runtime.threads=$THREADS" --set "data.train_sequences=$train" \
   --set 'data.val_sequences=["100", "101"]' \
   --set 'data.generalisation_sequences=["900", "901", "902"]' \
-  --set 'data.test_sequences=["d51"]' 2>&1 | tee "$OUT/train.log"
+  --set 'data.test_sequences=["d51"]' ${LONG_SET:+$(printf -- '--set %s ' $LONG_SET)} \
+  2>&1 | tee "$OUT/train.log"
 echo "   trained after $(( $(date +%s) - start )) s"
 
 echo "== 4/4 report, curve, the chosen epoch on the held-out family and the demo's held-out log"
@@ -94,6 +108,9 @@ for s in 900 901 902; do
   python scripts/demo_compare.py "$DATA/store" "$s" "$OUT/infer/$s.txt" "$train" \
     --json "$OUT/generalisation-$s.json" --generalisation
 done
+deploy infer "$OUT/model" "$DATA/heldout/sequences/90" --out "$OUT/infer" -q
+python scripts/demo_compare.py "$DATA/store" 90 "$OUT/infer/90.txt" "$train" \
+  --json "$OUT/generalisation-90.json" --generalisation
 deploy infer "$OUT/model" "$DATA/logs/51.mcap" --out "$OUT/infer" -q
 python scripts/demo_compare.py "$DATA/store" d51 "$OUT/infer/51.txt" "$train" \
   --json "$OUT/heldout-51.json" || true  # the demo's gate, reported here, not this recipe's
