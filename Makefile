@@ -41,6 +41,7 @@ bench: venv  ## benchmarks (by hand; they print ratios against a baseline run al
 	$(BIN)/python bench/train.py
 	$(BIN)/python bench/metrics.py
 	$(BIN)/python bench/synth.py
+	$(BIN)/python bench/augment.py
 
 bench-docs: venv  ## README's and docs/benchmarks.md's figures from the benches' saved summary lines
 	$(BIN)/python scripts/bench_docs.py

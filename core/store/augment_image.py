@@ -77,10 +77,20 @@ def draw_downscale(rng, strength: float, cut: ClipCut) -> float:
     return 1.0 - float(strength) * _u(rng)
 
 
+def area_shrink(frame: np.ndarray, w: int, h: int) -> np.ndarray:
+    """``frame`` averaged over the pixels of a ``w`` x ``h`` sensor: bilinear to twice that
+    size, then each 2x2 block's mean (``cv2.INTER_AREA`` at an integer ratio). OpenCV's area
+    resize at a ratio that is not an integer cost 480 us a 320x96 frame here, this 40-100 us;
+    at ratio 1/2 it is exactly the area resize."""
+    if frame.shape[1::-1] != (2 * w, 2 * h):
+        frame = cv2.resize(frame, (2 * w, 2 * h), interpolation=cv2.INTER_LINEAR)
+    return cv2.resize(frame, (w, h), interpolation=cv2.INTER_AREA)
+
+
 @augmentation("downscale_max", draw=draw_downscale, valid=FRACTION, off=1.0)
 def downscale(cut: ClipCut, r: float) -> None:
     """The clip as a sensor of ``r`` times the canonical resolution saw it: the frame
-    area-averaged to ``r`` of its size (the sensor's pixels), then resampled into the canonical
+    averaged over that sensor's pixels (:func:`area_shrink`), then resampled into the canonical
     camera from that camera (``Pinhole.scaled``, the intrinsics times ``r``)."""
     if r >= 1.0:
         return
@@ -88,10 +98,7 @@ def downscale(cut: ClipCut, r: float) -> None:
     w = max(2, round(canonical.width * r))
     h = max(2, round(canonical.height * r))
     source = canonical.scaled(w, h)
-    _each_frame(
-        cut,
-        lambda f: resample(cv2.resize(f, (w, h), interpolation=cv2.INTER_AREA), source, canonical),
-    )
+    _each_frame(cut, lambda f: resample(area_shrink(f, w, h), source, canonical))
 
 
 def draw_crop(rng, strength: float, cut: ClipCut) -> tuple[float, float, float]:
