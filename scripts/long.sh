@@ -4,7 +4,8 @@
 #   1. render the randomised train-family world: LONG_SEQUENCES short drives (00..), two
 #      validation drives (100, 101, each in a look no training drive has), three drives of the
 #      held-out world family (900-902: its own textures, objects and camera range), the demo's
-#      held-out MCAP log (51, same seed) and the demo's held-out-family drive (90, same seed)
+#      held-out MCAP log (51, same seed) and the demo's held-out-family drive (90, same seed,
+#      named 990)
 #   2. ingest them into one store
 #   3. train under Ray Train with the eval service scoring validation and the held-out family
 #      every epoch (the generalisation split: never selects)
@@ -17,7 +18,8 @@
 # unset, every drive draws its own look), LONG_SET (more trainer overrides, space-separated
 # KEY=VALUE with no space inside a value: a lever of docs/training.md's table, e.g.
 # LONG_SET="data.augment.gain_range=0.3 model.width=0.25"), LONG_REUSE=1 (reuse LONG_DATA's
-# world even if another generator rendered it: a lever measured on the world of before).
+# world even if another generator rendered it: a lever measured on the world of before),
+# LONG_SIZE (WIDTHxHEIGHT of the rendered frames and of the model's input, 320x96).
 set -euo pipefail
 OUT=${LONG_OUT:-long-out}
 DATA=${LONG_DATA:-$OUT}
@@ -26,13 +28,15 @@ THREADS=${LONG_THREADS:-2}
 SEQS=${LONG_SEQUENCES:-96}
 FRAMES=${LONG_FRAMES:-200}
 LOOKS=${LONG_LOOKS:-}
+SIZE=${LONG_SIZE:-320x96}
 rm -rf "$OUT/run" "$OUT/eval.sqlite" "$OUT/infer" "$OUT/model"
 mkdir -p "$OUT" "$DATA"
 start=$(date +%s)
 train=$(python -c "import json; print(json.dumps([f'{i:02d}' for i in range($SEQS)]))")
 # what the world was rendered by and with: a world of another generator or other knobs is
 # rendered again, not reused
-world_id="$(cat ingest/synth/*.py | sha256sum | cut -c1-16) $SEQS $FRAMES ${LOOKS:-own}"
+world_id="$(cat ingest/synth/*.py | sha256sum | cut -c1-16) $SEQS $FRAMES ${LOOKS:-own} $SIZE"
+[ "$SIZE" = 320x96 ] && world_id="${world_id% 320x96}"  # (worlds rendered before LONG_SIZE)
 made="$(cat "$DATA/store/.long-complete" 2>/dev/null || true)"
 if [ -f "$DATA/store/manifest.json" ] && { [ "$made" = "$world_id" ] || { [ "${LONG_REUSE:-}" = 1 ] && [ -f "$DATA/store/.long-complete" ]; }; }; then
   echo "== 1-2/4 reusing the rendered and ingested world in $DATA${LONG_REUSE:+ (LONG_REUSE=1: rendered by ${made:-a generator of before})}"
@@ -40,18 +44,18 @@ else
   rm -rf "$DATA/kitti" "$DATA/heldout" "$DATA/logs" "$DATA/store"
   pool=${LOOKS:+--looks $LOOKS}
   echo "== 1/4 render: $SEQS train-family drives x $FRAMES frames, 2 validation, 3 held-out family, 1 log"
-  ingest synth --out "$DATA/kitti" --sequences "$SEQS" --frames "$FRAMES" --size 320x96 \
+  ingest synth --out "$DATA/kitti" --sequences "$SEQS" --frames "$FRAMES" --size $SIZE \
     --seed 1000 $pool --workers 2
   # validation: two drives in looks of their own, outside any training pool (never $pool), so
   # the epoch it chooses is the one that carries to a look never trained on (the config's
   # data.val_unseen_looks refuses a run whose validation shares a training look)
-  ingest synth --out "$DATA/kitti" --sequences 2 --frames 500 --size 320x96 --seed 2000 \
+  ingest synth --out "$DATA/kitti" --sequences 2 --frames 500 --size $SIZE --seed 2000 \
     --first-name 100 --workers 2 -q
-  ingest synth --out "$DATA/heldout" --world heldout --sequences 3 --frames 600 --size 320x96 \
+  ingest synth --out "$DATA/heldout" --world heldout --sequences 3 --frames 600 --size $SIZE \
     --seed 900 --first-name 900 --workers 2
   # the demo's held-out log, byte for byte (scripts/demo.sh renders 50 and 51 from seed 50;
   # with a pool, as DEMO_WORLD=train DEMO_LOOKS=K renders it: 51 takes look 51 % K)
-  ingest synth --out "$DATA/logs" --format mcap --sequences 2 --frames 800 --size 320x96 \
+  ingest synth --out "$DATA/logs" --format mcap --sequences 2 --frames 800 --size $SIZE \
     --seed 50 --first-name 50 $pool --workers 2 -q
   echo "== 2/4 ingest"
   ingest kitti "$DATA/kitti" --out "$DATA/store" -q
@@ -61,11 +65,12 @@ else
   echo "$world_id" > "$DATA/store/.long-complete"
 fi
 # the demo's held-out-family drive 90, byte for byte (scripts/demo.sh: heldout seed 907, 600
-# frames; the held-out family renders as it did before the roadside draws): scored at the end
-if [ ! -f "$DATA/heldout/sequences/90/poses.txt" ] && [ ! -f "$DATA/heldout/poses/90.txt" ]; then
-  ingest synth --out "$DATA/heldout" --world heldout --sequences 1 --frames 600 --size 320x96 \
-    --seed 907 --first-name 90 --workers 2 -q
-  ingest kitti "$DATA/heldout" --out "$DATA/store" --sequences 90 -q
+# frames; the held-out family renders as it did before the roadside draws), named 990 here
+# (the train drives hold a "90" of their own): scored at the end
+if [ ! -f "$DATA/heldout/poses/990.txt" ]; then
+  ingest synth --out "$DATA/heldout" --world heldout --sequences 1 --frames 600 --size $SIZE \
+    --seed 907 --first-name 990 --workers 2 -q
+  ingest kitti "$DATA/heldout" --out "$DATA/store" --sequences 990 -q
 fi
 echo "   rendered and ingested after $(( $(date +%s) - start )) s"
 
@@ -75,7 +80,8 @@ python -m trainer.main --config configs/cpu-long.toml --store "$DATA/store" --ru
   --set "seed=$SEED" --set "runtime.threads=$THREADS" --set "data.train_sequences=$train" \
   --set 'data.val_sequences=["100", "101"]' \
   --set 'data.generalisation_sequences=["900", "901", "902"]' \
-  --set 'data.test_sequences=["d51"]' ${LONG_SET:+$(printf -- '--set %s ' $LONG_SET)} \
+  --set 'data.test_sequences=["d51"]' --set "model.image_width=${SIZE%x*}" \
+  --set "model.image_height=${SIZE#*x}" ${LONG_SET:+$(printf -- '--set %s ' $LONG_SET)} \
   2>&1 | tee "$OUT/train.log"
 echo "   trained after $(( $(date +%s) - start )) s"
 
@@ -108,8 +114,8 @@ for s in 900 901 902; do
   python scripts/demo_compare.py "$DATA/store" "$s" "$OUT/infer/$s.txt" "$train" \
     --json "$OUT/generalisation-$s.json" --generalisation
 done
-deploy infer "$OUT/model" "$DATA/heldout/sequences/90" --out "$OUT/infer" -q
-python scripts/demo_compare.py "$DATA/store" 90 "$OUT/infer/90.txt" "$train" \
+deploy infer "$OUT/model" "$DATA/heldout/sequences/990" --out "$OUT/infer" -q
+python scripts/demo_compare.py "$DATA/store" 990 "$OUT/infer/990.txt" "$train" \
   --json "$OUT/generalisation-90.json" --generalisation
 deploy infer "$OUT/model" "$DATA/logs/51.mcap" --out "$OUT/infer" -q
 python scripts/demo_compare.py "$DATA/store" d51 "$OUT/infer/51.txt" "$train" \
