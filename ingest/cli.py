@@ -344,11 +344,12 @@ def _add_synth(sub) -> None:
     )
     p.add_argument(
         "--world",
-        choices=["train", "heldout", "classic"],
+        choices=["train", "heldout", "classic", "train-roadside"],
         default="train",
         help="world family each sequence's look is drawn from: train (default), heldout (its "
-        "own textures, objects and camera range, never drawn for training) or classic (the "
-        "original unrandomised world); see docs/synthetic-world.md",
+        "own textures, objects and camera range, never drawn for training), classic (the "
+        "original unrandomised world) or train-roadside (train, with how far the roadside "
+        "stands back and how dense it is drawn too); see docs/synthetic-world.md",
     )
     p.add_argument(
         "--looks",

@@ -4,14 +4,15 @@
 #   1. render the randomised train-family world: LONG_SEQUENCES short drives (00..), two
 #      validation drives (100, 101, each in a look no training drive has), three drives of the
 #      held-out world family (900-902: its own textures, objects and camera range), the demo's
-#      held-out MCAP log (51, same seed) and the demo's held-out-family drive (90, same seed,
-#      named 990)
+#      held-out MCAP log (51, same seed, in the train family: d51), the default demo's own
+#      held-out log (51, classic world: c51) and the demo's held-out-family drive (90, same
+#      seed: 990)
 #   2. ingest them into one store
 #   3. train under Ray Train with the eval service scoring validation and the held-out family
 #      every epoch (the generalisation split: never selects)
 #   4. the report; the per-epoch curve; the chosen epoch on the held-out family, on the demo's
-#      held-out log and on its drive 90, each beside zero motion, constant velocity and
-#      classical VO
+#      held-out logs (d51, c51) and on its drive 90 (990), each beside zero motion, constant
+#      velocity and classical VO
 # Knobs: LONG_OUT (long-out), LONG_SEED (0), LONG_THREADS (2), LONG_SEQUENCES (96),
 # LONG_FRAMES (200), LONG_EPOCHS (the config's), LONG_DATA (reuse a rendered world),
 # LONG_LOOKS (a pool of this many looks for the train-family renders: `ingest synth --looks`;
@@ -19,7 +20,9 @@
 # KEY=VALUE with no space inside a value: a lever of docs/training.md's table, e.g.
 # LONG_SET="data.augment.gain_range=0.3 model.width=0.25"), LONG_REUSE=1 (reuse LONG_DATA's
 # world even if another generator rendered it: a lever measured on the world of before),
-# LONG_SIZE (WIDTHxHEIGHT of the rendered frames and of the model's input, 320x96).
+# LONG_SIZE (WIDTHxHEIGHT of the rendered frames and of the model's input, 320x96),
+# LONG_WORLD (the family of the train and validation drives: train, or train-roadside with the
+# roadside's setback and density drawn too).
 set -euo pipefail
 OUT=${LONG_OUT:-long-out}
 DATA=${LONG_DATA:-$OUT}
@@ -29,6 +32,7 @@ SEQS=${LONG_SEQUENCES:-96}
 FRAMES=${LONG_FRAMES:-200}
 LOOKS=${LONG_LOOKS:-}
 SIZE=${LONG_SIZE:-320x96}
+WORLD=${LONG_WORLD:-train}
 rm -rf "$OUT/run" "$OUT/eval.sqlite" "$OUT/infer" "$OUT/model"
 mkdir -p "$OUT" "$DATA"
 start=$(date +%s)
@@ -37,6 +41,7 @@ train=$(python -c "import json; print(json.dumps([f'{i:02d}' for i in range($SEQ
 # rendered again, not reused
 world_id="$(cat ingest/synth/*.py | sha256sum | cut -c1-16) $SEQS $FRAMES ${LOOKS:-own} $SIZE"
 [ "$SIZE" = 320x96 ] && world_id="${world_id% 320x96}"  # (worlds rendered before LONG_SIZE)
+[ "$WORLD" = train ] || world_id="$world_id $WORLD"
 made="$(cat "$DATA/store/.long-complete" 2>/dev/null || true)"
 if [ -f "$DATA/store/manifest.json" ] && { [ "$made" = "$world_id" ] || { [ "${LONG_REUSE:-}" = 1 ] && [ -f "$DATA/store/.long-complete" ]; }; }; then
   echo "== 1-2/4 reusing the rendered and ingested world in $DATA${LONG_REUSE:+ (LONG_REUSE=1: rendered by ${made:-a generator of before})}"
@@ -45,12 +50,12 @@ else
   pool=${LOOKS:+--looks $LOOKS}
   echo "== 1/4 render: $SEQS train-family drives x $FRAMES frames, 2 validation, 3 held-out family, 1 log"
   ingest synth --out "$DATA/kitti" --sequences "$SEQS" --frames "$FRAMES" --size $SIZE \
-    --seed 1000 $pool --workers 2
+    --seed 1000 --world "$WORLD" $pool --workers 2
   # validation: two drives in looks of their own, outside any training pool (never $pool), so
   # the epoch it chooses is the one that carries to a look never trained on (the config's
   # data.val_unseen_looks refuses a run whose validation shares a training look)
   ingest synth --out "$DATA/kitti" --sequences 2 --frames 500 --size $SIZE --seed 2000 \
-    --first-name 100 --workers 2 -q
+    --first-name 100 --world "$WORLD" --workers 2 -q
   ingest synth --out "$DATA/heldout" --world heldout --sequences 3 --frames 600 --size $SIZE \
     --seed 900 --first-name 900 --workers 2
   # the demo's held-out log, byte for byte (scripts/demo.sh renders 50 and 51 from seed 50;
@@ -71,6 +76,14 @@ if [ ! -f "$DATA/heldout/poses/990.txt" ]; then
   ingest synth --out "$DATA/heldout" --world heldout --sequences 1 --frames 600 --size $SIZE \
     --seed 907 --first-name 990 --workers 2 -q
   ingest kitti "$DATA/heldout" --out "$DATA/store" --sequences 990 -q
+fi
+# the default demo's own held-out log 51 (the classic world; `make demo` gates on it), byte for
+# byte (seed 51 is the second of demo.sh's two logs from seed 50), stored as c51
+if [ ! -f "$DATA/demo-logs/51.mcap" ]; then
+  rm -rf "$DATA/demo-logs"
+  ingest synth --out "$DATA/demo-logs" --format mcap --sequences 1 --frames 800 --size $SIZE \
+    --seed 51 --first-name 51 --world classic -q
+  ingest mcap "$DATA/demo-logs/51.mcap" --out "$DATA/store" --sequence c51 -q
 fi
 echo "   rendered and ingested after $(( $(date +%s) - start )) s"
 
@@ -117,6 +130,9 @@ done
 deploy infer "$OUT/model" "$DATA/heldout/sequences/990" --out "$OUT/infer" -q
 python scripts/demo_compare.py "$DATA/store" 990 "$OUT/infer/990.txt" "$train" \
   --json "$OUT/generalisation-90.json" --generalisation
+deploy infer "$OUT/model" "$DATA/demo-logs/51.mcap" --out "$OUT/infer/c51" -q
+python scripts/demo_compare.py "$DATA/store" c51 "$OUT/infer/c51/51.txt" "$train" \
+  --json "$OUT/heldout-c51.json" || true  # the demo's gate on its own log, reported here
 deploy infer "$OUT/model" "$DATA/logs/51.mcap" --out "$OUT/infer" -q
 python scripts/demo_compare.py "$DATA/store" d51 "$OUT/infer/51.txt" "$train" \
   --json "$OUT/heldout-51.json" || true  # the demo's gate, reported here, not this recipe's

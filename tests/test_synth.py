@@ -696,20 +696,28 @@ def test_every_drive_of_many_seeds_is_generated_in_bounded_time():
     assert time.monotonic() - t0 < 60
 
 
-def test_roadside_setback_and_density_are_drawn_for_training_and_held_fixed_out_of_it(looks):
-    # Issue 26: the train family draws how far objects stand back and how dense they are, so
-    # object flow is no cue of speed; the held-out family keeps its scenery as it was rendered.
-    train = np.array([[k.object_setback_m, k.object_density] for k in looks["train"]])
-    assert train[:, 0].min() >= 0.0 and train[:, 0].max() <= 45.0
-    assert np.ptp(train[:, 0]) > 0.8 * 45.0
-    assert train[:, 1].min() >= 0.3 and train[:, 1].max() <= 2.0 and np.ptp(train[:, 1]) > 1.2
-    assert all(k.object_setback_m == 0.0 and k.object_density == 1.0 for k in looks["heldout"])
+def test_the_roadside_family_draws_setback_and_density_and_nothing_else_differs(looks):
+    # Issue 26: train-roadside draws how far objects stand back and how dense they are, so
+    # object flow is no cue of speed; every other draw is its train twin's. The train and
+    # held-out families keep their scenery as it was rendered.
+    from dataclasses import replace
+
+    side = [draw_look(s, "train-roadside") for s in range(300)]
+    v = np.array([[k.object_setback_m, k.object_density] for k in side])
+    assert v[:, 0].min() >= 0.0 and v[:, 0].max() <= 45.0 and np.ptp(v[:, 0]) > 0.8 * 45.0
+    assert v[:, 1].min() >= 0.3 and v[:, 1].max() <= 2.0 and np.ptp(v[:, 1]) > 1.2
+    for k, twin in zip(side, looks["train"], strict=True):
+        assert replace(k, object_setback_m=0.0, object_density=1.0) == twin
+    for name in ("train", "heldout"):
+        assert all(k.object_setback_m == 0.0 and k.object_density == 1.0 for k in looks[name])
     # records from before the fields existed load at the values that place objects as then
     from ingest.synth.randomise import Look
 
     new = ("object_setback_m", "object_density")
-    old = {k: v for k, v in draw_look(4, "train").to_json().items() if k not in new}
+    old = {k: v for k, v in side[4].to_json().items() if k not in new}
     assert Look.from_json(old).object_setback_m == 0.0 and Look.from_json(old).object_density == 1.0
+    with pytest.raises(IngestError, match="unknown world family 'roadside'"):
+        draw_look(0, "roadside")
 
 
 def test_setback_moves_the_roadside_away_and_density_scales_it():
@@ -717,7 +725,7 @@ def test_setback_moves_the_roadside_away_and_density_scales_it():
 
     poses = np.tile(np.eye(4), (300, 1, 1))
     poses[:, 2, 3] = np.arange(300) * 1.5  # 450 m straight ahead: the distance to the road is
-    base = replace(draw_look(4, "train"), objects="rural", tunnel=False)  # the setback's
+    base = replace(draw_look(4, "train-roadside"), objects="rural", tunnel=False)  # the setback's
     # (rural: no parked cars, which keep to the shoulder)
 
     def roadside(setback, density):

@@ -42,7 +42,9 @@ def _tick(progress: Any, n_done: int, n_new: int = 1) -> None:
         progress(n_done)
 
 
-WORLDS = ("train", "heldout", "classic")  # classic: the original, unrandomised world
+WORLDS = ("train", "heldout", "classic", "train-roadside")
+"""classic: the original, unrandomised world; train-roadside: the train family with the
+roadside's setback and density drawn too (``randomise.TRAIN_ROADSIDE``)."""
 
 
 def _check(num_frames, width, height, world, looks=None) -> None:

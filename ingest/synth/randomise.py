@@ -66,11 +66,11 @@ class Family:
     # of its 800-frame logs) and a model never saw a standing car: it read 0.75 m a pair there.
     start_at_rest: float = 0.35
     # How far the roadside stands back and how dense it is (issue 26): with objects always at
-    # the kerb, the flow of near objects told the network its speed, and a world whose objects
-    # stand elsewhere (the held-out family's open highland) read as another speed. Drawn per
-    # sequence from kerbside (0 m) to open fields (45 m more than each kind's own offsets), and
-    # log-uniform in density, the only cue of speed that carries is the ground plane at the
-    # camera's height. The held-out family keeps (0, 0) and (1, 1): its renders are as before.
+    # the kerb, the flow of near objects can tell a network its speed, and a world whose
+    # objects stand elsewhere reads as another speed. Drawn per sequence from kerbside (0 m) to
+    # open fields (45 m beyond each kind's own offsets) and log-uniform in density
+    # (TRAIN_ROADSIDE), the cue of speed left is the ground plane at the camera's height. The
+    # train and held-out families keep (0, 0) and (1, 1): they render as before.
     object_setback_m: Range = (0.0, 0.0)  # extra metres off the road edge, every kind but cars
     object_density: Range = (1.0, 1.0)  # multiple of every kind's density (log-uniform)
 
@@ -85,9 +85,14 @@ TRAIN = Family(
     roll_deg=(0.0, 1.5),
     focal_scale=(0.8, 1.25),
     principal_offset=0.03,
-    object_setback_m=(0.0, 45.0),
-    object_density=(0.3, 2.0),
 )
+
+# The train family with the roadside drawn too (issue 26 item 4): objects from the kerb to open
+# fields, x0.3-2 as dense. Its name, and so every other draw, is the train family's: a drive
+# differs from its train twin in where its objects stand and how many there are. Not the
+# default: at 10 epochs of the long recipe it trained worse on validation and on the held-out
+# family (docs/training.md, "Learning motion, not looks").
+TRAIN_ROADSIDE = replace(TRAIN, object_setback_m=(0.0, 45.0), object_density=(0.3, 2.0))
 
 HELDOUT = Family(
     name="heldout",
@@ -101,7 +106,8 @@ HELDOUT = Family(
     principal_offset=0.05,
 )
 
-FAMILIES = {f.name: f for f in (TRAIN, HELDOUT)}
+FAMILIES = {"train": TRAIN, "heldout": HELDOUT, "train-roadside": TRAIN_ROADSIDE}
+"""The families by ``--world`` name (``train-roadside`` draws under the train family's name)."""
 
 
 @dataclass(frozen=True)
