@@ -230,8 +230,9 @@ def test_validation_in_a_look_training_has_is_refused_or_warned(tmp_path):
 
     from core.store import ClipStore
     from ingest.synth.randomise import draw_look
+    from trainer import data
     from trainer.config import check_against_store
-    from trainer.data import check_val_looks, look_of
+    from trainer.looks import look_of
 
     def synth(seed, looks=None):
         return {"synth": {"world": "train", "look": draw_look(seed, "train", looks).to_json()}}
@@ -244,16 +245,22 @@ def test_validation_in_a_look_training_has_is_refused_or_warned(tmp_path):
 
     def cfg(val, strict):
         return load_config(None, ['data.train_sequences=["t0", "t1"]', f"data.val_sequences={val}",
-                                  f"data.val_unseen_looks={str(strict).lower()}"])  # fmt: skip
+                                  f"data.val_unseen_looks={str(strict).lower()}",
+                                  "data.clip_length=3", "data.clip_stride=2"])  # fmt: skip
 
-    said = []
-    check_val_looks(cfg('["vo", "real"]', True), store, said.append)
-    assert said == ["trainer: validation looks: none of them trained on"]
+    def trainer_says(c):
+        said = []
+        c.data.store = str(tmp_path / "s")
+        data.open_datasets(c, 1, said.append)
+        return [s for s in said if "look" in s]
+
+    assert trainer_says(cfg('["vo", "real"]', True)) == [
+        "trainer: validation looks: none of them trained on"
+    ]
     check_against_store(cfg('["vo", "real"]', True), store)
     with pytest.raises(ConfigError, match=r"data.val_unseen_looks: 1 of 2 validation .*"
                        r"validation vp and training t1: train look 1"):  # fmt: skip
         check_against_store(cfg('["vo", "vp"]', True), store)
-    said.clear()
     check_against_store(cfg('["vo", "vp"]', False), store)  # off: a warning, at training
-    check_val_looks(cfg('["vo", "vp"]', False), store, said.append)
+    said = trainer_says(cfg('["vo", "vp"]', False))
     assert len(said) == 1 and said[0].startswith("trainer: warning: 1 of 2 validation")

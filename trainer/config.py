@@ -455,6 +455,8 @@ def check_against_store(cfg: TrainConfig, store) -> None:
                 hint = f" (did you mean {near[0]!r}?)" if near and near[0] != name else ""
                 raise ConfigError(f"config field {field_name}: {spec!r}{hint}: {exc}") from None
             sequence_camera(store, spec)
-    from trainer.data import check_val_looks  # (trainer.data imports this module)
+    from trainer import looks
 
-    check_val_looks(cfg, store)  # data.val_unseen_looks: validation in looks never trained on
+    problem = looks.problem(store, cfg.data.train_sequences, cfg.data.val_sequences)
+    if problem and cfg.data.val_unseen_looks:  # without the flag: a warning, at training
+        raise ConfigError(f"config field data.val_unseen_looks: {problem}")

@@ -15,7 +15,8 @@ from torch.utils.data import DataLoader
 
 from core.store import ClipDataset, ClipSampler, ClipStore
 from core.store.clips import collate_clips, target_stats
-from trainer.config import ConfigError, TrainConfig
+from trainer import looks
+from trainer.config import TrainConfig
 
 
 def make_datasets(cfg: TrainConfig, store: ClipStore) -> tuple[ClipDataset, ClipDataset | None]:
@@ -34,7 +35,12 @@ def open_datasets(cfg: TrainConfig, world: int, say) -> tuple[ClipDataset, ClipD
     moments of the training targets written into ``cfg.model`` (the same on every rank,
     recomputed on resume)."""
     store = ClipStore.open(cfg.data.store)
-    check_val_looks(cfg, store, say)
+    d = cfg.data
+    problem = looks.problem(store, d.train_sequences, d.val_sequences)
+    if problem:  # (with data.val_unseen_looks, check_against_store refused it before this)
+        say(f"trainer: warning: {problem}")
+    elif looks.known(store, d.val_sequences):
+        say("trainer: validation looks: none of them trained on")
     train_ds, val_ds = make_datasets(cfg, store)
     if len(train_ds) < world:
         raise ValueError(f"{len(train_ds)} training clips cannot feed {world} workers")
@@ -47,53 +53,6 @@ def open_datasets(cfg: TrainConfig, world: int, say) -> tuple[ClipDataset, ClipD
             + " ".join(f"{v:.4g}" for v in cfg.model.pose_std)
         )
     return train_ds, val_ds
-
-
-def look_of(store: ClipStore, sequence: str) -> tuple[str, int] | None:
-    """(world family, look seed) of a sequence ``ingest synth`` rendered: it records its look
-    in the sequence's metadata, and drives of one look pool share the pool's ``look_seed``
-    (else each drive's look is its own seed's). None for a sequence with no recorded look."""
-    look = (store.meta(sequence).extra.get("synth") or {}).get("look")
-    if not isinstance(look, dict):
-        return None
-    seed = look.get("look_seed")
-    return str(look.get("world")), int(look["seed"] if seed is None else seed)
-
-
-def shared_looks(store: ClipStore, train: list[str], val: list[str]) -> list[tuple[str, str]]:
-    """(validation sequence, training sequence) for each validation sequence rendered in a look
-    some training sequence has too (the first such training sequence, in list order)."""
-    trained: dict[tuple[str, int], str] = {}
-    for name in train:
-        key = look_of(store, name)
-        if key is not None:
-            trained.setdefault(key, name)
-    return [(v, trained[k]) for v in val if (k := look_of(store, v)) in trained]
-
-
-def check_val_looks(cfg: TrainConfig, store: ClipStore, say=None) -> None:
-    """Validation must see looks training never did for selection to follow generalisation
-    (issue 26): with ``data.val_unseen_looks`` a shared look is a ``ConfigError`` (raised by
-    ``trainer.config.check_against_store`` before any work starts); without, ``say`` gets a
-    warning. ``say`` hears either way when the validation looks are known."""
-    d = cfg.data
-    shared = shared_looks(store, d.train_sequences, d.val_sequences)
-    if shared:
-        v, t = shared[0]
-        family, seed = look_of(store, v)
-        msg = (
-            f"{len(shared)} of {len(d.val_sequences)} validation sequences share a look with "
-            f"training (validation {v} and training {t}: {family} look {seed}), so model "
-            "selection follows how well the training looks are fitted, not what carries to a "
-            "look never trained on; render validation outside the training pool (`ingest synth` "
-            "without --looks, or other seeds)"
-        )
-        if d.val_unseen_looks:
-            raise ConfigError(f"config field data.val_unseen_looks: {msg}")
-        if say is not None:
-            say(f"trainer: warning: {msg}")
-    elif say is not None and any(look_of(store, v) is not None for v in d.val_sequences):
-        say("trainer: validation looks: none of them trained on")
 
 
 def loader(
