@@ -39,14 +39,15 @@ start=$(date +%s)
 train=$(python -c "import json; print(json.dumps([f'{i:02d}' for i in range($SEQS)]))")
 # what the world was rendered by and with: a world of another generator or other knobs is
 # rendered again, not reused
-world_id="$(cat ingest/synth/*.py | sha256sum | cut -c1-16) $SEQS $FRAMES ${LOOKS:-own} $SIZE"
-[ "$SIZE" = 320x96 ] && world_id="${world_id% 320x96}"  # (worlds rendered before LONG_SIZE)
+# (the defaults add nothing: a world rendered before LONG_SIZE and LONG_WORLD keeps its id)
+world_id="$(cat ingest/synth/*.py | sha256sum | cut -c1-16) $SEQS $FRAMES ${LOOKS:-own}"
+[ "$SIZE" = 320x96 ] || world_id="$world_id $SIZE"
 [ "$WORLD" = train ] || world_id="$world_id $WORLD"
 made="$(cat "$DATA/store/.long-complete" 2>/dev/null || true)"
 if [ -f "$DATA/store/manifest.json" ] && { [ "$made" = "$world_id" ] || { [ "${LONG_REUSE:-}" = 1 ] && [ -f "$DATA/store/.long-complete" ]; }; }; then
   echo "== 1-2/4 reusing the rendered and ingested world in $DATA${LONG_REUSE:+ (LONG_REUSE=1: rendered by ${made:-a generator of before})}"
 else
-  rm -rf "$DATA/kitti" "$DATA/heldout" "$DATA/logs" "$DATA/store"
+  rm -rf "$DATA/kitti" "$DATA/heldout" "$DATA/logs" "$DATA/demo-logs" "$DATA/store"
   pool=${LOOKS:+--looks $LOOKS}
   echo "== 1/4 render: $SEQS train-family drives x $FRAMES frames, 2 validation, 3 held-out family, 1 log"
   ingest synth --out "$DATA/kitti" --sequences "$SEQS" --frames "$FRAMES" --size $SIZE \

@@ -206,8 +206,8 @@ class RuntimeConfig:
     ``trainer.precision.resolve_compile``). It fuses the ConvGRU's gate arithmetic and the
     bf16 casts between the convolutions (docs/benchmarks.md, "Training"). Costs minutes of
     compiling cold on 2 cores (~150 s of the demo's first epoch: its first step, and once more
-    for the epoch's shorter last batch), seconds once cached under /tmp/torchinductor_$USER. The run writes what it resolved
-    (true / false) into its config."""
+    for the epoch's shorter last batch), seconds once cached under /tmp/torchinductor_$USER.
+    The run writes what it resolved (true / false) into its config."""
     log_every: int = 10
     """Steps between per-step records in metrics.jsonl and TensorBoard."""
     threads: int = 0
@@ -435,8 +435,9 @@ def check_against_store(cfg: TrainConfig, store) -> None:
     """Every sequence (or slice) the config names is in ``store`` (a ``ClipStore``) and within
     its frames, and has the camera calibration its frames are resampled from, and (with
     ``data.val_unseen_looks``) validation shares no look with training: a ConfigError naming
-    the field and the nearest stored name, or a CameraError naming the sequence, otherwise. Run before any work starts (before Ray: an error no retry can fix must not
-    reach a worker)."""
+    the field and the nearest stored name, or a CameraError naming the sequence, otherwise.
+    Run before any work starts (before Ray: an error no retry can fix must not reach a
+    worker)."""
     import difflib
 
     from core.store.clips import sequence_camera

@@ -21,7 +21,8 @@ name            field (strength)       what one clip gets
 ``frame_gain``  ``frame_gain_range``   each frame its own gain in [1 - a, 1 + a] (exposure that
                                        changes between the frames of a pair)
 ``noise``       ``noise_max``          Gaussian noise of std uniform in [0, noise_max] grey
-                                       levels (8-bit), its own draw for every pixel
+                                       levels (8-bit), every pixel its own value, read from a
+                                       fixed bank of normal draws at the clip's own offsets
 ==============  =====================  =========================================================
 
 The photometric ones change the look and leave the geometry as it was, so the targets stand.
